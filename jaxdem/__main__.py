@@ -1,0 +1,5 @@
+import sys
+
+from jaxdem.cli import main
+
+sys.exit(main())

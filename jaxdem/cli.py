@@ -1,0 +1,65 @@
+"""The ``jaxdem`` command: ``run``, ``plot`` (and ``calibrate``).
+
+Exit codes: 0 success, 2 invalid input (nothing written), 1 runtime failure.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxdem", description="Differentiable DEM for granular materials.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run an experiment from a TOML config")
+    r.add_argument("config")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (dotted key), validated like the file")
+    r.add_argument("--out", default=None, help="output HDF5 path (default: out/<config name>.h5)")
+    r.add_argument("--no-plot", action="store_true", help="do not draw figures after a lab test")
+    pl = sub.add_parser("plot", help="draw the figures of a result file")
+    pl.add_argument("result")
+    pl.add_argument("--outdir", default=None)
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from jaxdem.io.config import ConfigError, load_config
+    if args.command == "run":
+        from pathlib import Path
+        try:
+            cfg = load_config(args.config, args.overrides)
+        except ConfigError as err:
+            print(str(err), file=sys.stderr)
+            return 2
+        except (OSError, ValueError) as err:
+            print(f"config error: {args.config}: {err}", file=sys.stderr)
+            return 2
+        out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
+        from jaxdem.api import run, summary_line
+        from jaxdem.engine.runner import SimulationError
+        try:
+            summary = run(cfg, out=out)
+        except SimulationError as err:
+            print(f"simulation failed: {err}", file=sys.stderr)
+            return 1
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        if cfg["experiment"] != "explicit" and not args.no_plot:
+            from jaxdem.plot import plot_result
+            for f in plot_result(out):
+                print(f"figure: {f}", file=sys.stderr)
+        print(summary_line(summary))
+        return 0
+    if args.command == "plot":
+        from jaxdem.plot import plot_result
+        for f in plot_result(args.result, args.outdir):
+            print(f)
+        return 0
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

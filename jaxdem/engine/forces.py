@@ -1,0 +1,132 @@
+r"""Assemble contact forces: geometry (Ig2) → pair parameters (Ip2) → law (Law2) → sums.
+
+The law of :mod:`jaxdem.physics.contact` is applied to every neighbor slot at once
+(array-wise, which is what ``vmap`` of the one-contact law produces) and the
+results are scattered onto particles with ``segment_sum``. Padded slots (index n)
+land in a dump segment that is dropped. Sign conventions: **n** points from i to j,
+the branch vector is x_j − x_i (minimum image), the stored tangential force acts on
+i; the force on j is the opposite of the force on i.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxdem.engine.state import Features, Params, State
+from jaxdem.measure.contacts import ContactSet
+from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness,
+                                    tangential_force)
+from jaxdem.physics.vector import moment, omega_cross, safe_norm, zeros_angular
+
+
+class Contacts(NamedTuple):
+    """Everything one force evaluation produces."""
+
+    pairs: ContactSet        # sphere–sphere contacts, one per neighbor slot
+    force: jnp.ndarray       # (n, dim) net contact force on each particle
+    torque: jnp.ndarray      # (n,) or (n, 3) net contact moment
+    pair_history: jnp.ndarray  # (capacity, dim) new tangential forces
+    wall_history: jnp.ndarray  # (n, W, dim)
+    wall_normal_force: jnp.ndarray  # (n, W)
+
+
+def _scatter(values, index, n):
+    return jax.ops.segment_sum(values, index, num_segments=n + 1)[:n]
+
+
+def pair_contacts(features: Features, space, params: Params, state: State):
+    """Sphere–sphere contacts of every neighbor slot."""
+    n = params.radius.shape[0]
+    idx = state.neighbors.idx
+    valid = idx[0] < n
+    i = jnp.where(valid, idx[0], 0)
+    j = jnp.where(valid, idx[1], 0)
+    branch = jax.vmap(space.displacement, (0, 0, None))(state.position[j], state.position[i], state.box)
+    dist = safe_norm(branch)
+    normal = branch / jnp.where(dist > 0, dist, 1.0)[:, None]
+    ri, rj = params.radius[i], params.radius[j]
+    overlap = ri + rj - dist
+    active = valid & (overlap > 0)
+
+    mi, mj = params.mass[i], params.mass[j]
+    r_star = ri * rj / (ri + rj)
+    m_star = mi * mj / (mi + mj)
+    si, sj = params.species[i], params.species[j]
+    pt = params.pairs
+
+    v_rel = state.velocity[i] - state.velocity[j]
+    if features.deforming:
+        v_rel = v_rel - branch @ state.strain_rate.T  # homogeneous part: L (x_i − x_j)
+    rate = jnp.sum(v_rel * normal, axis=-1)
+    k = normal_stiffness(features.law, pt.effective_young[si, sj], r_star, params.linear_stiffness)
+    fn, _ = normal_force(features.law, overlap, rate, k, m_star, pt.damping[si, sj], features.normal_damping)
+    fn = jnp.where(active, fn, 0.0)
+    mu = pt.friction[si, sj]
+
+    if features.tangential:
+        v_c = v_rel
+        if features.rotation:
+            w = state.angular_velocity
+            spin = ri[:, None] * w[i] + rj[:, None] * w[j] if w.ndim == 2 else ri * w[i] + rj * w[j]
+            v_c = v_rel + omega_cross(spin, normal)
+        k_t = pt.stiffness_ratio[si, sj] * elastic_tangent_stiffness(features.law, overlap, k)
+        ft, _ = tangential_force(state.pair_history, normal, v_c, params.dt, k_t, mu, fn, active)
+    else:
+        ft = jnp.zeros_like(branch)
+    contacts = ContactSet(i=jnp.where(valid, idx[0], n), j=jnp.where(valid, idx[1], n), active=active,
+                          branch=branch, normal=normal, normal_force=fn, tangential_force=ft, friction=mu)
+    return contacts, ft
+
+
+def wall_contacts(features: Features, space, params: Params, state: State):
+    """Sphere–plane contacts, dense over (particle, wall)."""
+    x = space.real_position(state.position, state.box)
+    h = jnp.sum((x[:, None, :] - params.wall_point[None]) * params.wall_normal[None], axis=-1)
+    r = params.radius[:, None]
+    overlap = r - h                                  # (n, W)
+    active = overlap > 0
+    normal = -jnp.broadcast_to(params.wall_normal[None], x.shape[:1] + params.wall_normal.shape)
+    s = params.species
+    wt = params.walls
+    v = state.velocity[:, None, :]
+    rate = jnp.sum(v * normal, axis=-1)
+    k = normal_stiffness(features.law, wt.effective_young[s], r, params.linear_stiffness)
+    m = params.mass[:, None]
+    fn, _ = normal_force(features.law, overlap, rate, k, m, wt.damping[s], features.normal_damping)
+    fn = jnp.where(active, fn, 0.0)
+    if features.tangential:
+        v_c = jnp.broadcast_to(v, normal.shape)
+        if features.rotation:
+            w = state.angular_velocity[:, None] * r if state.angular_velocity.ndim == 1 else \
+                state.angular_velocity[:, None, :] * r[..., None]
+            v_c = v_c + omega_cross(w, normal)
+        k_t = wt.stiffness_ratio[s] * elastic_tangent_stiffness(features.law, overlap, k)
+        ft, _ = tangential_force(state.wall_history, normal, v_c, params.dt, k_t, wt.friction[s], fn, active)
+    else:
+        ft = jnp.zeros_like(normal)
+    force = jnp.sum(-fn[..., None] * normal + ft, axis=1)
+    torque = jnp.sum(moment(r[..., None] * normal, ft), axis=1)
+    return force, torque, ft, fn
+
+
+def evaluate(features: Features, space, params: Params, state: State) -> Contacts:
+    """All contact forces and moments at the current positions (velocities at t − ½)."""
+    n, dim = state.position.shape
+    pairs, ft = pair_contacts(features, space, params, state)
+    f_i = -pairs.normal_force[:, None] * pairs.normal + ft
+    force = _scatter(f_i, pairs.i, n) - _scatter(f_i, pairs.j, n)
+    torque = zeros_angular(n, dim, force.dtype)
+    if features.rotation and features.tangential:
+        ri = params.radius[jnp.minimum(pairs.i, n - 1)]
+        rj = params.radius[jnp.minimum(pairs.j, n - 1)]
+        torque = (_scatter(moment(ri[:, None] * pairs.normal, ft), pairs.i, n)
+                  + _scatter(moment(rj[:, None] * pairs.normal, ft), pairs.j, n))
+    wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
+    if features.n_walls:
+        fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)
+        force = force + fw
+        if features.rotation:
+            torque = torque + tw
+    return Contacts(pairs, force, torque, ft, wall_history, wall_fn)

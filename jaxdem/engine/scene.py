@@ -1,0 +1,209 @@
+"""A scene: static features, space, neighbor list, traced parameters and initial state.
+
+``make_scene`` is the single constructor; config files, generated samples and
+Python users all end up here with plain arrays in SI units.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdem.engine.servo import strain_rate_control
+from jaxdem.engine.state import Features, Params, State
+from jaxdem.engine.step import make_step
+from jaxdem.physics import timestep
+from jaxdem.physics.contact import NormalLaw
+from jaxdem.physics.materials import MaterialTable, mix_pairs, mix_walls
+from jaxdem.physics.restitution import min_restitution
+from jaxdem.physics.vector import zeros_angular
+from jaxdem.space.cell import make_space
+from jaxdem.space.neighbors import NeighborSetup, allocate
+
+
+@dataclass(frozen=True)
+class Material:
+    """One material (SI). ``shear_modulus`` defaults from E = 2G(1 + ν)."""
+
+    young_modulus: float
+    poisson_ratio: float
+    density: float
+    friction: float = 0.0
+    restitution: float = 1.0
+
+    @property
+    def shear_modulus(self) -> float:
+        return self.young_modulus / (2.0 * (1.0 + self.poisson_ratio))
+
+
+@dataclass(frozen=True)
+class Wall:
+    """An infinite plane (a line in 2D); ``normal`` points into the domain."""
+
+    point: tuple
+    normal: tuple
+    material: str = "rigid"
+
+
+@dataclass
+class Scene:
+    """Everything needed to step a system; ``params`` and ``state`` are pytrees."""
+
+    features: Features
+    space: object
+    setup: NeighborSetup
+    neighbor_fns: object
+    params: Params
+    state: State
+    species_names: tuple
+    dtype: object
+    alloc_box_factor: float = 1.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.params.radius.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return self.features.dim
+
+    def step_fn(self):
+        return make_step(self.features, self.space, self.neighbor_fns, self.setup.r_contact, self.setup.skin)
+
+    def with_features(self, **changes) -> "Scene":
+        return replace(self, features=replace(self.features, **changes))
+
+
+def _dtype(precision: str):
+    if precision == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    if precision == "float32":
+        return jnp.float32
+    raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+
+
+def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e_star=None,
+                       linear_stiffness: float = 0.0) -> float:
+    """Critical step of the stiffest/lightest two-body system (see :mod:`jaxdem.physics.timestep`)."""
+    radius = np.asarray(radius)
+    mats = [materials[s] for s in np.unique(species)]
+    if law is NormalLaw.HERTZ:
+        return min(timestep.rayleigh_time_step(radius[species == k], materials[k].density,
+                                               materials[k].shear_modulus, materials[k].poisson_ratio)
+                   for k in np.unique(species))
+    e_max = max(m.young_modulus / (1 - m.poisson_ratio**2) for m in mats)  # against a rigid wall
+    k = linear_stiffness if linear_stiffness > 0 else 2.0 * e_max * radius.max()
+    return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
+
+
+def make_scene(*, dim: int, position, radius, species, materials: dict[str, Material], species_names,
+               velocity=None, angular_velocity=None, box_rows=None, walls=(), model="hertz_mindlin",
+               rotation=True, tangential=True, linear_stiffness=0.0, stiffness_ratio=None,
+               dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
+               thickness=None, deforming=False, skin_ratio=0.3, capacity_multiplier=1.5,
+               precision="float64", alloc_box_factor=1.0, force_all_features=False) -> Scene:
+    """Build a scene from plain arrays (SI units).
+
+    Args:
+        position: ``(n, dim)`` real positions (m); wrapped into the cell if periodic.
+        radius: ``(n,)`` (m).
+        species: ``(n,)`` int index into ``species_names``.
+        materials: name -> :class:`Material`; ``species_names`` orders them.
+        box_rows: ``(dim, dim)`` cell vectors as rows, or None for free space.
+        walls: :class:`Wall` list.
+        dt: time step (s), or None for ``dt_factor`` × critical step.
+        damping: Cundall global damping α (1/s). local_damping: Cundall local coefficient.
+        deforming: compile the servo-driven cell deformation in.
+        skin_ratio: neighbor skin as a fraction of the largest diameter.
+        alloc_box_factor: cells are sized for the box scaled by this factor (< 1 when
+            the cell will be compressed).
+        force_all_features: keep rotation/tangential/damping code compiled in even if
+            the initial values make them unnecessary (used by multi-stage protocols).
+    """
+    dtype = _dtype(precision)
+    law = NormalLaw(model)
+    position = np.asarray(position, float).reshape(-1, dim)
+    n = position.shape[0]
+    radius = np.asarray(radius, float).reshape(n)
+    species = np.asarray(species, np.int32).reshape(n)
+    mats = [materials[name] for name in species_names]
+    density = np.array([m.density for m in mats])[species]
+    mass = 4.0 / 3.0 * np.pi * radius**3 * density
+    inertia = 0.4 * mass * radius**2
+
+    table = MaterialTable(*(jnp.asarray(np.array(v), dtype) for v in (
+        [m.young_modulus for m in mats], [m.poisson_ratio for m in mats], [m.shear_modulus for m in mats],
+        [m.density for m in mats], [m.friction for m in mats], [m.restitution for m in mats])))
+    for m in mats:
+        if m.restitution < min_restitution(law.exponent):
+            raise ValueError(f"restitution {m.restitution} below the smallest supported "
+                             f"{min_restitution(law.exponent):.3f}")
+    wall_species = np.array([-1 if w.material == "rigid" else species_names.index(w.material) for w in walls],
+                            np.int32)
+    pairs = mix_pairs(table, law.exponent, stiffness_ratio)
+    wall_pairs = mix_walls(table, jnp.asarray(wall_species), law.exponent, stiffness_ratio)
+
+    periodic = box_rows is not None
+    box = np.asarray(box_rows, float).T if periodic else np.eye(dim)
+    if periodic:
+        frac = np.linalg.solve(box, position.T).T
+        frac = frac - np.floor(frac)
+        pos_internal = frac
+    else:
+        pos_internal = position
+    space = make_space(periodic, jnp.asarray(box, dtype))
+
+    if dt is None:
+        dt = dt_factor * critical_time_step(law, {i: m for i, m in enumerate(mats)}, species, radius, mass,
+                                            linear_stiffness=linear_stiffness)
+    any_friction = any(m.friction > 0 for m in mats)
+    any_damping = any(m.restitution < 1 for m in mats)
+    features = Features(
+        dim=dim, law=law,
+        rotation=bool(rotation) and (bool(tangential) and (any_friction or force_all_features)),
+        tangential=bool(tangential) and (any_friction or force_all_features),
+        normal_damping=any_damping or force_all_features,
+        n_walls=len(walls), gravity=gravity is not None and any(g != 0 for g in gravity),
+        periodic=periodic, deforming=bool(deforming),
+        global_damping=damping > 0 or force_all_features, local_damping=local_damping > 0)
+
+    r_contact = 2.0 * float(radius.max())
+    skin = skin_ratio * r_contact
+    use_cells = n >= 64
+    setup = NeighborSetup(r_contact, skin, capacity_multiplier, periodic, use_cells)
+    f = lambda a: jnp.asarray(a, dtype)
+    box_j = f(box)
+    fns = setup.make(space.jax_md_displacement, box_j)
+    nbrs = allocate(fns, f(pos_internal), box_j * alloc_box_factor, periodic)
+    cap = nbrs.idx.shape[1]
+
+    if velocity is None:
+        velocity = np.zeros((n, dim))
+    omega = zeros_angular(n, dim, dtype) if angular_velocity is None else \
+        f(np.asarray(angular_velocity, float).reshape((n,) if dim == 2 else (n, 3)))
+    if walls:
+        wpoint = np.array([w.point for w in walls], float).reshape(-1, dim)
+        wnorm = np.array([w.normal for w in walls], float).reshape(-1, dim)
+        wnorm = wnorm / np.linalg.norm(wnorm, axis=1, keepdims=True)
+    else:
+        wpoint = np.zeros((0, dim))
+        wnorm = np.zeros((0, dim))
+    if thickness is None:
+        thickness = 2.0 * float(radius.mean())
+    params = Params(
+        dt=f(dt), damping=f(damping), local_damping=f(local_damping), radius=f(radius), mass=f(mass),
+        inv_mass=f(1.0 / mass), inv_inertia=f(1.0 / inertia), species=jnp.asarray(species),
+        pairs=pairs, walls=wall_pairs, wall_point=f(wpoint), wall_normal=f(wnorm),
+        linear_stiffness=f(linear_stiffness), gravity=f(np.zeros(dim) if gravity is None else gravity),
+        thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype))
+    state = State(
+        position=f(pos_internal), velocity=f(velocity), angular_velocity=omega, box=box_j,
+        strain_rate=jnp.zeros((dim, dim), dtype), neighbors=nbrs, pair_history=jnp.zeros((cap, dim), dtype),
+        wall_history=jnp.zeros((n, len(walls), dim), dtype), reference_position=f(pos_internal),
+        reference_box=box_j, step=jnp.asarray(0, jnp.int32), time=f(0.0), rebuilds=jnp.asarray(0, jnp.int32))
+    return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
+                 info={"dt": float(dt), "critical_dt_factor": dt_factor})

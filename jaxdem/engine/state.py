@@ -1,0 +1,112 @@
+"""The three things a run is made of: static features, traced parameters, evolving state.
+
+MJX's rule: what changes shapes or control flow is static (a frozen, hashable
+``Features``); every physical number is a traced ``jax.Array`` in ``Params``; the
+evolving simulation lives in ``State``. Neither ``Params`` nor ``State`` holds
+configuration that does not change during a run, and nothing is mutated.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+from jax_md import dataclasses
+
+from jaxdem.physics.contact import NormalLaw
+from jaxdem.physics.materials import PairTable
+
+
+@dataclass(frozen=True)
+class Features:
+    """Static switches; each False compiles its code out of the step.
+
+    Attributes:
+        dim: 2 or 3.
+        law: elastic normal law.
+        rotation: particles rotate (torques, angular velocities).
+        tangential: tangential springs and Coulomb sliders.
+        normal_damping: normal dashpots (False when every restitution is 1).
+        n_walls: number of plane walls (0 compiles wall contacts out).
+        gravity: body force m g.
+        periodic: periodic cell in fractional coordinates (else free space).
+        deforming: the cell is driven by the servo (velocity gradient L).
+        global_damping: Cundall mass-proportional damping α (eqs. 2–3).
+        local_damping: Cundall local non-viscous damping.
+    """
+
+    dim: int
+    law: NormalLaw
+    rotation: bool = True
+    tangential: bool = True
+    normal_damping: bool = True
+    n_walls: int = 0
+    gravity: bool = False
+    periodic: bool = False
+    deforming: bool = False
+    global_damping: bool = False
+    local_damping: bool = False
+
+
+@dataclasses.dataclass
+class Control:
+    """Cell servo, one entry per principal direction (traced, so stages need no recompiling).
+
+    Attributes:
+        stress_controlled: ``(dim,)`` 1.0 where the axis follows a target stress,
+            0.0 where its strain rate is prescribed.
+        target_stress: ``(dim,)`` compression-positive target stress (Pa).
+        strain_rate: ``(dim,)`` prescribed L_kk (1/s, mechanics sign: < 0 shortens).
+        gain: dimensionless; the rate saturates at a relative stress error 1/gain.
+        max_strain_rate: bound on |L_kk| of stress-controlled axes (1/s).
+    """
+
+    stress_controlled: jnp.ndarray
+    target_stress: jnp.ndarray
+    strain_rate: jnp.ndarray
+    gain: jnp.ndarray
+    max_strain_rate: jnp.ndarray
+
+
+@dataclasses.dataclass
+class Params:
+    """Traced physical numbers of a scene (differentiable, no recompiling to change them)."""
+
+    dt: jnp.ndarray
+    damping: jnp.ndarray
+    local_damping: jnp.ndarray
+    radius: jnp.ndarray          # (n,) m
+    mass: jnp.ndarray            # (n,) kg
+    inv_mass: jnp.ndarray        # (n,) 1/kg
+    inv_inertia: jnp.ndarray     # (n,) 1/(kg m^2), solid sphere I = 2/5 m R^2
+    species: jnp.ndarray         # (n,) int32
+    pairs: PairTable             # (S, S)
+    walls: PairTable             # (S, W)
+    wall_point: jnp.ndarray      # (W, dim)
+    wall_normal: jnp.ndarray     # (W, dim) unit, pointing into the domain
+    linear_stiffness: jnp.ndarray  # N/m, linear law (<= 0: 2E*R*)
+    gravity: jnp.ndarray         # (dim,)
+    thickness: jnp.ndarray       # out-of-plane thickness for 2D stresses (m)
+    control: Control
+
+
+@dataclasses.dataclass
+class State:
+    """Evolving state of a run. Velocities are at half steps (t − ½).
+
+    ``position`` is fractional in a periodic cell and real in free space;
+    ``velocity`` is the fluctuating velocity (real units).
+    """
+
+    position: jnp.ndarray          # (n, dim)
+    velocity: jnp.ndarray          # (n, dim)
+    angular_velocity: jnp.ndarray  # (n,) in 2D, (n, 3) in 3D
+    box: jnp.ndarray               # (dim, dim) columns are cell vectors
+    strain_rate: jnp.ndarray       # (dim, dim) velocity gradient L of the cell
+    neighbors: object              # jax_md NeighborList (OrderedSparse)
+    pair_history: jnp.ndarray      # (capacity, dim) tangential force on i of each slot
+    wall_history: jnp.ndarray      # (n, W, dim) tangential force of each sphere–wall contact
+    reference_position: jnp.ndarray  # positions at the last neighbor build
+    reference_box: jnp.ndarray     # box at the last neighbor build
+    step: jnp.ndarray              # int
+    time: jnp.ndarray              # s
+    rebuilds: jnp.ndarray          # int, neighbor rebuilds so far

@@ -1,0 +1,87 @@
+r"""One time step, built once from a scene: ``step(params, state) -> state``.
+
+Order within a step (Cundall's cycle, reference paper Fig. 2 and eqs. 2–5):
+
+1. contact forces at x(t) from the current overlaps, velocities at t − ½;
+2. body forces, optional local damping, new half-step velocities (eqs. 2–3);
+3. cell: servo strain rate from the Love stress (eq. 6), B ← (I + LΔt) B;
+4. positions x(t+1) = x(t) + v(t+½) Δt (relative to the cell when periodic);
+5. neighbor list rebuilt when our criterion says so, history remapped.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import lax
+
+from jaxdem.engine.forces import evaluate
+from jaxdem.engine.servo import servo_strain_rate
+from jaxdem.engine.state import Features, Params, State
+from jaxdem.measure.contacts import love_stress
+from jaxdem.measure.conventions import to_compression_positive
+from jaxdem.physics.integrate import centred_difference_velocity, local_damping_force
+from jaxdem.space.neighbors import needs_rebuild, remap_pair_history
+
+
+def stress_volume(features: Features, params: Params, box):
+    """Volume of Love's formula: det B in 3D, area × thickness in 2D."""
+    v = jnp.abs(jnp.linalg.det(box))
+    return v * params.thickness if features.dim == 2 else v
+
+
+def cell_stress(features: Features, params: Params, state: State, contacts):
+    """Compression-positive Love stress of the sphere–sphere contacts (Pa)."""
+    return to_compression_positive(love_stress(contacts.pairs, stress_volume(features, params, state.box)))
+
+
+def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: float):
+    """Build the pure step function of a scene.
+
+    Args:
+        features: static switches (compile-time).
+        space: :class:`jaxdem.space.Space`.
+        neighbor_fns: jax-md ``NeighborListFns`` made by :class:`NeighborSetup`.
+        r_contact, skin: neighbor-list geometry for the rebuild criterion (m).
+    """
+
+    def step(params: Params, state: State) -> State:
+        c = evaluate(features, space, params, state)
+        force, torque = c.force, c.torque
+        if features.gravity:
+            force = force + params.mass[:, None] * params.gravity
+        if features.local_damping:
+            force = local_damping_force(force, state.velocity, params.local_damping)
+            if features.rotation:
+                torque = local_damping_force(torque, state.angular_velocity, params.local_damping)
+        alpha = params.damping if features.global_damping else 0.0
+        velocity = centred_difference_velocity(state.velocity, force, params.inv_mass, params.dt, alpha)
+        omega = state.angular_velocity
+        if features.rotation:
+            omega = centred_difference_velocity(omega, torque, params.inv_inertia, params.dt, alpha)
+
+        box, strain_rate = state.box, state.strain_rate
+        if features.deforming:
+            strain_rate = servo_strain_rate(params.control, cell_stress(features, params, state, c))
+            box = (jnp.eye(features.dim, dtype=box.dtype) + params.dt * strain_rate) @ box
+        position = space.shift(state.position, velocity * params.dt, box)
+
+        rebuild = needs_rebuild(space, position, state.reference_position, box, state.reference_box,
+                                r_contact, skin)
+
+        def do_rebuild(args):
+            nbrs, history = args
+            new = neighbor_fns.update(position, nbrs, box=box) if space.periodic else \
+                neighbor_fns.update(position, nbrs)
+            return new, remap_pair_history(nbrs.idx, history, new.idx, position.shape[0]), position, box
+
+        def keep(args):
+            nbrs, history = args
+            return nbrs, history, state.reference_position, state.reference_box
+
+        nbrs, history, ref_pos, ref_box = lax.cond(rebuild, do_rebuild, keep, (state.neighbors, c.pair_history))
+        return State(position=position, velocity=velocity, angular_velocity=omega, box=box,
+                     strain_rate=strain_rate, neighbors=nbrs, pair_history=history,
+                     wall_history=c.wall_history, reference_position=ref_pos, reference_box=ref_box,
+                     step=state.step + 1, time=state.time + params.dt,
+                     rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype))
+
+    return step

@@ -1,0 +1,140 @@
+r"""Neighbor lists (``jax_md.partition``) that never lose a contact silently.
+
+jax-md's own rebuild test measures motion in fractional coordinates and so never
+fires under pure cell deformation (see ``shared/JAXMD-NOTES.md``). We build the list
+with ``dr_threshold = 0`` (jax-md then rebuilds on every ``update`` call) and call
+``update`` only when our own criterion says so. The list holds every pair closer
+than r_list = r_c + skin, r_c = 2 R_max. Since the last build, a pair vector
+changes by at most ‖F − I‖ r_list + 2 max|Δx| (F = B B_ref⁻¹, Δx the particle
+displacement relative to the cell), so a pair missing from the list stays farther
+than r_c while
+
+    2 max|Δx| + ‖F − I‖_F (r_c + skin) < skin.
+
+We rebuild as soon as this fails. The overflow, cell-list overflow and
+cell-size-too-small error bits are checked by the runner after every chunk; any set
+bit discards the chunk, reallocates (larger capacity, cells sized for a more
+compressed box) and reruns it. jax-md's MALFORMED_BOX bit reads inverted and is
+ignored (boxes are validated when configs load).
+
+Tangential history lives per neighbor slot (OrderedSparse: each pair once, i < j)
+and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax_md import partition
+
+from jaxdem.physics.vector import safe_norm
+
+#: Error bits that mean contacts may have been missed.
+LOSSY_BITS = (int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW)
+              | int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)
+              | int(partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL))
+
+
+@dataclass(frozen=True)
+class NeighborSetup:
+    """Static description of a scene's neighbor list.
+
+    Attributes:
+        r_contact: largest possible contact distance 2 R_max (m).
+        skin: extra list radius (m).
+        capacity_multiplier: head-room factor on allocation.
+        periodic: fractional coordinates in a periodic cell.
+        use_cell_list: False gives O(N²) candidates (small or free scenes).
+    """
+
+    r_contact: float
+    skin: float
+    capacity_multiplier: float
+    periodic: bool
+    use_cell_list: bool
+
+    @property
+    def r_list(self) -> float:
+        return self.r_contact + self.skin
+
+    def make(self, displacement, box):
+        """The jax-md ``NeighborListFns`` (always rebuilding on ``update``)."""
+        return partition.neighbor_list(
+            displacement, jnp.asarray(box), self.r_list, dr_threshold=0.0,
+            capacity_multiplier=self.capacity_multiplier,
+            fractional_coordinates=self.periodic,
+            disable_cell_list=not self.use_cell_list,
+            format=partition.OrderedSparse)
+
+
+def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0):
+    """Allocate a list (host side, not jittable). ``box`` sizes the cells: pass the
+    most compressed box expected before the next reallocation."""
+    if periodic:
+        return fns.allocate(position, box=jnp.asarray(box), extra_capacity=extra_capacity)
+    return fns.allocate(position, extra_capacity=extra_capacity)
+
+
+def error_bits(nbrs) -> int:
+    """Error bits that signal lost contacts (host side)."""
+    return int(nbrs.error.code) & LOSSY_BITS
+
+
+def describe_error(code: int) -> str:
+    """Human-readable list of the set error bits."""
+    names = []
+    pec = partition.PartitionErrorCode
+    for bit, name in ((pec.NEIGHBOR_LIST_OVERFLOW, "neighbor-list capacity overflow"),
+                      (pec.CELL_LIST_OVERFLOW, "cell-list capacity overflow"),
+                      (pec.CELL_SIZE_TOO_SMALL, "cells too small for the compressed box")):
+        if code & int(bit):
+            names.append(name)
+    return ", ".join(names) or "none"
+
+
+def needs_rebuild(space, position, ref_position, box, ref_box, r_contact, skin):
+    """Our rebuild criterion (see the module docstring). Returns a traced bool."""
+    dx = jax.vmap(space.displacement, (0, 0, None))(position, ref_position, box)
+    max_disp = jnp.max(safe_norm(dx))
+    if not space.periodic:
+        return 2.0 * max_disp >= skin
+    f_minus_i = box @ jnp.linalg.inv(ref_box) - jnp.eye(box.shape[0], dtype=box.dtype)
+    strain = safe_norm(f_minus_i.reshape(-1))
+    return 2.0 * max_disp + strain * (r_contact + skin) >= skin
+
+
+def remap_pair_history(old_idx, old_history, new_idx, n: int):
+    """Carry per-pair history from one neighbor list to a rebuilt one, by partner id.
+
+    Pairs are matched exactly on (i, j): old pairs are sorted lexicographically,
+    each new pair finds the range of its i by ``searchsorted`` and its j inside that
+    range by a fixed-length binary search. No integer key i·N + j is formed, so this
+    is exact for any N in int32. Unmatched (new) pairs and padded slots get zeros.
+
+    Args:
+        old_idx, new_idx: ``(2, capacity)`` int32 OrderedSparse indices (padding = n).
+        old_history: ``(capacity_old, ...)`` per-slot history.
+    """
+    oi, oj = old_idx[0], old_idx[1]
+    order = jnp.lexsort((oj, oi))
+    si, sj, sh = oi[order], oj[order], old_history[order]
+    m = si.shape[0]
+    ni, nj = new_idx[0], new_idx[1]
+    lo = jnp.searchsorted(si, ni, side="left")
+    hi = jnp.searchsorted(si, ni, side="right")
+
+    def body(_, bounds):
+        lo, hi = bounds
+        open_ = lo < hi
+        mid = (lo + hi) // 2
+        right = sj[jnp.clip(mid, 0, m - 1)] < nj
+        return jnp.where(open_ & right, mid + 1, lo), jnp.where(open_ & ~right, mid, hi)
+
+    lo, _ = lax.fori_loop(0, max(1, math.ceil(math.log2(m + 1))), body, (lo, hi))
+    at = jnp.clip(lo, 0, m - 1)
+    found = (lo < m) & (si[at] == ni) & (sj[at] == nj) & (ni < n)
+    shape = (-1,) + (1,) * (old_history.ndim - 1)
+    return jnp.where(found.reshape(shape), sh[at], 0.0)
