@@ -55,8 +55,10 @@ def _chunk_fn(scene: Scene, n_records: int, record_every: int, trajectory: bool,
     step = scene.step_fn()
     features, space = scene.features, scene.space
 
+    stop_fn = stop[0] if stop is not None else None
+
     def one_record(carry, _):
-        params, state, done = carry
+        params, state, done, goal = carry
 
         def advance(s):
             return lax.fori_loop(0, record_every, lambda _, st: step(params, st), s)
@@ -68,15 +70,29 @@ def _chunk_fn(scene: Scene, n_records: int, record_every: int, trajectory: bool,
             row["velocity"] = state.velocity
             row["angular_velocity"] = state.angular_velocity
         row["done"] = done
-        if stop is not None:
-            done = done | stop(params, state, row)
-        return (params, state, done), row
+        if stop_fn is not None:
+            done = done | stop_fn(goal, params, state, row)
+        return (params, state, done, goal), row
 
-    def chunk(params, state, done):
-        (params, state, done), rows = lax.scan(one_record, (params, state, done), None, length=n_records)
+    def chunk(params, state, done, goal):
+        (params, state, done, goal), rows = lax.scan(one_record, (params, state, done, goal), None,
+                                                     length=n_records)
         return state, done, rows
 
     return jax.jit(chunk)
+
+
+_CACHE: dict = {}
+
+
+def _compiled_chunk(scene: Scene, n_records, record_every, trajectory, stop_fn):
+    """Chunk functions are cached per (features, space, neighbor fns, sizes, predicate),
+    so consecutive stages of a protocol reuse one compilation."""
+    key = (scene.features, id(scene.space), id(scene.neighbor_fns), n_records, record_every, trajectory, stop_fn)
+    if key not in _CACHE:
+        _CACHE[key] = _chunk_fn(scene, n_records, record_every, trajectory,
+                                None if stop_fn is None else (stop_fn, None))
+    return _CACHE[key]
 
 
 def _reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
@@ -132,8 +148,9 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
     """Advance ``scene`` by ``steps`` steps, recording every ``record_every``.
 
     Args:
-        stop: optional traced predicate ``stop(params, state, row) -> bool``; the run
-            ends at the first record where it holds.
+        stop: optional ``(predicate, goal)``: ``predicate(goal, params, state, row) -> bool``
+            is traced (``goal`` is a pytree of traced targets, so a new goal does not
+            recompile); the run ends at the first record where it holds.
         trajectory_every: record positions/velocities every this many steps
             (a multiple of ``record_every``; 0 = none).
         ke_limit: kinetic energy (J) that signals an instability.
@@ -142,6 +159,7 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
     n_records_total = math.ceil(steps / record_every)
     per_chunk = max(1, min(n_records_total, chunk_steps // record_every))
     traj = trajectory_every > 0
+    stop_fn, goal = stop if stop is not None else (None, ())
     traj_stride = max(1, trajectory_every // record_every) if traj else 0
     fn = None
     key = None
@@ -160,10 +178,10 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
     while done_records < n_records_total:
         k = min(per_chunk, n_records_total - done_records)
         cap = state.neighbors.idx.shape[1]
-        if fn is None or key != (k, cap, id(scene.neighbor_fns)):
-            fn = _chunk_fn(scene, k, record_every, traj, stop)
-            key = (k, cap, id(scene.neighbor_fns))
-        new_state, new_done, rows = fn(scene.params, state, done)
+        if fn is None or key != (k, cap):
+            fn = _compiled_chunk(scene, k, record_every, traj, stop_fn)
+            key = (k, cap)
+        new_state, new_done, rows = fn(scene.params, state, done, goal)
         code = error_bits(new_state.neighbors)
         if code:
             reallocs += 1

@@ -1,0 +1,67 @@
+"""The periodic-cell laboratory: servo, stage goals, protocol bookkeeping (small scenes)."""
+import numpy as np
+import pytest
+
+from jaxdem.io import validate_config
+from jaxdem.lab.protocols import Protocol, void_ratio_of_box
+
+
+def _cfg(dim, n=60, stages=()):
+    raw = {
+        "dim": dim, "experiment": "biaxial" if dim == 2 else "triaxial", "seed": 3,
+        "materials": {"q": {"shear_modulus": 29e9, "poisson_ratio": 0.2, "density": 2650.0, "friction": 0.3,
+                            "restitution": 0.5}},
+        "sample": {"n_particles": n, "solid_fraction": 0.45 if dim == 2 else 0.3},
+        "run": {"dt_factor": 0.5, "damping": 2e4, "record_every": 100, "chunk_steps": 4000, "progress": False},
+        "servo": {"gain": 20.0, "max_strain_rate": 10.0},
+        "stages": list(stages),
+    }
+    return validate_config(raw)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_void_ratio_goal_and_stress_servo_hold(dim):
+    target = 200e3
+    cfg = _cfg(dim, stages=[
+        {"kind": "compaction", "strain_rate": 100.0, "target_void_ratio": 0.5 if dim == 2 else 1.0},
+        {"kind": "compaction", "strain_rate": 10.0, "target_stress": target, "unbalanced_force_tol": 0.02},
+        {"kind": "equilibrate", "unbalanced_force_tol": 1e-12, "max_steps": 6000},
+    ])
+    p = Protocol(cfg, progress=False)
+    p.run_stage(0, cfg["stages"][0])
+    e = p.stage_info[0]["final_void_ratio"]
+    goal_e = cfg["stages"][0]["target_void_ratio"]
+    # stopped at the first record past the target: within one record of shrinking
+    assert goal_e - 0.02 < e <= goal_e
+    p.run_stage(1, cfg["stages"][1])
+    assert p.stage_info[1]["reached"]
+    p.run_stage(2, cfg["stages"][2])
+    h = p.history()
+    hold = h["stage"] == 2
+    s = np.diagonal(h["stress"][hold], axis1=1, axis2=2)
+    assert s.shape[0] >= 10
+    # a stress-controlled axis holds its target within 1 % in a steady test
+    assert np.all(np.abs(s.mean(axis=0) / target - 1.0) < 0.01), s.mean(axis=0)
+    assert np.max(np.abs(s / target - 1.0)) < 0.02
+    # the void ratio of the history agrees with the box and the solids
+    assert np.isclose(h["void_ratio"][-1], float(void_ratio_of_box(p.scene.state.box, p.solids)))
+
+
+def test_shear_stage_reaches_axial_strain_and_reports_summary():
+    cfg = _cfg(2, n=80, stages=[
+        {"kind": "compaction", "strain_rate": 100.0, "target_void_ratio": 0.45},
+        {"kind": "compaction", "strain_rate": 10.0, "target_stress": 300e3, "unbalanced_force_tol": 0.02},
+        {"kind": "shear", "axis": 0, "strain_rate": 20.0, "axial_strain": 0.03},
+    ])
+    p = Protocol(cfg, progress=False).run_all()
+    h = p.history()
+    s = p.summary(h)
+    shear = h["stage"] == 2
+    eps1 = h["strain"][shear][:, 0, 0]
+    assert eps1[-1] >= 0.03 and eps1[-1] < 0.03 + 20.0 * 100 * float(p.scene.params.dt) * 1.01
+    assert s["peak_friction_angle_deg"] >= s["residual_friction_angle_deg"] > 0
+    assert abs(s["isotropic_stress_pa"] / 300e3 - 1) < 0.02
+    # compression positive: the axial stress exceeds the lateral one while loading
+    st = h["stress"][shear][-1]
+    assert st[0, 0] > st[1, 1] > 0
+    assert set(p.roses) == {"after_compaction", "end_of_loading"}
