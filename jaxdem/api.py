@@ -55,9 +55,25 @@ def scene_kwargs(cfg: dict) -> dict:
         skin_ratio=nb["skin"], capacity_multiplier=nb["capacity_multiplier"])
 
 
+def sample_arrays(cfg: dict):
+    """(box rows, positions, radii) of a ``[sample]`` table: random gas or cubic lattice."""
+    from jaxdem.lab.sample import cubic_lattice, generate_sample
+    s = cfg["sample"]
+    if s["arrangement"] == "cubic":
+        return cubic_lattice(s["n_particles"], s["diameters"][0], cfg["dim"], s["lattice_overlap"])
+    return generate_sample(s["n_particles"], s["diameters"], s["number_fractions"], cfg["dim"],
+                           s["solid_fraction"], cfg["seed"])
+
+
 def build_scene(cfg: dict):
-    """Scene of an explicit-particle config (``[particles]``)."""
+    """Scene of an explicit config: ``[particles]``, or a generated ``[sample]`` in its periodic cell."""
     from jaxdem.engine import make_scene
+    if "sample" in cfg:
+        box, position, radius = sample_arrays(cfg)
+        names = list(cfg["materials"])
+        species = np.full(len(radius), names.index(cfg["sample"]["material"]), np.int32)
+        return make_scene(position=position, radius=radius, species=species, box_rows=box,
+                          thickness=cfg["sample"].get("thickness"), **scene_kwargs(cfg))
     p = cfg["particles"]
     names = list(cfg["materials"])
     n = len(p["radius"])
@@ -100,7 +116,8 @@ def run_explicit(cfg: dict) -> tuple[dict, dict, dict | None, dict]:
         "initial_kinetic_energy_j": ke0, "final_kinetic_energy_j": float(h["kinetic_energy"][-1]),
         "max_overlap_ratio": float(np.max(h["max_overlap_ratio"])),
         "neighbor_rebuilds": int(out.scene.state.rebuilds),
-        "wall_time_s": out.wall_time_s, "particle_steps_per_s": scene.n * out.steps / max(out.wall_time_s, 1e-12),
+        "wall_time_s": out.wall_time_s, "compile_time_s": out.compile_time_s,
+        "particle_steps_per_s": scene.n * out.steps / max(out.run_time_s, 1e-12),
     }
     return h, final_arrays(out.scene), traj, summary
 

@@ -49,6 +49,11 @@ class RunOutput:
     wall_time_s: float
     steps: int
     stopped: bool
+    compile_time_s: float = 0.0  # part of wall_time_s spent compiling
+
+    @property
+    def run_time_s(self) -> float:
+        return self.wall_time_s - self.compile_time_s
 
 
 def _chunk_fn(scene: Scene, n_records: int, record_every: int, trajectory: bool, stop):
@@ -85,14 +90,19 @@ def _chunk_fn(scene: Scene, n_records: int, record_every: int, trajectory: bool,
 _CACHE: dict = {}
 
 
-def _compiled_chunk(scene: Scene, n_records, record_every, trajectory, stop_fn):
-    """Chunk functions are cached per (features, space, neighbor fns, sizes, predicate),
-    so consecutive stages of a protocol reuse one compilation."""
-    key = (scene.features, id(scene.space), id(scene.neighbor_fns), n_records, record_every, trajectory, stop_fn)
-    if key not in _CACHE:
-        _CACHE[key] = _chunk_fn(scene, n_records, record_every, trajectory,
-                                None if stop_fn is None else (stop_fn, None))
-    return _CACHE[key]
+def _compiled_chunk(scene: Scene, n_records, record_every, trajectory, stop_fn, args):
+    """Compiled chunk, cached per (features, space, sizes, predicate, argument shapes), so
+    consecutive stages of a protocol reuse one compilation. Returns (fn, seconds compiling)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    shapes = tuple((getattr(x, "shape", ()), str(getattr(x, "dtype", type(x)))) for x in leaves)
+    key = (scene.features, id(scene.space), id(scene.neighbor_fns), n_records, record_every, trajectory, stop_fn,
+           tree, shapes)
+    if key in _CACHE:
+        return _CACHE[key], 0.0
+    t0 = _time.perf_counter()
+    fn = _chunk_fn(scene, n_records, record_every, trajectory, None if stop_fn is None else (stop_fn, None))
+    _CACHE[key] = fn.lower(*args).compile()
+    return _CACHE[key], _time.perf_counter() - t0
 
 
 def _reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
@@ -175,11 +185,13 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
                    dynamic_ncols=True, mininterval=1.0, leave=False)
     done_records = 0
     reallocs = 0
+    compile_time = 0.0
     while done_records < n_records_total:
         k = min(per_chunk, n_records_total - done_records)
         cap = state.neighbors.idx.shape[1]
         if fn is None or key != (k, cap):
-            fn = _compiled_chunk(scene, k, record_every, traj, stop_fn)
+            fn, tc = _compiled_chunk(scene, k, record_every, traj, stop_fn, (scene.params, state, done, goal))
+            compile_time += tc
             key = (k, cap)
         new_state, new_done, rows = fn(scene.params, state, done, goal)
         code = error_bits(new_state.neighbors)
@@ -213,4 +225,4 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
         for name in ("position", "velocity", "angular_velocity"):
             trajectory[name] = history.pop(name)[sel]
     scene = replace(scene, state=state)
-    return RunOutput(scene, history, trajectory, wall, int(state.step) - first_step, bool(done))
+    return RunOutput(scene, history, trajectory, wall, int(state.step) - first_step, bool(done), compile_time)

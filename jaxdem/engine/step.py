@@ -19,12 +19,13 @@ from jaxdem.engine.state import Features, Params, State
 from jaxdem.measure.contacts import love_stress
 from jaxdem.measure.conventions import to_compression_positive
 from jaxdem.physics.integrate import centred_difference_velocity, local_damping_force
+from jaxdem.space.cell import small_det
 from jaxdem.space.neighbors import needs_rebuild, remap_pair_history
 
 
 def stress_volume(features: Features, params: Params, box):
     """Volume of Love's formula: det B in 3D, area × thickness in 2D."""
-    v = jnp.abs(jnp.linalg.det(box))
+    v = jnp.abs(small_det(box))
     return v * params.thickness if features.dim == 2 else v
 
 

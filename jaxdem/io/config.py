@@ -323,8 +323,13 @@ SAMPLE = Section(
         "material": F("str", "Material of all particles; default the only material."),
         "thickness": F("float", "2D only: out-of-plane thickness for stresses (m); default the "
                                 "number-weighted mean diameter.", range="> 0"),
+        "arrangement": F("str", "'random' (RSA gas at solid_fraction) or 'cubic' (simple cubic/square "
+                                "lattice of diameters[0], n rounded to k^dim, neighbours overlapping by "
+                                "lattice_overlap * d).", default="random", choices=("random", "cubic")),
+        "lattice_overlap": F("float", "Overlap of lattice neighbours as a fraction of the diameter.",
+                             default=1e-3, range="[0, 0.05)"),
     },
-    "Generated sample (lab experiments).",
+    "Generated sample (lab experiments and benchmark scenes).",
 )
 
 CELL = Section(

@@ -38,7 +38,6 @@ from jaxdem.engine.forces import evaluate
 from jaxdem.engine.state import Control
 from jaxdem.measure.contacts import rose_histogram
 from jaxdem.measure.conventions import mobilised_friction_angle_deg
-from jaxdem.lab.sample import generate_sample
 
 GOAL_VOID_RATIO, GOAL_STRESS, GOAL_AXIAL_STRAIN, GOAL_UNLOADED, GOAL_EQUILIBRIUM = range(5)
 
@@ -108,11 +107,10 @@ def _strains(box_rows, box0_rows):
 
 def build_lab_scene(cfg: dict):
     """Generated sample of ``[sample]`` in its periodic cell, ready to compact."""
-    from jaxdem.api import scene_kwargs
+    from jaxdem.api import sample_arrays, scene_kwargs
     s = cfg["sample"]
     dim = cfg["dim"]
-    box_rows, position, radius = generate_sample(s["n_particles"], s["diameters"], s["number_fractions"], dim,
-                                                 s["solid_fraction"], cfg["seed"])
+    box_rows, position, radius = sample_arrays(cfg)
     names = list(cfg["materials"])
     species = np.full(len(radius), names.index(s["material"]), np.int32)
     kw = scene_kwargs(cfg)

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-__all__ = ["generate_sample"]
+__all__ = ["generate_sample", "cubic_lattice"]
 
 
 def _counts_from_fractions(n_particles: int, fractions: np.ndarray) -> np.ndarray:
@@ -180,3 +180,21 @@ def _place(radius, side, dim, rng, max_tries, solid_fraction):
                 f"jams near 0.38 (3D) / 0.55 (2D): lower solid_fraction (asked {solid_fraction})"
             )
     return position
+
+
+def cubic_lattice(n_particles: int, diameter: float, dim: int, overlap: float = 1e-3):
+    """Simple cubic (square in 2D) lattice in a periodic cell, neighbours overlapping.
+
+    The benchmark scene of the peer comparison: k = round(n^(1/dim)) spheres per
+    side, spacing a = d (1 − overlap), so each sphere touches its 2·dim lattice
+    neighbours with an overlap of ``overlap`` × d.
+
+    Returns:
+        ``(box, position, radius)`` as :func:`generate_sample` (box rows are cell vectors).
+    """
+    k = max(2, int(round(n_particles ** (1.0 / dim))))
+    a = diameter * (1.0 - overlap)
+    grid = np.stack(np.meshgrid(*([np.arange(k)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    position = (grid + 0.5) * a
+    radius = np.full(len(position), 0.5 * diameter)
+    return np.eye(dim) * (k * a), position, radius

@@ -36,6 +36,26 @@ class Space(NamedTuple):
         return position @ box.T if self.periodic else position
 
 
+def small_det(m):
+    """Determinant of a 2×2 or 3×3 matrix in closed form (fuses; no LAPACK call in the step)."""
+    if m.shape[-1] == 2:
+        return m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0]
+    return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+            - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
+            + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]))
+
+
+def small_inverse(m):
+    """Inverse of a 2×2 or 3×3 matrix by the adjugate (closed form)."""
+    if m.shape[-1] == 2:
+        adj = jnp.stack([jnp.stack([m[1, 1], -m[0, 1]]), jnp.stack([-m[1, 0], m[0, 0]])])
+        return adj / small_det(m)
+    c = lambda i, j: (m[(i + 1) % 3, (j + 1) % 3] * m[(i + 2) % 3, (j + 2) % 3]
+                      - m[(i + 1) % 3, (j + 2) % 3] * m[(i + 2) % 3, (j + 1) % 3])
+    adj = jnp.stack([jnp.stack([c(j, i) for j in range(3)]) for i in range(3)])
+    return adj / small_det(m)
+
+
 def make_space(periodic: bool, box=None) -> Space:
     """Build the scene's space.
 
@@ -44,7 +64,14 @@ def make_space(periodic: bool, box=None) -> Space:
         box: ``(dim, dim)`` initial box matrix (columns are cell vectors), periodic only.
     """
     if periodic:
-        disp, shift = space.periodic_general(jnp.asarray(box), fractional_coordinates=True)
-        return Space(True, lambda a, b, box: disp(a, b, box=box), lambda s, dx, box: shift(s, dx, box=box), disp)
+        disp, _ = space.periodic_general(jnp.asarray(box), fractional_coordinates=True)
+
+        def shift(s, dx, box):
+            # jax-md's shift inverts the box with LAPACK on every call; the closed-form
+            # inverse does the same s + B⁻¹dx (wrapped into [0, 1)) inside one fusion.
+            s = s + dx @ small_inverse(box).T
+            return s - jnp.floor(s)
+
+        return Space(True, lambda a, b, box: disp(a, b, box=box), shift, disp)
     disp, shift = space.free()
     return Space(False, lambda a, b, box: disp(a, b), lambda s, dx, box: shift(s, dx), disp)

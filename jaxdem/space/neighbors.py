@@ -31,6 +31,7 @@ from jax import lax
 from jax_md import partition
 
 from jaxdem.physics.vector import safe_norm
+from jaxdem.space.cell import small_inverse
 
 #: Error bits that mean contacts may have been missed.
 LOSSY_BITS = (int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW)
@@ -101,7 +102,7 @@ def needs_rebuild(space, position, ref_position, box, ref_box, r_contact, skin):
     max_disp = jnp.max(safe_norm(dx))
     if not space.periodic:
         return 2.0 * max_disp >= skin
-    f_minus_i = box @ jnp.linalg.inv(ref_box) - jnp.eye(box.shape[0], dtype=box.dtype)
+    f_minus_i = box @ small_inverse(ref_box) - jnp.eye(box.shape[0], dtype=box.dtype)
     strain = safe_norm(f_minus_i.reshape(-1))
     return 2.0 * max_disp + strain * (r_contact + skin) >= skin
 

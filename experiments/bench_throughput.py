@@ -1,0 +1,110 @@
+"""Throughput of a dense periodic frictional Hertz–Mindlin packing (configs/bench/periodic_{2,3}d.toml).
+
+Each case runs in its own process (so peak memory is per case): N spheres on a
+periodic cubic/square lattice, each overlapping its neighbours by 0.1 % of d,
+friction 0.5 with tangential history, dt = 0.25 Rayleigh step. Prints a table,
+writes experiments/results/throughput.json and throughput.png.
+
+    .venv/bin/python experiments/bench_throughput.py                 # default sizes
+    .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 --precisions float32 float64
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
+    """Run one case in this process and return its measurements."""
+    import resource
+    import time
+
+    import jaxdem
+    from jaxdem.api import build_scene
+    from jaxdem.engine import run
+    cfg = jaxdem.load_config(ROOT / "configs" / "bench" / f"periodic_{dim}d.toml",
+                             [f"sample.n_particles={n}", f"precision=\"{precision}\"", f"run.steps={steps}"])
+    t0 = time.perf_counter()
+    scene = build_scene(cfg)
+    build = time.perf_counter() - t0
+    out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
+    contacts = float(out.history["contacts"][-1])
+    return {"dim": dim, "n": scene.n, "precision": precision, "steps": out.steps, "build_s": build,
+            "compile_s": out.compile_time_s, "run_s": out.run_time_s,
+            "ms_per_step": 1e3 * out.run_time_s / out.steps,
+            "particle_steps_per_s": scene.n * out.steps / out.run_time_s,
+            "contacts": contacts, "contact_steps_per_s": contacts * out.steps / out.run_time_s,
+            "neighbor_capacity": int(out.scene.state.neighbors.idx.shape[1]),
+            "rebuilds": int(out.scene.state.rebuilds),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dims", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
+    ap.add_argument("--precisions", nargs="+", default=["float64", "float32"])
+    ap.add_argument("--particle-steps", type=float, default=2e7, help="work per case (sets the step count)")
+    ap.add_argument("--out", default=str(HERE / "results" / "throughput"))
+    ap.add_argument("--case", nargs=4, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.case:
+        print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]))))
+        return
+    import jax
+    rows = []
+    header = f"{'dim':>3} {'N':>8} {'precision':>9} {'steps':>6} {'compile s':>9} {'ms/step':>9} " \
+             f"{'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'peak MB':>8}"
+    print(header)
+    for dim in a.dims:
+        for n in a.sizes:
+            for prec in a.precisions:
+                steps = int(max(50, min(5000, a.particle_steps / n)))
+                env = dict(os.environ)
+                p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps)],
+                                   capture_output=True, text=True, env=env)
+                if p.returncode != 0:
+                    print(f"{dim:>3} {n:>8} {prec:>9}  failed: {p.stderr.strip().splitlines()[-1:]}")
+                    continue
+                r = json.loads(p.stdout.strip().splitlines()[-1])
+                rows.append(r)
+                print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['steps']:>6} {r['compile_s']:>9.1f} "
+                      f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
+                      f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['peak_rss_mb']:>8.0f}",
+                      flush=True)
+    meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "python": platform.python_version(), "jax": jax.__version__, "device": str(jax.devices()[0]),
+            "scene": "periodic cubic lattice, overlap 0.1 % d, Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for dim in a.dims:
+        for prec in a.precisions:
+            sel = [r for r in rows if r["dim"] == dim and r["precision"] == prec]
+            if sel:
+                ax.loglog([r["n"] for r in sel], [r["particle_steps_per_s"] for r in sel], "o-",
+                          label=f"{dim}D {prec}")
+    ax.set_xlabel("particles N")
+    ax.set_ylabel("particle-steps per second")
+    ax.set_title(f"jaxdem throughput, {meta['cpus']} CPU cores, jax {meta['jax']}")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
