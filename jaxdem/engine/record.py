@@ -28,7 +28,9 @@ def measure(features: Features, space, params: Params, state: State) -> dict:
     pairs = c.pairs
     n = params.radius.shape[0]
     force = c.force + (params.mass[:, None] * params.gravity if features.gravity else 0.0)
-    z_nr, rattlers = mc.coordination_number_without_rattlers(pairs, n, features.dim)
+    # rattlers: < dim+1 contacts without friction, < 2 with friction
+    z_nr, rattlers = mc.coordination_number_without_rattlers(
+        pairs, n, features.dim, 2 if features.tangential else features.dim + 1)
     _, a_c = mc.fabric_anisotropy(pairs)
     _, a_n = mc.normal_force_anisotropy(pairs)
     _, a_t = mc.tangential_force_anisotropy(pairs)

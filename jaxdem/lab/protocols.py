@@ -133,6 +133,7 @@ class Protocol:
         r = np.asarray(self.scene.params.radius)
         self.solids = float(np.sum(np.pi * r**2) if self.dim == 2 else np.sum(4 / 3 * np.pi * r**3))
         self.rows: list[dict] = []
+        self.stage_box0: dict = {}
         self.stage_info: list[dict] = []
         self.roses: dict = {}
         self.iso_stress = None
@@ -214,6 +215,7 @@ class Protocol:
             raise ValueError(f"unknown stage kind {kind!r}")
         self.scene = _with_params(self.scene, control=control)
         box0 = np.asarray(self.scene.state.box).T
+        self.stage_box0[index] = box0
         out = run(self.scene, max_steps, record_every, chunk_steps=run_cfg["chunk_steps"], progress=self.progress,
                   stop=(stage_done, goal), label=f"stage {index} {kind}")
         self.scene = out.scene
@@ -251,6 +253,13 @@ class Protocol:
         names = set.intersection(*(set(r) for r in self.rows))
         h = {k: np.concatenate([r[k] for r in self.rows]) for k in sorted(names)}
         h["void_ratio"] = (np.abs(np.linalg.det(h["box"])) - self.solids) / self.solids
+        # volumetric strain of each stage from its start, -ΔV/V0 (contraction positive)
+        vol = np.abs(np.linalg.det(h["box"]))
+        h["volumetric_strain"] = np.zeros_like(vol)
+        for k in np.unique(h["stage"]):
+            rows = h["stage"] == k
+            v0 = np.abs(np.linalg.det(self.stage_box0[int(k)]))
+            h["volumetric_strain"][rows] = 1.0 - vol[rows] / v0
         h["mobilised_friction_angle_deg"] = np.array([float(mobilised_friction_angle_deg(s)) for s in h["stress"]])
         h["cell"] = h.pop("box")
         return h
@@ -268,7 +277,7 @@ class Protocol:
         axis = cfg["stages"][k].get("axis", 0)
         strain = h["strain"][rows][:, axis, axis]
         phi = h["mobilised_friction_angle_deg"][rows]
-        ev = np.trace(h["strain"][rows], axis1=1, axis2=2)
+        ev = h["volumetric_strain"][rows]
         residual_from = strain.max() * (1 - cfg["output"]["residual_fraction"])
         late = strain >= residual_from
         after1 = strain >= 0.01

@@ -222,11 +222,13 @@ def coordination_number(c: ContactSet, n: int):
     return 2.0 * n_contacts.astype(c.normal.dtype) / n
 
 
-@functools.partial(jax.jit, static_argnames=("n", "dim"))
-def coordination_number_without_rattlers(c: ContactSet, n: int, dim: int):
+@functools.partial(jax.jit, static_argnames=("n", "dim", "min_contacts"))
+def coordination_number_without_rattlers(c: ContactSet, n: int, dim: int, min_contacts: int | None = None):
     """Coordination number excluding rattlers, and the rattler fraction.
 
-    A rattler is a particle with fewer than ``dim + 1`` contacts. Removing one
+    A rattler is a particle with fewer than ``min_contacts`` contacts: ``dim + 1``
+    by default (frictionless packings); frictional packings use 2, since a
+    frictional sphere can be held by two contacts whose forces lie in their cones. Removing one
     removes its contacts, which may make neighbours rattlers in turn, so the
     removal is repeated (``lax.while_loop``, at most ``n`` passes) until no
     particle changes. Then ``Z_nr = 2 N_c' / N_p'`` over the remaining
@@ -235,13 +237,14 @@ def coordination_number_without_rattlers(c: ContactSet, n: int, dim: int):
     Args:
       c: contact set.
       n: number of particles (static).
-      dim: spatial dimension (static); the threshold is ``dim + 1`` contacts.
+      dim: spatial dimension (static).
+      min_contacts: static threshold; default ``dim + 1``.
 
     Returns:
       Tuple ``(Z_nr, rattler_fraction)`` of scalars, ``rattler_fraction =
       1 - N_p' / n``.
     """
-    threshold = dim + 1
+    threshold = dim + 1 if min_contacts is None else min_contacts
     ext_false = jnp.zeros((1,), dtype=bool)
 
     def live_contacts(keep):
