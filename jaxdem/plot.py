@@ -66,11 +66,13 @@ def plot_result(path, outdir=None) -> list[str]:
             ax.set_xlabel(r"axial strain $\varepsilon_1$ (%)")
             ax.set_ylabel(label)
             ax.grid(alpha=0.3)
-        axs[1, 1].plot(100 * eps1, h["coordination_number_no_rattlers"][rows], lw=1, ls="--")
+        axs[1, 0].plot(100 * eps1, h["coordination_number_no_rattlers"][rows], lw=1, ls="--",
+                       label="without rattlers")
         title = (f"{stem}: {summary.get('experiment')} {summary.get('dim')}D, N={summary.get('n_particles')}, "
                  f"e0={summary.get('initial_void_ratio', float('nan')):.3f}, "
                  f"peak φ={summary.get('peak_friction_angle_deg', float('nan')):.1f}°")
         axs[1, 0].lines[0].set_label("with rattlers")
+        axs[1, 0].legend(fontsize=8)
         fig.suptitle(title)
         fig.tight_layout()
         f = outdir / f"{stem}_curves.png"
@@ -81,6 +83,8 @@ def plot_result(path, outdir=None) -> list[str]:
     roses = {k[len("rose_"):-len("_density")]: (r["fabric"][f"rose_{k[len('rose_'):-len('_density')]}_edges"],
                                                 r["fabric"][k])
              for k in r.get("fabric", {}) if k.endswith("_density")}
+    order = {"after_compaction": 0, "end_of_loading": 1, "after_unloading": 2}
+    roses = dict(sorted(roses.items(), key=lambda kv: order.get(kv[0], 9)))
     if roses:
         polar = summary.get("dim") == 2
         fig = plt.figure(figsize=(4 * len(roses), 4))
@@ -95,6 +99,8 @@ def plot_result(path, outdir=None) -> list[str]:
                 ax.bar(np.degrees(centres), dens, width=np.degrees(edges[1] - edges[0]), alpha=0.7, edgecolor="k")
                 ax.set_xlabel("angle to axis 1 (deg)")
                 ax.set_ylabel("contacts per solid angle (normalised)")
+            if polar:
+                ax.set_yticklabels([])
             ax.set_title(name.replace("_", " "))
         fig.tight_layout()
         f = outdir / f"{stem}_roses.png"
