@@ -32,6 +32,13 @@ class Contacts(NamedTuple):
     wall_normal_force: jnp.ndarray  # (n, W)
 
 
+def _levers(ri, rj, overlap):
+    """Lever arms from the centres to the contact point, R − δ/2 (YADE's choice): they add up to
+    the centre distance, so contact moments conserve angular momentum exactly."""
+    half = 0.5 * jnp.maximum(overlap, 0.0)
+    return ri - half, rj - half
+
+
 def _scatter(values, index, n):
     return jax.ops.segment_sum(values, index, num_segments=n + 1)[:n]
 
@@ -69,7 +76,8 @@ def pair_contacts(features: Features, space, params: Params, state: State):
         v_c = v_rel
         if features.rotation:
             w = state.angular_velocity
-            spin = ri[:, None] * w[i] + rj[:, None] * w[j] if w.ndim == 2 else ri * w[i] + rj * w[j]
+            li, lj = _levers(ri, rj, overlap)
+            spin = li[:, None] * w[i] + lj[:, None] * w[j] if w.ndim == 2 else li * w[i] + lj * w[j]
             v_c = v_rel + omega_cross(spin, normal)
         k_t = pt.stiffness_ratio[si, sj] * elastic_tangent_stiffness(features.law, overlap, k)
         ft, _ = tangential_force(state.pair_history, normal, v_c, params.dt, k_t, mu, fn, active)
@@ -121,8 +129,9 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     if features.rotation and features.tangential:
         ri = params.radius[jnp.minimum(pairs.i, n - 1)]
         rj = params.radius[jnp.minimum(pairs.j, n - 1)]
-        torque = (_scatter(moment(ri[:, None] * pairs.normal, ft), pairs.i, n)
-                  + _scatter(moment(rj[:, None] * pairs.normal, ft), pairs.j, n))
+        li, lj = _levers(ri, rj, ri + rj - safe_norm(pairs.branch))
+        torque = (_scatter(moment(li[:, None] * pairs.normal, ft), pairs.i, n)
+                  + _scatter(moment(lj[:, None] * pairs.normal, ft), pairs.j, n))
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
         fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)

@@ -80,8 +80,12 @@ def damping_ratio_from_restitution(restitution, p: float):
         p: static exponent of the elastic normal force.
     """
     e_tab, beta_tab = restitution_table(float(p))
+    # The result keeps the precision of ``restitution`` (a float32 scene stays float32;
+    # float64 tables would promote every force and break the step's dtypes).
+    restitution = jnp.asarray(restitution)
+    dtype = restitution.dtype if jnp.issubdtype(restitution.dtype, jnp.floating) else jnp.result_type(float)
     # jnp.interp needs increasing abscissae.
-    return jnp.interp(restitution, jnp.asarray(e_tab[::-1]), jnp.asarray(beta_tab[::-1]))
+    return jnp.interp(restitution, jnp.asarray(e_tab[::-1], dtype), jnp.asarray(beta_tab[::-1], dtype))
 
 
 def min_restitution(p: float) -> float:

@@ -1,0 +1,193 @@
+"""Neighbor lists against brute force, and tangential history across rebuilds.
+
+* In sheared (upper-triangular) periodic cells, 2D and 3D, the active contacts
+  (pairs.active of the force evaluation) are exactly the overlapping pairs of an
+  O(N²) numpy check over all 3^d periodic images: statically on a random overlapping
+  configuration, and at every record of a run that compacts the cell by 20 % while
+  particles move (the runner reallocates when the cells become too small).
+* A loaded tangential spring survives a neighbor rebuild that moves its slot, and
+  ``remap_pair_history`` equals a dict-based remap on random pair sets (N large
+  enough that an i·N + j key would overflow int32).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem.engine import make_scene, run
+from jaxdem.engine.forces import evaluate
+from jaxdem.engine.servo import strain_rate_control
+from jaxdem.space.neighbors import remap_pair_history
+
+from test_physics_common import XLA_BUG, brute_force_contacts, glass, relaxed_packing, xla_dot_reduce_is_correct
+
+SHEARED = {2: [[1.0, 0.0], [0.3, 1.0]],
+           3: [[1.0, 0.0, 0.0], [0.2, 1.0, 0.0], [0.1, -0.15, 1.0]]}
+N = {2: 100, 3: 200}   # >= 64: jaxdem asks for a cell list (jax-md uses all pairs below ~4 cells a side)
+
+
+def _active_pairs(scene, state=None):
+    state = scene.state if state is None else state
+    c = jax.jit(functools.partial(evaluate, scene.features, scene.space))(scene.params, state)
+    p = c.pairs
+    act = np.asarray(p.active)
+    i, j = np.asarray(p.i)[act], np.asarray(p.j)[act]
+    branch = np.asarray(p.branch)[act]
+    return {(int(a), int(b)): br for a, b, br in zip(i, j, branch)}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_contacts_match_brute_force_in_sheared_cell(dim):
+    """Random (unrelaxed) centres at solid fraction 0.5: many overlaps, all images."""
+    rows, x, r = relaxed_packing(N[dim], dim, 0.5, seed=20 + dim, iters=0, box_rows=SHEARED[dim])
+    sc = make_scene(dim=dim, position=x, radius=r, species=[0] * len(r), materials=glass(),
+                    species_names=["glass"], box_rows=rows)
+    assert sc.setup.use_cell_list
+    box = rows.T
+    frac = np.asarray(sc.state.position)
+    expected = brute_force_contacts(frac, box, r)
+    found = _active_pairs(sc)
+    assert len(expected) > N[dim] // 2
+    assert set(found) == set(expected), XLA_BUG if not xla_dot_reduce_is_correct() else "lost contacts"
+    for (i, j), br in found.items():  # branch vectors are the minimum images
+        assert abs(r[i] + r[j] - np.linalg.norm(br) - expected[(i, j)]) < 1e-12 * r[i]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_contacts_match_brute_force_during_compaction(dim):
+    """Shrink a sheared cell by 20 % (linear) under strain-rate control; check every record."""
+    phi0 = {2: 0.55, 3: 0.34}[dim]
+    rows, x, r = relaxed_packing(N[dim], dim, phi0, seed=30 + dim, iters=300, box_rows=SHEARED[dim])
+    mats = glass(friction=0.3, restitution=0.5, young_modulus=1.0e8)
+    sc = make_scene(dim=dim, position=x, radius=r, species=[0] * len(r), materials=mats,
+                    species_names=["glass"], box_rows=rows, damping=50.0, dt_factor=0.4,
+                    alloc_box_factor=1.0 if dim == 2 else 0.75)  # 2D: the runner must reallocate
+    sc = sc.with_features(deforming=True)
+    steps = 1200
+    rate = np.log(0.8) / (steps * float(sc.params.dt))  # L_kk < 0: shortening
+    sc = dataclasses.replace(sc, params=sc.params.set(control=strain_rate_control(dim, rate, sc.dtype)))
+    every = 60
+    out = run(sc, steps, every, progress=False, trajectory_every=every)
+    h, traj = out.history, out.trajectory
+    final_box = np.asarray(out.scene.state.box)
+    assert np.allclose(np.diag(final_box) / np.diag(rows.T), 0.8, rtol=1e-3)
+    assert np.triu(final_box).tolist() == final_box.tolist()  # still upper triangular (sheared)
+    counts = []
+    for k in range(len(h["time"])):
+        box = h["box"][k].T
+        frac = np.linalg.solve(box, traj["position"][k].T).T
+        counts.append(len(brute_force_contacts(frac, box, r)))
+    counts = np.array(counts)
+    print(f"{dim}D: contacts brute force {counts[:3]}...{counts[-3:]}, rebuilds {h['neighbor_rebuilds'][-1]}, "
+          f"alloc box factor {out.scene.alloc_box_factor}")
+    assert counts[-1] > len(r)  # compacted into a contact network
+    assert h["neighbor_rebuilds"][-1] > 0
+    if dim == 2:  # the cells became too small for the compressed box: the runner reallocated
+        assert out.scene.alloc_box_factor < 1.0
+    # an active pair is an overlap (by jaxdem's own distance): equal counts at every record mean no lost pair
+    np.testing.assert_array_equal(h["contacts"], counts,
+                                  err_msg="" if xla_dot_reduce_is_correct() else XLA_BUG)
+    # and explicitly, at the end
+    end = out.scene
+    frac = np.asarray(end.state.position)
+    assert set(_active_pairs(end)) == set(brute_force_contacts(frac, final_box, r))
+
+
+def test_tangential_history_survives_forced_rebuild():
+    """Load a sticking contact, then force a rebuild that moves its neighbor slot."""
+    R = 1.0e-3
+    d = 2 * R - 2e-6  # pair (3, 4) overlaps by 2 µm
+    pos = np.array([[0.0, 0.0, 0.0], [2.5 * R, 0.0, 0.0], [0.0, 2.5 * R, 0.0],
+                    [0.03, 0.0, 0.0], [0.03 + d, 0.0, 0.0]])
+    vel = np.zeros_like(pos)
+    vel[3] = [0.0, 0.01, 0.0]  # shear the contact (3, 4)
+    sc = make_scene(dim=3, position=pos, radius=[R] * 5, species=[0] * 5, materials=glass(friction=0.5),
+                    species_names=["glass"], velocity=vel, dt=1e-8)
+    step = jax.jit(sc.step_fn())
+    ev = jax.jit(functools.partial(evaluate, sc.features, sc.space))
+
+    def slot_and_ft(state):
+        c = ev(sc.params, state)
+        i, j = np.asarray(c.pairs.i), np.asarray(c.pairs.j)
+        k = int(np.flatnonzero((i == 3) & (j == 4))[0])
+        assert bool(c.pairs.active[k])
+        return k, np.asarray(c.pairs.tangential_force[k]), float(c.pairs.normal_force[k])
+
+    state = sc.state
+    for _ in range(30):
+        state = step(sc.params, state)
+    slot0, ft0, fn0 = slot_and_ft(state)
+    assert 0 < np.linalg.norm(ft0) < 0.5 * 0.5 * fn0  # loaded and sticking (|F_t| well below mu F_n)
+
+    # (a) particle 0 jumps away: its pairs (0, 1), (0, 2) leave the list and (3, 4) moves slot
+    jump = np.asarray(state.velocity).copy()
+    jump[0] = [0.0, 0.0, 0.1 / float(sc.params.dt)]
+    a = step(sc.params, state.set(velocity=jnp.asarray(jump)))
+    # (b) the same step without the jump: no rebuild
+    b = step(sc.params, state)
+    assert int(a.rebuilds) == int(state.rebuilds) + 1 and int(b.rebuilds) == int(state.rebuilds)
+    for _ in range(20):  # keep loading the spring in both
+        a = step(sc.params, a.set(velocity=a.velocity.at[0].set(0.0)))
+        b = step(sc.params, b)
+    slot_a, ft_a, _ = slot_and_ft(a)
+    slot_b, ft_b, _ = slot_and_ft(b)
+    assert slot_a != slot_b
+    assert np.linalg.norm(ft_b) > 1.2 * np.linalg.norm(ft0)  # still loading
+    np.testing.assert_allclose(ft_a, ft_b, rtol=1e-12, atol=1e-12 * np.linalg.norm(ft_b))
+
+
+def test_xla_cpu_fused_dot_reduce_is_correct():
+    """The backend itself: jax-md neighbor lists rely on this pattern (see XLA_BUG)."""
+    assert xla_dot_reduce_is_correct(), XLA_BUG
+
+
+def _dict_remap(old_idx, old_hist, new_idx, n):
+    table = {(int(i), int(j)): h for i, j, h in zip(old_idx[0], old_idx[1], old_hist) if i < n}
+    out = np.zeros((new_idx.shape[1],) + old_hist.shape[1:])
+    for k, (i, j) in enumerate(zip(new_idx[0], new_idx[1])):
+        if i < n and (int(i), int(j)) in table:
+            out[k] = table[(int(i), int(j))]
+    return out
+
+
+def _random_pairs(rng, n, count):
+    count = min(count, n * (n - 1) // 2)
+    pairs = set()
+    while len(pairs) < count:
+        i, j = sorted(rng.integers(0, n, 2))
+        if i != j:
+            pairs.add((int(i), int(j)))
+    return list(pairs)
+
+
+@pytest.mark.parametrize("n", [5, 60_000])
+def test_remap_pair_history_matches_dict_remap(n):
+    rng = np.random.default_rng(n)
+    cap_old, cap_new = (10, 12) if n == 5 else (300, 400)
+    remap = jax.jit(remap_pair_history, static_argnums=3)
+    for trial in range(5):
+        n_old = min(cap_old - 2, n * (n - 1) // 2 - 2)
+        old = _random_pairs(rng, n, n_old)
+        keep = [old[k] for k in rng.permutation(len(old))[: len(old) // 2]]
+        fresh = [p for p in _random_pairs(rng, n, cap_new) if p not in set(old)]
+        new = keep + fresh[: cap_new - len(keep) - 3]
+        new = [new[k] for k in rng.permutation(len(new))]
+
+        def pad(pairs, cap):
+            arr = np.full((2, cap), n, np.int32)
+            arr[:, :len(pairs)] = np.array(pairs, np.int32).T
+            return arr
+
+        old_idx, new_idx = pad(old, cap_old), pad(new, cap_new)
+        perm = rng.permutation(cap_old)  # padding anywhere, not only at the end
+        old_idx = old_idx[:, perm]
+        hist = rng.normal(size=(cap_old, 3))
+        got = np.asarray(remap(jnp.asarray(old_idx), jnp.asarray(hist), jnp.asarray(new_idx), n))
+        want = _dict_remap(old_idx, hist, new_idx, n)
+        np.testing.assert_array_equal(got, want)
+        assert np.count_nonzero(np.any(want != 0, axis=1)) == len(keep)
