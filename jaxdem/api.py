@@ -95,31 +95,214 @@ def final_arrays(scene) -> dict:
             "species": np.asarray(scene.params.species)}
 
 
-def run_explicit(cfg: dict) -> tuple[dict, dict, dict | None, dict]:
-    """Run an explicit scene; returns (history, final, trajectory, summary)."""
+#: Factor between the default kinetic-energy limit of explicit runs and the energy the scene can hold.
+KE_LIMIT_FACTOR = 1.0e3
+#: Overlap (fraction of the mean radius) of the contact whose elastic energy sets the energy floor.
+ELASTIC_SCALE_OVERLAP = 0.01
+#: Config keys that may differ between a checkpoint and the run that resumes it.
+RESUME_MAY_CHANGE = ("run.steps", "run.duration", "run.progress", "run.chunk_steps", "run.checkpoint_every",
+                     "run.ke_limit")
+
+
+def critical_time_step_of(cfg: dict, scene) -> float:
+    """The critical time step of a scene (:func:`jaxdem.engine.scene.critical_time_step`)."""
+    from jaxdem.engine.scene import critical_time_step
+    from jaxdem.physics.contact import NormalLaw
+    mats = materials_from_config(cfg)
+    table = {i: mats[name] for i, name in enumerate(cfg["materials"])}
+    return float(critical_time_step(NormalLaw(cfg["contact"]["model"]), table, np.asarray(scene.params.species),
+                                    np.asarray(scene.params.radius), np.asarray(scene.params.mass),
+                                    linear_stiffness=cfg["contact"].get("normal_stiffness", 0.0)))
+
+
+def energy_budget(cfg: dict, scene, steps: int) -> dict:
+    """The energy (J) an explicit scene can hold, by parts; ``ke_limit`` is 1000 x its total.
+
+    Without energy input other than gravity (explicit scenes have no moving
+    boundaries), the kinetic energy can never exceed the initial kinetic energy, plus
+    the elastic energy stored in the initial overlaps (sphere–sphere and sphere–wall),
+    plus the work gravity can do in the run's duration T (bounded by free fall:
+    sum m |g| (|v0| T + |g| T^2 / 2)). An elastic floor, N times the energy of a contact
+    of two mean spheres at an overlap of 1 % of their radius, keeps the limit meaningful
+    for scenes at rest. A numerical instability (time step beyond the critical one)
+    multiplies the energy by orders of magnitude within a few steps, so 1000 x this
+    budget separates a blow-up from any physical motion with a wide margin.
+    """
+    from jaxdem.physics.contact import NormalLaw
+    law = NormalLaw(cfg["contact"]["model"])
+    p = law.exponent
+    params, state = scene.params, scene.state
+    lin = float(cfg["contact"].get("normal_stiffness", 0.0))
+    n = scene.n
+
+    def stiffness(e_star, r_star):  # jaxdem.physics.contact.normal_stiffness, in numpy
+        if law is NormalLaw.LINEAR:
+            return np.full_like(r_star, lin) if lin > 0 else 2.0 * e_star * r_star
+        return 4.0 / 3.0 * e_star * np.sqrt(r_star)
+
+    # elastic energy of the initial overlaps, over the neighbor-list pairs (numpy: no compiling)
+    radius = np.asarray(params.radius)
+    species = np.asarray(params.species)
+    x = np.asarray(state.position)
+    box = np.asarray(state.box)
+    idx = np.asarray(state.neighbors.idx)
+    i, j = idx[0], idx[1]
+    valid = (i < n) & (j < n)
+    i, j = i[valid], j[valid]
+    d = x[j] - x[i]
+    if scene.space.periodic:
+        d = (d - np.round(d)) @ box.T
+    dist = np.linalg.norm(d, axis=-1)
+    ri, rj = radius[i], radius[j]
+    delta = np.maximum(ri + rj - dist, 0.0)
+    e_pair = np.asarray(params.pairs.effective_young)[species[i], species[j]]
+    u0 = float(np.sum(stiffness(e_pair, ri * rj / (ri + rj)) * delta ** (p + 1) / (p + 1)))
+    if scene.features.n_walls:
+        xr = x @ box.T if scene.space.periodic else x
+        h = np.einsum("nwd,wd->nw", xr[:, None, :] - np.asarray(params.wall_point)[None],
+                      np.asarray(params.wall_normal))
+        dw = np.maximum(radius[:, None] - h, 0.0)
+        kw = stiffness(np.asarray(params.walls.effective_young)[species], np.broadcast_to(radius[:, None], dw.shape))
+        u0 += float(np.sum(kw * dw ** (p + 1) / (p + 1)))
+    ke0 = float(_ke(scene))
+    duration = steps * float(params.dt)
+    g = float(np.linalg.norm(np.asarray(params.gravity))) if scene.features.gravity else 0.0
+    mass = np.asarray(params.mass)
+    speed = np.linalg.norm(np.asarray(state.velocity), axis=-1)
+    w_g = float(np.sum(mass * g * (speed * duration + 0.5 * g * duration**2)))
+    mats = materials_from_config(cfg).values()
+    e_star = max(m.young_modulus / (2.0 * (1.0 - m.poisson_ratio**2)) for m in mats)
+    r_mean = float(np.mean(np.asarray(params.radius)))
+    k_ref = float(stiffness(np.asarray(e_star), np.asarray(0.5 * r_mean)))
+    u_ref = n * k_ref * (ELASTIC_SCALE_OVERLAP * r_mean) ** (p + 1) / (p + 1)
+    total = ke0 + u0 + w_g + u_ref
+    return {"initial_kinetic": ke0, "initial_elastic": u0, "gravity_work": w_g, "elastic_scale": u_ref,
+            "total": total}
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def check_resume_config(stored_text: str, cfg: dict, path) -> None:
+    """Refuse a checkpoint written for another config (only :data:`RESUME_MAY_CHANGE` may differ)."""
+    import tomllib
+
+    from jaxdem.engine.checkpoint import CheckpointError
+    if not stored_text:
+        return
+    a, b = _flat(tomllib.loads(stored_text)), _flat(tomllib.loads(dump_toml(cfg)))
+    missing = object()
+    diff = sorted(k for k in set(a) | set(b) if a.get(k, missing) != b.get(k, missing) and k not in RESUME_MAY_CHANGE)
+    if diff:
+        raise CheckpointError(f"cannot resume from {path}: it was written for a different config "
+                              f"(differs in {', '.join(diff)}); only {', '.join(RESUME_MAY_CHANGE)} may change")
+
+
+def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict, dict, dict | None, dict]:
+    """Run an explicit scene; returns (history, final, trajectory, summary).
+
+    Args:
+        checkpoint_path: where checkpoints go (every ``run.checkpoint_every`` steps, on an
+            interruption, and the last good state when a guard fires); None = nowhere.
+        resume: a checkpoint file to continue from (bitwise identical to the
+            uninterrupted run).
+
+    Guards: NaN/inf, particles through walls, and a kinetic energy above ``run.ke_limit``
+    (default :data:`KE_LIMIT_FACTOR` x :func:`energy_budget`; 0 = off) raise
+    :class:`jaxdem.engine.SimulationError`; an interruption raises
+    :class:`jaxdem.engine.runner.RunInterrupted`. Both carry ``partial``: the
+    (history, final, trajectory, summary) of the last good state, summary
+    ``"complete": false``. A ``run.dt`` above the critical time step is warned about on
+    stderr (and in the summary's ``warnings``), not refused.
+    """
+    import sys
+    from dataclasses import replace
+
     from jaxdem.engine import run as run_scene
+    from jaxdem.engine.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+    from jaxdem.engine.runner import RunInterrupted, SimulationError
     scene = build_scene(cfg)
     r = cfg["run"]
     dt = scene.info["dt"]
+    crit = critical_time_step_of(cfg, scene)
+    scene = replace(scene, info={**scene.info, "critical_dt": crit})
+    notes = []
+    if "dt" in r and dt > crit:
+        notes.append(f"run.dt = {dt:.3e} s exceeds the critical time step {crit:.3e} s ({dt / crit:.3g} x): "
+                     f"the integration may be unstable (the blow-up guards will stop the run if it explodes)")
+        print(f"warning: {notes[-1]}", file=sys.stderr, flush=True)
     steps = r["steps"] if "steps" in r else max(1, int(round(r["duration"] / dt)))
-    ke0 = float(_ke(scene))
-    out = run_scene(scene, steps, r["record_every"], chunk_steps=r["chunk_steps"],
-                    trajectory_every=r["trajectory_every"] if r["trajectory"] else 0, progress=r["progress"],
-                    label="run", ke_limit=None)
-    h = out.history
-    traj = out.trajectory
+    budget = energy_budget(cfg, scene, steps)
+    ke_limit = r.get("ke_limit")
+    if ke_limit is None:
+        ke_limit = KE_LIMIT_FACTOR * budget["total"]
+    elif ke_limit == 0:
+        ke_limit = None
+    config_text = dump_toml(cfg)
+    snap = None
+    if resume is not None:
+        data = read_checkpoint(resume)
+        check_resume_config(data["config"], cfg, resume)
+        snap = load_checkpoint(resume, scene, data)
+    on_checkpoint = None
+    if checkpoint_path is not None:
+        def on_checkpoint(s):
+            save_checkpoint(checkpoint_path, s, config_text)
+
+    base = {"experiment": "explicit", "dim": cfg["dim"], "n_particles": scene.n, "precision": cfg["precision"],
+            "dt_s": dt, "critical_dt_s": crit, "ke_limit_j": ke_limit, "energy_budget_j": budget["total"],
+            "initial_kinetic_energy_j": budget["initial_kinetic"]}
+    if notes:
+        base["warnings"] = notes
+    if snap is not None:
+        base["resumed_from_step"] = snap.step
+    try:
+        out = run_scene(scene, steps, r["record_every"], chunk_steps=r["chunk_steps"],
+                        trajectory_every=r["trajectory_every"] if r["trajectory"] else 0, progress=r["progress"],
+                        label="run", ke_limit=ke_limit, checkpoint_every=r["checkpoint_every"],
+                        on_checkpoint=on_checkpoint, resume=snap)
+    except (RunInterrupted, SimulationError) as err:
+        if err.snapshot is not None and checkpoint_path is not None:
+            err.checkpoint = str(checkpoint_path)
+        if err.snapshot is not None:
+            s = err.snapshot
+            steps_done = s.step - s.origin_step
+            extra = {"complete": False, "interrupted": isinstance(err, RunInterrupted),
+                     "failed": isinstance(err, SimulationError), "error": str(err),
+                     "checkpoint": err.checkpoint, "target_steps": steps}
+            if isinstance(err, SimulationError):
+                extra["failure"] = {"step": err.step, "particle": err.particle, "quantity": err.quantity,
+                                    "value": err.value}
+            err.partial = _explicit_result(base, s.scene, s.history, s.trajectory, steps_done, s.wall_time_s,
+                                           s.compile_time_s, steps_done, extra)
+        raise
+    return _explicit_result(base, out.scene, out.history, out.trajectory, out.steps, out.wall_time_s,
+                            out.compile_time_s, out.session_steps, {"complete": True, "interrupted": False})
+
+
+def _explicit_result(base, scene, h, traj, steps, wall, compile_time, session_steps, extra):
     if traj is not None:
+        traj = dict(traj)
         traj["radius"] = np.asarray(scene.params.radius)
-    summary = {
-        "experiment": "explicit", "dim": cfg["dim"], "n_particles": scene.n, "precision": cfg["precision"],
-        "dt_s": dt, "steps": out.steps, "simulated_time_s": float(out.scene.state.time),
-        "initial_kinetic_energy_j": ke0, "final_kinetic_energy_j": float(h["kinetic_energy"][-1]),
-        "max_overlap_ratio": float(np.max(h["max_overlap_ratio"])),
-        "neighbor_rebuilds": int(out.scene.state.rebuilds),
-        "wall_time_s": out.wall_time_s, "compile_time_s": out.compile_time_s,
-        "particle_steps_per_s": scene.n * out.steps / max(out.run_time_s, 1e-12),
-    }
-    return h, final_arrays(out.scene), traj, summary
+    summary = dict(base)
+    summary.update({
+        "steps": steps, "simulated_time_s": float(scene.state.time),
+        "final_kinetic_energy_j": float(h["kinetic_energy"][-1]) if h else float(_ke(scene)),
+        "max_overlap_ratio": float(np.max(h["max_overlap_ratio"])) if h else float("nan"),
+        "neighbor_rebuilds": int(scene.state.rebuilds),
+        "wall_time_s": wall, "compile_time_s": compile_time,
+        "particle_steps_per_s": scene.n * session_steps / max(wall - compile_time, 1e-12),
+    })
+    summary.update(extra)
+    return h, final_arrays(scene), traj, summary
 
 
 def _ke(scene):
@@ -127,17 +310,80 @@ def _ke(scene):
     return kinetic_energy(scene.params, scene.state)
 
 
-def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=()) -> dict:
-    """Run any experiment from a validated config (or a path), write the HDF5, return the summary."""
+def _lab_partial(cfg: dict, err) -> tuple:
+    """A partial result of an interrupted/failed lab run: the stage being run, its last good state."""
+    from jaxdem.engine.runner import RunInterrupted
+    s = err.snapshot
+    summary = {"experiment": cfg["experiment"], "dim": cfg["dim"], "n_particles": s.scene.n,
+               "precision": cfg["precision"], "complete": False, "interrupted": isinstance(err, RunInterrupted),
+               "failed": not isinstance(err, RunInterrupted), "error": str(err),
+               "steps_in_stage": s.step - s.origin_step,
+               "note": "lab protocols cannot resume; /history holds only the stage that was running"}
+    for name in ("particle", "quantity"):
+        if getattr(err, name, None) is not None:
+            summary.setdefault("failure", {})[name] = getattr(err, name)
+    return s.history, final_arrays(s.scene), None, summary
+
+
+def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, resume=None,
+        checkpoint: str | Path | None = None) -> dict:
+    """Run any experiment from a validated config (or a path), write the HDF5, return the summary.
+
+    Args:
+        out: result file (written atomically); None = nothing written.
+        resume: continue an interrupted explicit run from a checkpoint: a path, or True for
+            the default checkpoint beside ``out`` (``<out>.ckpt.h5``).
+        checkpoint: where an explicit run writes its checkpoints (default ``<out>.ckpt.h5``;
+            removed once the run completes).
+
+    SIGINT/SIGTERM during the run stop it at the next chunk boundary: a checkpoint and a
+    partial result (summary ``"complete": false, "interrupted": true``) are written and
+    :class:`jaxdem.engine.runner.RunInterrupted` is raised. A runtime guard raises
+    :class:`jaxdem.engine.SimulationError` after writing the last good state as a
+    checkpoint and a partial result (``"complete": false``). Completed runs have
+    ``"complete": true``.
+    """
+    from jaxdem.engine.checkpoint import CheckpointError, default_checkpoint_path
+    from jaxdem.engine.runner import RunInterrupted, SimulationError, catch_signals
     if not isinstance(cfg, dict):
         cfg = load_config(cfg, overrides)
+    explicit = cfg["experiment"] == "explicit"
+    ckpt = Path(checkpoint) if checkpoint is not None else (
+        default_checkpoint_path(out) if out is not None and explicit else None)
+    if resume is True or resume == "":
+        if ckpt is None:
+            raise CheckpointError("resume needs a checkpoint path (or an output path to find it beside)")
+        resume = ckpt
+    if resume is not None and not explicit:
+        raise CheckpointError(f"only explicit runs can resume; {cfg['experiment']!r} (a lab protocol) cannot")
+    if resume is not None and not Path(resume).exists():
+        raise CheckpointError(f"checkpoint {resume} does not exist")
     t0 = time.perf_counter()
-    if cfg["experiment"] == "explicit":
-        history, final, traj, summary = run_explicit(cfg)
-        extra = None
-    else:
-        from jaxdem.lab.protocols import run_lab
-        history, final, traj, summary, extra = run_lab(cfg)
+    with catch_signals():
+        try:
+            if explicit:
+                history, final, traj, summary = run_explicit(cfg, checkpoint_path=ckpt, resume=resume)
+                extra = None
+            else:
+                from jaxdem.lab.protocols import run_lab
+                history, final, traj, summary, extra = run_lab(cfg)
+                summary.update({"complete": True, "interrupted": False})
+        except (RunInterrupted, SimulationError) as err:
+            partial = getattr(err, "partial", None)
+            if partial is None and err.snapshot is not None:
+                partial = _lab_partial(cfg, err)
+            err.result = None
+            if partial is not None:
+                h, f, t, s = partial
+                s["total_wall_time_s"] = time.perf_counter() - t0
+                s["versions"] = versions()
+                err.partial_summary = s
+                if out is not None:
+                    from jaxdem.io.output import write_result
+                    write_result(out, history=h, final=f, config_toml=dump_toml(cfg), summary=s, trajectory=t)
+                    s["output"] = str(out)
+                    err.result = str(out)
+            raise
     summary["total_wall_time_s"] = time.perf_counter() - t0
     summary["versions"] = versions()
     if out is not None:
@@ -145,6 +391,8 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=()) -> 
         write_result(out, history=history, final=final, config_toml=dump_toml(cfg), summary=summary,
                      trajectory=traj, extra=extra)
         summary["output"] = str(out)
+        if ckpt is not None and ckpt.exists():
+            ckpt.unlink()  # the complete result supersedes it
     return summary
 
 

@@ -1,10 +1,14 @@
 """The ``jaxdem`` command: ``run``, ``plot`` (and ``calibrate``).
 
-Exit codes: 0 success, 2 invalid input (nothing written), 1 runtime failure.
+Exit codes: 0 success, 2 invalid input (nothing written), 1 runtime failure (a guard
+fired: the last good state is in the checkpoint, the result file says ``"complete": false``),
+130 / 143 interrupted by SIGINT / SIGTERM (checkpoint and partial result written; the
+message on stderr gives the command that resumes the run).
 """
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 
 
@@ -17,10 +21,22 @@ def _parser() -> argparse.ArgumentParser:
                    help="override a config value (dotted key), validated like the file")
     r.add_argument("--out", default=None, help="output HDF5 path (default: out/<config name>.h5)")
     r.add_argument("--no-plot", action="store_true", help="do not draw figures after a lab test")
+    r.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
+                   help="continue an interrupted explicit run from a checkpoint (default: the one beside --out, "
+                        "<out>.ckpt.h5); the result is bitwise that of an uninterrupted run")
     pl = sub.add_parser("plot", help="draw the figures of a result file")
     pl.add_argument("result")
     pl.add_argument("--outdir", default=None)
     return p
+
+
+def _resume_command(args, out, checkpoint) -> str:
+    """The command line that resumes an interrupted run."""
+    words = ["jaxdem", "run", args.config]
+    for o in args.overrides:
+        words += ["--set", o]
+    words += ["--out", str(out), "--resume", str(checkpoint)]
+    return " ".join(shlex.quote(w) for w in words)
 
 
 def main(argv=None) -> int:
@@ -38,11 +54,31 @@ def main(argv=None) -> int:
             return 2
         out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
         from jaxdem.api import run, summary_line
-        from jaxdem.engine.runner import SimulationError
+        from jaxdem.engine.checkpoint import CheckpointError
+        from jaxdem.engine.runner import RunInterrupted, SimulationError
         try:
-            summary = run(cfg, out=out)
+            summary = run(cfg, out=out, resume=args.resume)
+        except CheckpointError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except RunInterrupted as err:
+            print(f"{err}.", file=sys.stderr)
+            if err.result:
+                print(f"partial result (\"complete\": false) written to {err.result}", file=sys.stderr)
+            if err.checkpoint:
+                print(f"checkpoint written to {err.checkpoint}; resume with:\n  {_resume_command(args, out, err.checkpoint)}",
+                      file=sys.stderr)
+            else:
+                print("this run cannot be resumed (lab protocols restart from the beginning)", file=sys.stderr)
+            if getattr(err, "partial_summary", None) is not None:
+                print(summary_line(err.partial_summary))
+            return err.exit_code
         except SimulationError as err:
             print(f"simulation failed: {err}", file=sys.stderr)
+            if err.checkpoint:
+                print(f"last good state (step {err.snapshot.step}) saved to {err.checkpoint}", file=sys.stderr)
+            if getattr(err, "result", None):
+                print(f"partial result (\"complete\": false) written to {err.result}", file=sys.stderr)
             return 1
         except ValueError as err:
             print(f"error: {err}", file=sys.stderr)

@@ -1,0 +1,262 @@
+r"""Checkpoints: a run's complete state in one HDF5 file, written atomically.
+
+A checkpoint holds everything needed to continue a run bitwise identically:
+
+``/state/leaf_000 ...``   every leaf of the :class:`~jaxdem.engine.state.State` pytree
+                          (``jax.tree_util.tree_flatten`` order): positions, velocities,
+                          angular velocities, box, strain rate, the neighbor list's
+                          ``idx``/``reference_position``/error code, pair and wall
+                          tangential history, reference positions/box, step, time,
+                          rebuilds;
+``/params/leaf_000 ...``  every leaf of :class:`~jaxdem.engine.state.Params` (all of it
+                          can change: friction, damping, servo control, ...);
+``/neighbor_alloc/*``     the inputs of the last neighbor-list (re)allocation, when the
+                          run reallocated (positions, box, extra capacity);
+``/history/*``            the rows recorded so far;
+``/trajectory/*``         the trajectory frames so far;
+attrs ``config``          the resolved TOML text of the run;
+attrs ``meta``            JSON: step, records, leaf counts/shapes/dtypes, the neighbor
+                          list's static fields, bookkeeping of the runner.
+
+Loading needs the scene built from the same config (:func:`load_checkpoint`): its
+pytree structures are checked against the stored leaves (number, shapes, dtypes). The
+neighbor list's static fields (capacity, cell list) are not arrays: the list is
+re-allocated with the scene's ``neighbor_fns`` from the stored allocation inputs (or
+taken from the freshly built scene when the run never reallocated), which gives the
+same capacity and cell layout, and then its ``idx`` (and every other leaf) is
+overwritten by the stored one. Same ``idx``, same capacity and same slot order of the
+pair history mean the continued run is bitwise the uninterrupted one.
+
+Files are written to a hidden temporary file beside the target, flushed, fsynced and
+moved onto it with :func:`os.replace`: a run killed at any moment (SIGKILL included)
+leaves either the previous checkpoint or the new one, never a broken file.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT = "jaxdem-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used with this scene/config."""
+
+
+@dataclass
+class RunSnapshot:
+    """Everything a run needs to continue (what a checkpoint stores).
+
+    Attributes:
+        scene: the scene with the state (and params) at the snapshot.
+        history: rows recorded so far (numpy arrays, one row per record).
+        trajectory: frames so far (``time``, ``position``, ``velocity``,
+            ``angular_velocity``) or None.
+        records_done: records taken since the start of the run.
+        origin_step: the state's step at the start of the run.
+        steps: the run's target number of steps.
+        record_every, trajectory_every: as given to the runner.
+        reallocations: neighbor-list reallocations so far.
+        wall_time_s, compile_time_s: accumulated over the sessions so far.
+        reason: "periodic", "interrupted" or "failed".
+        stopped: the stop predicate held.
+    """
+
+    scene: object
+    history: dict
+    trajectory: dict | None
+    records_done: int
+    origin_step: int
+    steps: int
+    record_every: int
+    trajectory_every: int = 0
+    reallocations: int = 0
+    wall_time_s: float = 0.0
+    compile_time_s: float = 0.0
+    reason: str = "periodic"
+    stopped: bool = False
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def step(self) -> int:
+        return int(self.scene.state.step)
+
+
+def default_checkpoint_path(out: str | Path) -> Path:
+    """``<out without .h5>.ckpt.h5`` beside the result file."""
+    out = Path(out)
+    stem = out.name[:-3] if out.name.endswith(".h5") else out.name
+    return out.with_name(stem + ".ckpt.h5")
+
+
+def _leaves(tree):
+    import jax
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return [np.asarray(jax.device_get(x)) for x in leaves], treedef
+
+
+def _describe(arrays) -> list:
+    return [[list(a.shape), a.dtype.str] for a in arrays]
+
+
+def _static_neighbor_fields(nbrs) -> dict:
+    cs = nbrs.cell_size
+    return {"max_occupancy": None if nbrs.max_occupancy is None else int(nbrs.max_occupancy),
+            "cell_list_capacity": None if nbrs.cell_list_capacity is None else int(nbrs.cell_list_capacity),
+            "cell_size": None if cs is None else np.asarray(cs, float).tolist(),
+            "format": str(nbrs.format)}
+
+
+def _tmp(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") -> Path:
+    """Write ``snap`` to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
+    from jaxdem.io.output import _write_group
+
+    path = Path(path)
+    scene = snap.scene
+    state_leaves, _ = _leaves(scene.state)
+    param_leaves, _ = _leaves(scene.params)
+    meta = {
+        "step": snap.step, "time": float(np.asarray(scene.state.time)), "records_done": snap.records_done,
+        "origin_step": snap.origin_step, "steps": snap.steps, "record_every": snap.record_every,
+        "trajectory_every": snap.trajectory_every, "reallocations": snap.reallocations,
+        "wall_time_s": snap.wall_time_s, "compile_time_s": snap.compile_time_s, "reason": snap.reason,
+        "stopped": snap.stopped, "alloc_box_factor": float(scene.alloc_box_factor),
+        "state_leaves": _describe(state_leaves), "params_leaves": _describe(param_leaves),
+        "neighbors": _static_neighbor_fields(scene.state.neighbors), "n_particles": scene.n,
+        **snap.meta,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp(path)
+    try:
+        with h5py.File(tmp, "w") as h5:
+            h5.attrs["format"] = FORMAT
+            h5.attrs["format_version"] = FORMAT_VERSION
+            h5.attrs["config"] = str(config_text)
+            h5.attrs["meta"] = json.dumps(meta)
+            for group, leaves in (("state", state_leaves), ("params", param_leaves)):
+                g = h5.create_group(group)
+                for k, a in enumerate(leaves):
+                    g.create_dataset(f"leaf_{k:03d}", data=a)
+            alloc = scene.info.get("neighbor_alloc")
+            if alloc is not None:
+                g = h5.create_group("neighbor_alloc")
+                g.create_dataset("position", data=np.asarray(alloc["position"]))
+                g.create_dataset("box", data=np.asarray(alloc["box"]))
+                g.attrs["extra_capacity"] = int(alloc["extra_capacity"])
+            _write_group(h5, "history", snap.history or {})
+            if snap.trajectory:
+                _write_group(h5, "trajectory", snap.trajectory)
+            h5.flush()
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink()
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The raw contents: ``{"meta", "config", "state": [arrays], "params": [arrays],
+    "neighbor_alloc": dict | None, "history": dict, "trajectory": dict | None}``."""
+    path = Path(path)
+    try:
+        h5 = h5py.File(path, "r")
+    except (OSError, FileNotFoundError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from None
+    with h5:
+        if h5.attrs.get("format") != FORMAT:
+            raise CheckpointError(f"{path} is not a jaxdem checkpoint")
+        if int(h5.attrs.get("format_version", -1)) != FORMAT_VERSION:
+            raise CheckpointError(f"{path}: unsupported checkpoint version {h5.attrs.get('format_version')}")
+        meta = json.loads(h5.attrs["meta"])
+        config = h5.attrs.get("config", "")
+        out = {"meta": meta, "config": config.decode() if isinstance(config, bytes) else str(config)}
+        for group in ("state", "params"):
+            g = h5[group]
+            out[group] = [np.asarray(g[f"leaf_{k:03d}"][()]) for k in range(len(g))]
+        if "neighbor_alloc" in h5:
+            g = h5["neighbor_alloc"]
+            out["neighbor_alloc"] = {"position": np.asarray(g["position"][()]), "box": np.asarray(g["box"][()]),
+                                     "extra_capacity": int(g.attrs["extra_capacity"])}
+        else:
+            out["neighbor_alloc"] = None
+        out["history"] = {k: np.asarray(v[()]) for k, v in h5["history"].items()} if "history" in h5 else {}
+        out["trajectory"] = ({k: np.asarray(v[()]) for k, v in h5["trajectory"].items()}
+                             if "trajectory" in h5 else None)
+    return out
+
+
+def _restore(template, arrays, what: str, path):
+    """Unflatten ``arrays`` with the structure of ``template`` after checking them."""
+    import jax
+    import jax.numpy as jnp
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    if len(leaves) != len(arrays):
+        raise CheckpointError(f"{path}: the checkpoint's {what} has {len(arrays)} leaves, this scene's "
+                              f"{len(leaves)}: it was written for a different scene")
+    for k, (ref, a) in enumerate(zip(leaves, arrays)):
+        ref_shape = tuple(np.shape(ref))
+        ref_dtype = np.dtype(getattr(ref, "dtype", np.asarray(ref).dtype))
+        if tuple(a.shape) != ref_shape or a.dtype != ref_dtype:
+            raise CheckpointError(f"{path}: {what} leaf {k} has shape {tuple(a.shape)} {a.dtype}, this scene "
+                                  f"expects {ref_shape} {ref_dtype}: it was written for a different scene")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in arrays])
+
+
+def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSnapshot:
+    """Rebuild the :class:`RunSnapshot` of a checkpoint on ``scene`` (built from the same config).
+
+    Raises:
+        CheckpointError: unreadable file, or one written for another scene.
+    """
+    from jaxdem.space.neighbors import allocate
+
+    data = read_checkpoint(path) if data is None else data
+    meta = data["meta"]
+    if int(meta["n_particles"]) != scene.n:
+        raise CheckpointError(f"{path}: the checkpoint has {meta['n_particles']} particles, this scene {scene.n}")
+    alloc = data["neighbor_alloc"]
+    if alloc is not None:
+        import jax.numpy as jnp
+        nbrs = allocate(scene.neighbor_fns, jnp.asarray(alloc["position"]), jnp.asarray(alloc["box"]),
+                        scene.space.periodic, extra_capacity=alloc["extra_capacity"])
+    else:
+        nbrs = scene.state.neighbors
+    if _static_neighbor_fields(nbrs) != meta["neighbors"]:
+        raise CheckpointError(f"{path}: the neighbor list rebuilt for this scene ({_static_neighbor_fields(nbrs)}) "
+                              f"differs from the checkpoint's ({meta['neighbors']})")
+    params = _restore(scene.params, data["params"], "params", path)
+    import jax.numpy as jnp
+    st = scene.state
+    template = replace(st, neighbors=nbrs, pair_history=jnp.zeros((nbrs.idx.shape[1],) + st.pair_history.shape[1:],
+                                                                   st.pair_history.dtype))
+    state = _restore(template, data["state"], "state", path)
+    info = dict(scene.info)
+    if alloc is not None:
+        info["neighbor_alloc"] = alloc
+    else:
+        info.pop("neighbor_alloc", None)
+    scene = replace(scene, state=state, params=params, alloc_box_factor=float(meta["alloc_box_factor"]), info=info)
+    return RunSnapshot(scene=scene, history=data["history"], trajectory=data["trajectory"],
+                       records_done=int(meta["records_done"]), origin_step=int(meta["origin_step"]),
+                       steps=int(meta["steps"]), record_every=int(meta["record_every"]),
+                       trajectory_every=int(meta["trajectory_every"]), reallocations=int(meta["reallocations"]),
+                       wall_time_s=float(meta["wall_time_s"]), compile_time_s=float(meta["compile_time_s"]),
+                       reason=meta["reason"], stopped=bool(meta["stopped"]), meta={})
