@@ -18,6 +18,8 @@
 from __future__ import annotations
 
 import numpy as np
+
+from jaxdem.space.neighbors import error_bits
 import pytest
 
 from jaxdem.engine import make_scene
@@ -99,9 +101,11 @@ def _free_cluster(dim):
     mass = 4.0 / 3.0 * np.pi * r**3 * mats["glass"].density
     inertia = 0.4 * mass * r**2
     sc = make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=mats, species_names=["glass"],
-                    velocity=v, angular_velocity=w, dt=2e-8)
+                    velocity=v, angular_velocity=w, dt=2e-8, skin_ratio=0.3, capacity_multiplier=30.0)
     assert sc.features.rotation and sc.features.tangential and sc.features.normal_damping
-    _, rec = run_single(sc, 100, every=100)
+    final, rec = run_single(sc, 100, every=100)
+    # this bare loop has no reallocation: the list must have held every pair throughout
+    assert error_bits(final.neighbors) == 0
     pos = np.concatenate([x[None], rec["position"]])
     vel = np.concatenate([v[None], rec["velocity"]])
     om = np.concatenate([w[None], rec["angular_velocity"]])

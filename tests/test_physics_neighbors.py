@@ -107,7 +107,7 @@ def test_tangential_history_survives_forced_rebuild():
     vel = np.zeros_like(pos)
     vel[3] = [0.0, 0.01, 0.0]  # shear the contact (3, 4)
     sc = make_scene(dim=3, position=pos, radius=[R] * 5, species=[0] * 5, materials=glass(friction=0.5),
-                    species_names=["glass"], velocity=vel, dt=1e-8)
+                    species_names=["glass"], velocity=vel, dt=1e-8, skin_ratio=0.3)  # (0, 1), (0, 2) listed
     step = jax.jit(sc.step_fn())
     ev = jax.jit(functools.partial(evaluate, sc.features, sc.space))
 

@@ -18,7 +18,7 @@ from jaxdem.engine.state import Features, Params, State
 from jaxdem.measure.contacts import ContactSet
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness,
                                     tangential_force)
-from jaxdem.physics.vector import moment, omega_cross, safe_norm, zeros_angular
+from jaxdem.physics.vector import matvec, moment, omega_cross, safe_norm, zeros_angular
 
 
 class Contacts(NamedTuple):
@@ -65,7 +65,7 @@ def pair_contacts(features: Features, space, params: Params, state: State):
 
     v_rel = state.velocity[i] - state.velocity[j]
     if features.deforming:
-        v_rel = v_rel - branch @ state.strain_rate.T  # homogeneous part: L (x_i − x_j)
+        v_rel = v_rel - matvec(state.strain_rate, branch)  # homogeneous part: L (x_i − x_j)
     rate = jnp.sum(v_rel * normal, axis=-1)
     k = normal_stiffness(features.law, pt.effective_young[si, sj], r_star, params.linear_stiffness)
     fn, _ = normal_force(features.law, overlap, rate, k, m_star, pt.damping[si, sj], features.normal_damping)

@@ -104,7 +104,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                velocity=None, angular_velocity=None, box_rows=None, walls=(), model="hertz_mindlin",
                rotation=True, tangential=True, linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
-               thickness=None, deforming=False, skin_ratio=0.3, capacity_multiplier=1.5,
+               thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
                precision="float64", alloc_box_factor=1.0, force_all_features=False) -> Scene:
     """Build a scene from plain arrays (SI units).
 

@@ -374,7 +374,7 @@ RUN = Section(
 NEIGHBORS = Section(
     "neighbors",
     {
-        "skin": F("float", "Verlet skin as a fraction of the largest particle diameter.", default=0.3, range="> 0"),
+        "skin": F("float", "Verlet skin as a fraction of the largest particle diameter.", default=0.1, range="> 0"),
         "capacity_multiplier": F("float", "Neighbor buffer over-allocation factor.", default=1.5, range=">= 1"),
         "format": F("str", "Neighbor list format.", default="ordered_sparse", choices=("ordered_sparse",)),
     },

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdem.measure.conventions import deviatoric_part
+from jaxdem.physics.vector import outer_sum
 
 __all__ = [
     "ContactSet",
@@ -178,7 +179,7 @@ def love_stress(c: ContactSet, volume):
     w = _mask(c)
     force_on_i = -c.normal_force[:, None] * c.normal + c.tangential_force
     force_on_i = force_on_i * w[:, None]
-    return jnp.einsum("ma,mb->ab", force_on_i, c.branch) / volume
+    return outer_sum(force_on_i, c.branch) / volume
 
 
 # --------------------------------------------------------------------------

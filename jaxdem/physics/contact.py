@@ -48,8 +48,19 @@ class NormalLaw(enum.Enum):
 
 
 def _safe_pow(x, a):
+    """x^a for x > 0, 0 otherwise, with finite gradients at 0. The Hertz exponents
+    (1/4, 1/2, 3/2) are built from square roots: a general ``pow`` costs ~10× more."""
     pos = x > 0
-    return jnp.where(pos, jnp.where(pos, x, 1.0) ** a, 0.0)
+    y = jnp.where(pos, x, 1.0)
+    if a == 0.5:
+        p = jnp.sqrt(y)
+    elif a == 1.5:
+        p = y * jnp.sqrt(y)
+    elif a == 0.25:
+        p = jnp.sqrt(jnp.sqrt(y))
+    else:
+        p = y**a
+    return jnp.where(pos, p, 0.0)
 
 
 def normal_stiffness(law: NormalLaw, e_star, r_star, linear_stiffness):

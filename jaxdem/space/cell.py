@@ -18,6 +18,8 @@ from typing import Callable, NamedTuple
 import jax.numpy as jnp
 from jax_md import space
 
+from jaxdem.physics.vector import matvec
+
 
 class Space(NamedTuple):
     """Displacement and shift functions of a scene's space.
@@ -33,7 +35,7 @@ class Space(NamedTuple):
 
     def real_position(self, position, box):
         """Real coordinates x = B s (periodic) or the positions themselves (free)."""
-        return position @ box.T if self.periodic else position
+        return matvec(box, position) if self.periodic else position
 
 
 def small_det(m):
@@ -66,12 +68,18 @@ def make_space(periodic: bool, box=None) -> Space:
     if periodic:
         disp, _ = space.periodic_general(jnp.asarray(box), fractional_coordinates=True)
 
+        # jax-md's functions do the same arithmetic, but through a small ``dot`` (a slow
+        # library call on the CPU) and, for the shift, a LAPACK inverse on every call;
+        # ours fuse with their neighbours (see ``matvec``).
+        def displacement(a, b, box):
+            d = a - b
+            d = d - jnp.round(d)   # minimum image in fractional coordinates
+            return matvec(box, d)
+
         def shift(s, dx, box):
-            # jax-md's shift inverts the box with LAPACK on every call; the closed-form
-            # inverse does the same s + B⁻¹dx (wrapped into [0, 1)) inside one fusion.
-            s = s + dx @ small_inverse(box).T
+            s = s + matvec(small_inverse(box), dx)
             return s - jnp.floor(s)
 
-        return Space(True, lambda a, b, box: disp(a, b, box=box), shift, disp)
+        return Space(True, displacement, shift, disp)
     disp, shift = space.free()
     return Space(False, lambda a, b, box: disp(a, b), lambda s, dx, box: shift(s, dx), disp)
