@@ -5,7 +5,12 @@ writes their HDF5 and figures to experiments/results/, and prints/writes a markd
 table comparing our numbers with the paper's. ``--half-rate`` also reruns the dense
 tests at half the shearing rate (quasi-static check: the peak angle must not move).
 
-    .venv/bin/python experiments/reproduce_tables.py                 # all four
+Each test runs as its own ``jaxdem run`` process; ``--jobs 2`` runs the dense and the
+loose test of a pair at the same time, one per core (a 1000-particle step is too
+small to gain from XLA's intra-op threads, so each process is kept to one thread), and
+the table reports the wall time of each pair as well as of each test.
+
+    .venv/bin/python experiments/reproduce_tables.py --jobs 2        # all four, two at a time
     .venv/bin/python experiments/reproduce_tables.py --only biaxial_2d_dense --half-rate
     .venv/bin/python experiments/reproduce_tables.py --reuse         # only rebuild the table
 """
@@ -13,7 +18,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -28,14 +38,27 @@ PAPER = {  # Table I (2D) and Table II (3D) of the reference paper
 }
 
 
-def run_one(name: str, overrides=(), tag: str = "") -> dict:
-    import jaxdem
-    from jaxdem.plot import plot_result
-    cfg = jaxdem.load_config(ROOT / "configs" / f"{name}.toml", list(overrides) + ["run.progress=false"])
+def run_one(name: str, overrides=(), tag: str = "", single_thread: bool = False) -> dict:
+    """One whole test as a ``jaxdem run`` process; returns its summary (plus start/end times)."""
     out = RESULTS / f"{name}{tag}.h5"
-    summary = jaxdem.run(cfg, out=out)
-    plot_result(out, RESULTS)
-    return summary
+    cmd = [sys.executable, "-m", "jaxdem", "run", str(ROOT / "configs" / f"{name}.toml"), "--out", str(out),
+           "--set", "run.progress=false"]
+    for o in overrides:
+        cmd += ["--set", o]
+    env = dict(os.environ)
+    if single_thread:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
+                            " intra_op_parallelism_threads=1").strip()
+    t0 = time.time()
+    log = RESULTS / f"{name}{tag}.log"
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    t1 = time.time()
+    if rc != 0:
+        raise SystemExit(f"{name}{tag} failed (exit {rc}); see {log}")
+    s = load(name, tag)
+    s["process_start"], s["process_end"] = t0, t1  # the CLI drew the figures beside the HDF5
+    return s
 
 
 def load(name: str, tag: str = "") -> dict | None:
@@ -78,27 +101,48 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="+", default=list(PAPER))
     ap.add_argument("--half-rate", action="store_true")
+    ap.add_argument("--jobs", type=int, default=1, help="tests run at the same time (one per core)")
     ap.add_argument("--reuse", action="store_true", help="do not run; tabulate existing results")
     a = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
-    summaries, half = {}, {}
-    for name in a.only:
-        summaries[name] = load(name) if a.reuse else run_one(name)
-        if a.half_rate and "dense" in name:
-            import jaxdem
-            cfg = jaxdem.load_config(ROOT / "configs" / f"{name}.toml")
-            k = [i for i, s in enumerate(cfg["stages"]) if s["kind"] == "shear"][0]
-            rate = cfg["stages"][k]["strain_rate"]
-            half[name] = load(name, "_half_rate") if a.reuse else run_one(
-                name, [f"stages[{k}].strain_rate={rate / 2}"], "_half_rate")
+    jobs = [(name, (), "") for name in a.only]
+    if a.half_rate:
+        import jaxdem
+        for name in a.only:
+            if "dense" in name:
+                cfg = jaxdem.load_config(ROOT / "configs" / f"{name}.toml")
+                k = [i for i, s in enumerate(cfg["stages"]) if s["kind"] == "shear"][0]
+                jobs.append((name, (f"stages[{k}].strain_rate={cfg['stages'][k]['strain_rate'] / 2}",), "_half_rate"))
+    results = {}
+    if a.reuse:
+        results = {(n, t): load(n, t) for n, _, t in jobs}
+    else:
+        with ThreadPoolExecutor(max_workers=a.jobs) as pool:
+            futures = {(n, t): pool.submit(run_one, n, o, t, a.jobs > 1) for n, o, t in jobs}
+            results = {k: f.result() for k, f in futures.items()}
+    summaries = {n: results.get((n, ""), None) for n in PAPER}
+    half = {n: results.get((n, "_half_rate"), None) for n in PAPER if "dense" in n}
     for name in PAPER:
-        summaries.setdefault(name, load(name))
+        summaries[name] = summaries[name] or load(name)
         if "dense" in name:
-            half.setdefault(name, load(name, "_half_rate"))
+            half[name] = half[name] or load(name, "_half_rate")
     text = table(summaries, half)
+    lines = []
+    for pair in (("biaxial_2d_dense", "biaxial_2d_loose"), ("triaxial_3d_dense", "triaxial_3d_loose")):
+        ss = [results.get((n, "")) for n in pair]
+        if all(s is not None and "process_start" in s for s in ss):
+            wall = max(s["process_end"] for s in ss) - min(s["process_start"] for s in ss)
+            lines.append(f"Wall time of the pair {pair[0]} + {pair[1]} ({a.jobs} at a time, whole processes "
+                         f"including start-up and compiling): {wall:.0f} s.")
+    if lines:
+        text += "\n\n" + "\n".join(lines)
+        (RESULTS / "pair_times.md").write_text("\n".join(lines) + "\n")
+    elif (RESULTS / "pair_times.md").exists():
+        text += "\n\n" + (RESULTS / "pair_times.md").read_text()
     print(text)
     (RESULTS / "tables.md").write_text(
-        f"Machine: {platform.machine()}, Python {platform.python_version()}.\n\n" + text + "\n")
+        f"Machine: {platform.machine()} ({os.cpu_count()} cores), Python {platform.python_version()}.\n\n"
+        + text + "\n")
 
 
 if __name__ == "__main__":

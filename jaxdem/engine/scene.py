@@ -177,7 +177,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
     setup = NeighborSetup(r_contact, skin, capacity_multiplier, periodic, use_cells)
     f = lambda a: jnp.asarray(a, dtype)
     box_j = f(box)
-    fns = setup.make(space.jax_md_displacement, box_j)
+    fns = setup.make_pair_list(space, box_j, radius)
     nbrs = allocate(fns, f(pos_internal), box_j * alloc_box_factor, periodic)
     cap = nbrs.idx.shape[1]
 

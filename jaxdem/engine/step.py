@@ -40,7 +40,7 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
     Args:
         features: static switches (compile-time).
         space: :class:`jaxdem.space.Space`.
-        neighbor_fns: jax-md ``NeighborListFns`` made by :class:`NeighborSetup`.
+        neighbor_fns: :class:`jaxdem.space.neighbors.PairListFns` made by :class:`NeighborSetup`.
         r_contact, skin: neighbor-list geometry for the rebuild criterion (m).
     """
 

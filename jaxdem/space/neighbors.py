@@ -17,7 +17,13 @@ bit discards the chunk, reallocates (larger capacity, cells sized for a more
 compressed box) and reruns it. jax-md's MALFORMED_BOX bit reads inverted and is
 ignored (boxes are validated when configs load).
 
-Tangential history lives per neighbor slot (OrderedSparse: each pair once, i < j)
+The step works on a :class:`PairList`: jax-md's list (one cutoff for every pair,
+2 R_max + skin) pruned at each rebuild to the pairs closer than R_i + R_j + skin. With
+the paper's 0.4–0.6 mm polydispersity this drops a third of the 3D pairs, and every
+step's cost is proportional to the number of slots. The rebuild bound above holds for
+every pair cutoff R_i + R_j + skin ≤ r_c + skin, so pruning loses nothing.
+
+Tangential history lives per pair slot (OrderedSparse: each pair once, i < j)
 and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
 """
 from __future__ import annotations
@@ -25,10 +31,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax_md import partition
+from jax_md import dataclasses, partition
 
 from jaxdem.physics.vector import safe_norm
 from jaxdem.space.cell import small_inverse
@@ -69,6 +77,96 @@ class NeighborSetup:
             fractional_coordinates=self.periodic,
             disable_cell_list=not self.use_cell_list,
             format=partition.OrderedSparse)
+
+    def make_pair_list(self, space, box, radius) -> "PairListFns":
+        """Functions of the scene's :class:`PairList` (jax-md's list, pruned per pair)."""
+        return PairListFns(self.make(space.jax_md_displacement, box), space.displacement,
+                           np.asarray(radius, float), self.skin, self.capacity_multiplier)
+
+
+@dataclasses.dataclass
+class PairList:
+    """Candidate contact pairs: those closer than R_i + R_j + skin at the last build.
+
+    Attributes:
+        idx: ``(2, capacity)`` int32 pairs (i < j, sorted by i); padding slots hold n.
+        grid: the jax-md OrderedSparse list (global cutoff) the pairs are pruned from.
+        overflow: more pairs than ``capacity`` at the last build (some were dropped).
+
+    It reads like a jax-md ``NeighborList`` where the runner and checkpoints look at
+    one: ``error`` (the grid's error bits, plus overflow of ``idx``), the static
+    allocation fields.
+    """
+
+    idx: jnp.ndarray
+    grid: object
+    overflow: jnp.ndarray
+
+    @property
+    def error(self):
+        return self.grid.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, self.overflow)
+
+    @property
+    def max_occupancy(self):
+        return self.grid.max_occupancy
+
+    @property
+    def cell_list_capacity(self):
+        return self.grid.cell_list_capacity
+
+    @property
+    def cell_size(self):
+        return self.grid.cell_size
+
+    @property
+    def format(self):
+        return self.grid.format
+
+
+class PairListFns:
+    """``allocate``/``update`` of a :class:`PairList`, with jax-md's calling convention.
+
+    The radii are fixed when the scene is built (they never change during a run).
+    """
+
+    def __init__(self, grid_fns, displacement, radius, skin: float, capacity_multiplier: float):
+        self.grid_fns = grid_fns
+        self.displacement = displacement
+        self.radius = radius
+        self.skin = skin
+        self.capacity_multiplier = capacity_multiplier
+
+    def _prune(self, grid_idx, position, box, capacity: int):
+        n = position.shape[0]
+        i, j = grid_idx[0], grid_idx[1]
+        valid = i < n
+        ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+        d = jax.vmap(self.displacement, (0, 0, None))(position[jc], position[ic], box)
+        radius = jnp.asarray(self.radius, position.dtype)
+        reach = radius[ic] + radius[jc] + self.skin
+        keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
+        slot = jnp.where(keep, jnp.cumsum(keep) - 1, capacity)  # slot `capacity` = dropped
+        idx = jnp.full((2, capacity), n, jnp.int32).at[:, slot].set(grid_idx, mode="drop")
+        count = jnp.sum(keep)
+        return idx, count
+
+    def allocate(self, position, box=None, extra_capacity: int = 0) -> PairList:
+        kw = {} if box is None else {"box": box}
+        grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
+        box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
+        _, count = self._prune(grid.idx, position, box_now, 1)
+        n = position.shape[0]
+        capacity = max(1, min(int(int(count) * self.capacity_multiplier) + n * extra_capacity, grid.idx.shape[1]))
+        idx, _ = self._prune(grid.idx, position, box_now, capacity)
+        return PairList(idx, grid, jnp.asarray(False))
+
+    def update(self, position, pairs: PairList, box=None) -> PairList:
+        kw = {} if box is None else {"box": box}
+        grid = self.grid_fns.update(position, pairs.grid, **kw)
+        box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
+        capacity = pairs.idx.shape[1]
+        idx, count = self._prune(grid.idx, position, box_now, capacity)
+        return PairList(idx, grid, count > capacity)
 
 
 def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0):
