@@ -116,7 +116,7 @@ def critical_time_step_of(cfg: dict, scene) -> float:
 
 
 def energy_budget(cfg: dict, scene, steps: int) -> dict:
-    """The energy (J) an explicit scene can hold, by parts; ``ke_limit`` is 1000 x its total.
+    """The energy (J) a scene can hold, by parts; ``ke_limit`` is 1000 x its total.
 
     Without energy input other than gravity (explicit scenes have no moving
     boundaries), the kinetic energy can never exceed the initial kinetic energy, plus
@@ -127,6 +127,12 @@ def energy_budget(cfg: dict, scene, steps: int) -> dict:
     for scenes at rest. A numerical instability (time step beyond the critical one)
     multiplies the energy by orders of magnitude within a few steps, so 1000 x this
     budget separates a blow-up from any physical motion with a wide margin.
+
+    Lab tests (a generated sample in a periodic cell, no gravity) take the budget of the
+    sample at the start (``steps = 0``): the only energy source is then the quasi-static
+    deformation of the cell, and the budget is the elastic scale. 1000 x it is the kinetic
+    energy of every particle moving at about 150 m/s (quartz, Hertz-Mindlin); the shipped
+    lab tests stay below 1e-5 of it (at most ~1e-5 J, in the shear of the dense biaxial test).
     """
     from jaxdem.physics.contact import NormalLaw
     law = NormalLaw(cfg["contact"]["model"])
@@ -206,6 +212,31 @@ def check_resume_config(stored_text: str, cfg: dict, path) -> None:
                               f"(differs in {', '.join(diff)}); only {', '.join(RESUME_MAY_CHANGE)} may change")
 
 
+def check_time_step(cfg: dict, scene):
+    """``(scene, critical time step, warnings)``: the scene gets ``info["critical_dt"]`` (named
+    in the guards' messages); a ``run.dt`` above the critical time step is warned about on
+    stderr (and returned in ``warnings``), not refused."""
+    import sys
+    from dataclasses import replace
+    dt = scene.info["dt"]
+    crit = critical_time_step_of(cfg, scene)
+    scene = replace(scene, info={**scene.info, "critical_dt": crit})
+    notes = []
+    if "dt" in cfg["run"] and dt > crit:
+        notes.append(f"run.dt = {dt:.3e} s exceeds the critical time step {crit:.3e} s ({dt / crit:.3g} x): "
+                     f"the integration may be unstable (the blow-up guards will stop the run if it explodes)")
+        print(f"warning: {notes[-1]}", file=sys.stderr, flush=True)
+    return scene, crit, notes
+
+
+def default_ke_limit(cfg: dict, budget: dict) -> float | None:
+    """``run.ke_limit``, by default :data:`KE_LIMIT_FACTOR` x the :func:`energy_budget`; None when 0 (off)."""
+    ke_limit = cfg["run"].get("ke_limit")
+    if ke_limit is None:
+        return KE_LIMIT_FACTOR * budget["total"]
+    return None if ke_limit == 0 else ke_limit
+
+
 def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict, dict, dict | None, dict]:
     """Run an explicit scene; returns (history, final, trajectory, summary).
 
@@ -223,29 +254,15 @@ def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict,
     ``"complete": false``. A ``run.dt`` above the critical time step is warned about on
     stderr (and in the summary's ``warnings``), not refused.
     """
-    import sys
-    from dataclasses import replace
-
     from jaxdem.engine import run as run_scene
     from jaxdem.engine.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
     from jaxdem.engine.runner import RunInterrupted, SimulationError
-    scene = build_scene(cfg)
+    scene, crit, notes = check_time_step(cfg, build_scene(cfg))
     r = cfg["run"]
     dt = scene.info["dt"]
-    crit = critical_time_step_of(cfg, scene)
-    scene = replace(scene, info={**scene.info, "critical_dt": crit})
-    notes = []
-    if "dt" in r and dt > crit:
-        notes.append(f"run.dt = {dt:.3e} s exceeds the critical time step {crit:.3e} s ({dt / crit:.3g} x): "
-                     f"the integration may be unstable (the blow-up guards will stop the run if it explodes)")
-        print(f"warning: {notes[-1]}", file=sys.stderr, flush=True)
     steps = r["steps"] if "steps" in r else max(1, int(round(r["duration"] / dt)))
     budget = energy_budget(cfg, scene, steps)
-    ke_limit = r.get("ke_limit")
-    if ke_limit is None:
-        ke_limit = KE_LIMIT_FACTOR * budget["total"]
-    elif ke_limit == 0:
-        ke_limit = None
+    ke_limit = default_ke_limit(cfg, budget)
     config_text = dump_toml(cfg)
     snap = None
     if resume is not None:
@@ -310,30 +327,17 @@ def _ke(scene):
     return kinetic_energy(scene.params, scene.state)
 
 
-def _lab_partial(cfg: dict, err) -> tuple:
-    """A partial result of an interrupted/failed lab run: the stage being run, its last good state."""
-    from jaxdem.engine.runner import RunInterrupted
-    s = err.snapshot
-    summary = {"experiment": cfg["experiment"], "dim": cfg["dim"], "n_particles": s.scene.n,
-               "precision": cfg["precision"], "complete": False, "interrupted": isinstance(err, RunInterrupted),
-               "failed": not isinstance(err, RunInterrupted), "error": str(err),
-               "steps_in_stage": s.step - s.origin_step,
-               "note": "lab protocols cannot resume; /history holds only the stage that was running"}
-    for name in ("particle", "quantity"):
-        if getattr(err, name, None) is not None:
-            summary.setdefault("failure", {})[name] = getattr(err, name)
-    return s.history, final_arrays(s.scene), None, summary
-
-
 def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, resume=None,
         checkpoint: str | Path | None = None) -> dict:
     """Run any experiment from a validated config (or a path), write the HDF5, return the summary.
 
     Args:
         out: result file (written atomically); None = nothing written.
-        resume: continue an interrupted explicit run from a checkpoint: a path, or True for
-            the default checkpoint beside ``out`` (``<out>.ckpt.h5``).
-        checkpoint: where an explicit run writes its checkpoints (default ``<out>.ckpt.h5``;
+        resume: continue an interrupted run (explicit scene or lab protocol) from a
+            checkpoint: a path, or True for the default checkpoint beside ``out``
+            (``<out>.ckpt.h5``). It must have been written for this config (only
+            :data:`RESUME_MAY_CHANGE` may differ).
+        checkpoint: where the run writes its checkpoints (default ``<out>.ckpt.h5``;
             removed once the run completes).
 
     SIGINT/SIGTERM during the run stop it at the next chunk boundary: a checkpoint and a
@@ -347,40 +351,35 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
     from jaxdem.engine.runner import RunInterrupted, SimulationError, catch_signals
     if not isinstance(cfg, dict):
         cfg = load_config(cfg, overrides)
-    explicit = cfg["experiment"] == "explicit"
-    ckpt = Path(checkpoint) if checkpoint is not None else (
-        default_checkpoint_path(out) if out is not None and explicit else None)
+    ckpt = Path(checkpoint) if checkpoint is not None else (default_checkpoint_path(out) if out is not None else None)
     if resume is True or resume == "":
         if ckpt is None:
             raise CheckpointError("resume needs a checkpoint path (or an output path to find it beside)")
         resume = ckpt
-    if resume is not None and not explicit:
-        raise CheckpointError(f"only explicit runs can resume; {cfg['experiment']!r} (a lab protocol) cannot")
     if resume is not None and not Path(resume).exists():
         raise CheckpointError(f"checkpoint {resume} does not exist")
     t0 = time.perf_counter()
     with catch_signals():
         try:
-            if explicit:
+            if cfg["experiment"] == "explicit":
                 history, final, traj, summary = run_explicit(cfg, checkpoint_path=ckpt, resume=resume)
                 extra = None
             else:
                 from jaxdem.lab.protocols import run_lab
-                history, final, traj, summary, extra = run_lab(cfg)
-                summary.update({"complete": True, "interrupted": False})
+                history, final, traj, summary, extra = run_lab(cfg, checkpoint_path=ckpt, resume=resume)
         except (RunInterrupted, SimulationError) as err:
             partial = getattr(err, "partial", None)
-            if partial is None and err.snapshot is not None:
-                partial = _lab_partial(cfg, err)
             err.result = None
             if partial is not None:
-                h, f, t, s = partial
+                h, f, t, s = partial[:4]
+                groups = partial[4] if len(partial) > 4 else None  # a lab protocol's fabric
                 s["total_wall_time_s"] = time.perf_counter() - t0
                 s["versions"] = versions()
                 err.partial_summary = s
                 if out is not None:
                     from jaxdem.io.output import write_result
-                    write_result(out, history=h, final=f, config_toml=dump_toml(cfg), summary=s, trajectory=t)
+                    write_result(out, history=h, final=f, config_toml=dump_toml(cfg), summary=s, trajectory=t,
+                                 extra=groups)
                     s["output"] = str(out)
                     err.result = str(out)
             raise

@@ -22,8 +22,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, help="output HDF5 path (default: out/<config name>.h5)")
     r.add_argument("--no-plot", action="store_true", help="do not draw figures after a lab test")
     r.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
-                   help="continue an interrupted explicit run from a checkpoint (default: the one beside --out, "
-                        "<out>.ckpt.h5); the result is bitwise that of an uninterrupted run")
+                   help="continue an interrupted run (explicit scene or lab protocol) from a checkpoint (default: "
+                        "the one beside --out, <out>.ckpt.h5); the result is bitwise that of an uninterrupted run")
     pl = sub.add_parser("plot", help="draw the figures of a result file")
     pl.add_argument("result")
     pl.add_argument("--outdir", default=None)
@@ -68,8 +68,6 @@ def main(argv=None) -> int:
             if err.checkpoint:
                 print(f"checkpoint written to {err.checkpoint}; resume with:\n  {_resume_command(args, out, err.checkpoint)}",
                       file=sys.stderr)
-            else:
-                print("this run cannot be resumed (lab protocols restart from the beginning)", file=sys.stderr)
             if getattr(err, "partial_summary", None) is not None:
                 print(summary_line(err.partial_summary))
             return err.exit_code

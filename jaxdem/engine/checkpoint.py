@@ -14,9 +14,12 @@ A checkpoint holds everything needed to continue a run bitwise identically:
                           run reallocated (positions, box, extra capacity);
 ``/history/*``            the rows recorded so far;
 ``/trajectory/*``         the trajectory frames so far;
+``/extra/*``              the caller's arrays (:attr:`RunSnapshot.arrays`, nested groups),
+                          e.g. a lab protocol's finished stages;
 attrs ``config``          the resolved TOML text of the run;
 attrs ``meta``            JSON: step, records, leaf counts/shapes/dtypes, the neighbor
-                          list's static fields, bookkeeping of the runner.
+                          list's static fields, bookkeeping of the runner, and under
+                          ``"caller"`` the caller's metadata (:attr:`RunSnapshot.meta`).
 
 Loading needs the scene built from the same config (:func:`load_checkpoint`): its
 pytree structures are checked against the stored leaves (number, shapes, dtypes). The
@@ -66,6 +69,10 @@ class RunSnapshot:
         wall_time_s, compile_time_s: accumulated over the sessions so far.
         reason: "periodic", "interrupted" or "failed".
         stopped: the stop predicate held.
+        meta: the caller's JSON-able metadata, kept in the checkpoint and restored
+            (a lab protocol: the running stage, the finished stages' summaries, ...).
+        arrays: the caller's arrays, a nested dict of numpy arrays, kept and restored
+            likewise (a lab protocol: the running stage's goal, the finished stages' rows, ...).
     """
 
     scene: object
@@ -82,6 +89,7 @@ class RunSnapshot:
     reason: str = "periodic"
     stopped: bool = False
     meta: dict = field(default_factory=dict)
+    arrays: dict = field(default_factory=dict)
 
     @property
     def step(self) -> int:
@@ -133,7 +141,7 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
         "stopped": snap.stopped, "alloc_box_factor": float(scene.alloc_box_factor),
         "state_leaves": _describe(state_leaves), "params_leaves": _describe(param_leaves),
         "neighbors": _static_neighbor_fields(scene.state.neighbors), "n_particles": scene.n,
-        **snap.meta,
+        "caller": snap.meta,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp(path)
@@ -156,6 +164,8 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
             _write_group(h5, "history", snap.history or {})
             if snap.trajectory:
                 _write_group(h5, "trajectory", snap.trajectory)
+            if snap.arrays:
+                _write_group(h5, "extra", snap.arrays)
             h5.flush()
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -172,9 +182,14 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
     return path
 
 
+def _read_group(group) -> dict:
+    """A group as a nested dict of numpy arrays (the inverse of ``_write_group``)."""
+    return {k: _read_group(v) if isinstance(v, h5py.Group) else np.asarray(v[()]) for k, v in group.items()}
+
+
 def read_checkpoint(path: str | Path) -> dict:
     """The raw contents: ``{"meta", "config", "state": [arrays], "params": [arrays],
-    "neighbor_alloc": dict | None, "history": dict, "trajectory": dict | None}``."""
+    "neighbor_alloc": dict | None, "history": dict, "trajectory": dict | None, "extra": dict}``."""
     path = Path(path)
     try:
         h5 = h5py.File(path, "r")
@@ -200,6 +215,7 @@ def read_checkpoint(path: str | Path) -> dict:
         out["history"] = {k: np.asarray(v[()]) for k, v in h5["history"].items()} if "history" in h5 else {}
         out["trajectory"] = ({k: np.asarray(v[()]) for k, v in h5["trajectory"].items()}
                              if "trajectory" in h5 else None)
+        out["extra"] = _read_group(h5["extra"]) if "extra" in h5 else {}
     return out
 
 
@@ -259,4 +275,5 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
                        steps=int(meta["steps"]), record_every=int(meta["record_every"]),
                        trajectory_every=int(meta["trajectory_every"]), reallocations=int(meta["reallocations"]),
                        wall_time_s=float(meta["wall_time_s"]), compile_time_s=float(meta["compile_time_s"]),
-                       reason=meta["reason"], stopped=bool(meta["stopped"]), meta={})
+                       reason=meta["reason"], stopped=bool(meta["stopped"]), meta=meta.get("caller", {}),
+                       arrays=data.get("extra", {}))

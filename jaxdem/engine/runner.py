@@ -449,7 +449,7 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
     if resume is None:
         origin = int(state.step)
     session_start = int(state.step)
-    done = False
+    done = resume is not None and resume.stopped  # a snapshot taken as the stop predicate held: nothing left
     t0 = _time.perf_counter()
     bar = None
     if progress:

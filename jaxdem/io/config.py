@@ -364,7 +364,7 @@ RUN = Section(
         "chunk_steps": F("int", "Steps per compiled chunk between host interactions.", default=2000, range=">= 1"),
         "progress": F("bool", "Show a progress bar.", default=True),
         "checkpoint_every": F("int", "Steps between checkpoints (0 = off).", default=0, range=">= 0"),
-        "ke_limit": F("float", "Kinetic energy (J) above which an explicit run stops as unstable; default "
+        "ke_limit": F("float", "Kinetic energy (J) above which a run (explicit or lab) stops as unstable; default "
                       "1000 x the energy the scene can hold (initial kinetic + elastic + gravity work + an "
                       "elastic scale); 0 = no limit.", range=">= 0"),
     },

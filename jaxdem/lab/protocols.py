@@ -22,9 +22,17 @@ Stage kinds (reference paper §3–§4):
 Every stage records the history of :mod:`jaxdem.engine.record` plus the stage
 index; strains are engineering strains measured from the start of each stage,
 compression positive.
+
+A protocol can be checkpointed and resumed like an explicit run: each checkpoint
+of the running stage (:mod:`jaxdem.engine.checkpoint`) also carries the protocol's
+bookkeeping (:meth:`Protocol.bookkeeping`: the stage and its ``Goal``, the rows of
+the finished stages, their boxes, the fabric roses, the isotropic stress, the step
+count), and :meth:`Protocol.run_all` with ``resume`` continues from it; the result
+is bitwise that of the uninterrupted protocol.
 """
 from __future__ import annotations
 
+import dataclasses as std_dataclasses
 import math
 import time
 
@@ -123,13 +131,28 @@ def build_lab_scene(cfg: dict):
 
 
 class Protocol:
-    """Runs the stages of a lab config on one scene and collects the history."""
+    """Runs the stages of a lab config on one scene and collects the history.
 
-    def __init__(self, cfg: dict, scene=None, progress: bool | None = None):
+    Args:
+        ke_limit: kinetic energy (J) at which a stage stops as unstable (None = no limit).
+        checkpoint_every: steps between periodic checkpoints (0 = off).
+        on_checkpoint: receives every checkpoint (:class:`~jaxdem.engine.checkpoint.RunSnapshot`
+            of the running stage, with :meth:`bookkeeping` as its ``meta``/``arrays``):
+            periodic ones, the last completed chunk of an interrupted run and the last
+            good state before a guard fires.
+    """
+
+    def __init__(self, cfg: dict, scene=None, progress: bool | None = None, *, ke_limit: float | None = None,
+                 checkpoint_every: int = 0, on_checkpoint=None):
+        self.started = time.perf_counter()
+        self.prior_wall_time_s = 0.0
         self.cfg = cfg
         self.scene = scene if scene is not None else build_lab_scene(cfg)
         self.dim = cfg["dim"]
         self.progress = cfg["run"]["progress"] if progress is None else progress
+        self.ke_limit = ke_limit
+        self.checkpoint_every = checkpoint_every
+        self.on_checkpoint = on_checkpoint
         r = np.asarray(self.scene.params.radius)
         self.solids = float(np.sum(np.pi * r**2) if self.dim == 2 else np.sum(4 / 3 * np.pi * r**3))
         self.rows: list[dict] = []
@@ -138,6 +161,13 @@ class Protocol:
         self.roses: dict = {}
         self.iso_stress = None
         self.steps = 0
+        features, space = self.scene.features, self.scene.space
+        self._evaluate = jax.jit(lambda p, st: evaluate(features, space, p, st))
+
+    @property
+    def wall_time_s(self) -> float:
+        """Wall time of the protocol so far, over all its sessions (resumes)."""
+        return self.prior_wall_time_s + time.perf_counter() - self.started
 
     # ----------------------------------------------------------------- helpers
     def _dtype(self):
@@ -157,8 +187,7 @@ class Protocol:
                     f(stress_tol), f(ufi_tol), f(mask), f(axial_strain), self.scene.state.box, f(self.solids))
 
     def current_stress(self):
-        c = jax.jit(lambda p, s: evaluate(self.scene.features, self.scene.space, p, s))(self.scene.params,
-                                                                                        self.scene.state)
+        c = self._evaluate(self.scene.params, self.scene.state)
         from jaxdem.engine.step import cell_stress
         return np.asarray(cell_stress(self.scene.features, self.scene.params, self.scene.state, c)), c
 
@@ -169,18 +198,9 @@ class Protocol:
         self.roses[name] = {"edges": edges, "density": density}
 
     # ----------------------------------------------------------------- stages
-    def run_stage(self, index: int, st: dict):
+    def _targets(self, index: int, st: dict):
+        """(servo Control, Goal) of stage ``index`` from the current state."""
         kind = st["kind"]
-        run_cfg = self.cfg["run"]
-        record_every = st.get("record_every", run_cfg["record_every"])
-        max_steps = st.get("max_steps", 2_000_000)
-        if "friction" in st:
-            self.scene = _with_friction(self.scene, st["friction"])
-        if "damping" in st:
-            self.scene = _with_params(self.scene, damping=jnp.asarray(st["damping"], self._dtype()))
-        if kind == "set_friction":
-            self.stage_info.append({"index": index, "kind": kind, "steps": 0})
-            return
         rate = st.get("strain_rate", self.cfg["servo"]["max_strain_rate"])
         ufi_tol = st.get("unbalanced_force_tol", 0.01)
         axis = st.get("axis", 0)
@@ -213,17 +233,41 @@ class Protocol:
                 goal = self._goal(GOAL_UNLOADED, axis=axis)
         else:  # pragma: no cover - validated by the config schema
             raise ValueError(f"unknown stage kind {kind!r}")
-        self.scene = _with_params(self.scene, control=control)
-        box0 = np.asarray(self.scene.state.box).T
-        self.stage_box0[index] = box0
+        return control, goal
+
+    def run_stage(self, index: int, st: dict, resume=None):
+        """Run stage ``index``; with ``resume`` (a snapshot taken in this stage, see
+        :meth:`restore`) continue it from there: its params (servo, friction, damping)
+        and ``Goal`` are the snapshot's."""
+        kind = st["kind"]
+        run_cfg = self.cfg["run"]
+        record_every = st.get("record_every", run_cfg["record_every"])
+        max_steps = st.get("max_steps", 2_000_000)
+        if resume is None:
+            if "friction" in st:
+                self.scene = _with_friction(self.scene, st["friction"])
+            if "damping" in st:
+                self.scene = _with_params(self.scene, damping=jnp.asarray(st["damping"], self._dtype()))
+            if kind == "set_friction":
+                self.stage_info.append({"index": index, "kind": kind, "steps": 0})
+                return
+            control, goal = self._targets(index, st)
+            self.scene = _with_params(self.scene, control=control)
+            self.stage_box0[index] = np.asarray(self.scene.state.box).T
+        else:
+            goal = Goal(**{name: jnp.asarray(a) for name, a in resume.arrays["goal"].items()})
+
+        def on_checkpoint(snap):
+            snap.meta, snap.arrays = self.bookkeeping(index, goal)
+            if self.on_checkpoint is not None:
+                self.on_checkpoint(snap)
+
         out = run(self.scene, max_steps, record_every, chunk_steps=run_cfg["chunk_steps"], progress=self.progress,
-                  stop=(stage_done, goal), label=f"stage {index} {kind}")
+                  stop=(stage_done, goal), label=f"stage {index} {kind}", ke_limit=self.ke_limit,
+                  checkpoint_every=self.checkpoint_every, on_checkpoint=on_checkpoint, resume=resume)
         self.scene = out.scene
         self.steps += out.steps
-        h = out.history
-        h["stage"] = np.full(len(h["step"]), index, np.int32)
-        h["strain"] = _strains(h["box"], box0)
-        self.rows.append(h)
+        self.rows.append(self._stage_rows(index, out.history))
         if kind == "compaction" and "target_stress" in st:
             self.iso_stress = st["target_stress"]
         info = {"index": index, "kind": kind, "steps": out.steps, "wall_time_s": out.wall_time_s,
@@ -233,13 +277,25 @@ class Protocol:
             info["warning"] = f"stage ended at max_steps={max_steps} before its goal"
         self.stage_info.append(info)
 
-    def run_all(self):
+    def _stage_rows(self, index: int, h: dict) -> dict:
+        """The runner's rows of stage ``index`` with the stage index and the strain since its start."""
+        h = dict(h)
+        h["stage"] = np.full(len(h["step"]), index, np.int32)
+        h["strain"] = _strains(h["box"], self.stage_box0[index])
+        return h
+
+    def run_all(self, resume=None):
+        """Run every stage; with ``resume`` (a checkpoint's snapshot, see :meth:`restore`)
+        the rest of the protocol from it."""
         stages = self.cfg["stages"]
         kinds = [s["kind"] for s in stages]
-        for k, st in enumerate(stages):
-            if st["kind"] == "shear":
+        first = 0 if resume is None else self.restore(resume)
+        for k in range(first, len(stages)):
+            st = stages[k]
+            continued = resume if k == first else None
+            if st["kind"] == "shear" and continued is None:
                 self.rose("after_compaction")
-            self.run_stage(k, st)
+            self.run_stage(k, st, continued)
             if st["kind"] == "shear":
                 self.rose("end_of_loading")
             if st["kind"] == "unload":
@@ -248,10 +304,40 @@ class Protocol:
             self.rose("final")
         return self
 
+    # ----------------------------------------------------------------- checkpoints
+    def bookkeeping(self, stage: int, goal: Goal) -> tuple[dict, dict]:
+        """``(meta, arrays)`` of a checkpoint taken in ``stage``: what :meth:`restore`
+        needs, besides the scene and the stage's rows so far, to continue the protocol."""
+        meta = {"protocol": self.cfg["experiment"], "stage": int(stage), "stage_info": self.stage_info,
+                "iso_stress": self.iso_stress, "steps": int(self.steps), "wall_time_s": self.wall_time_s}
+        arrays = {"goal": {f.name: np.asarray(getattr(goal, f.name)) for f in std_dataclasses.fields(goal)},
+                  "rows": {f"{k:03d}": rows for k, rows in enumerate(self.rows)},
+                  "stage_box0": {f"{k:03d}": box for k, box in self.stage_box0.items()},
+                  "roses": self.roses}
+        return meta, arrays
+
+    def restore(self, snap) -> int:
+        """Take over the scene and bookkeeping of a checkpoint's snapshot (written through
+        ``on_checkpoint``); returns the stage it was taken in."""
+        meta, arrays = snap.meta, snap.arrays
+        self.scene = snap.scene
+        self.stage_info = list(meta["stage_info"])
+        self.iso_stress = meta["iso_stress"]
+        self.steps = int(meta["steps"])
+        self.prior_wall_time_s = float(meta["wall_time_s"])
+        self.rows = [arrays["rows"][k] for k in sorted(arrays.get("rows", {}))]
+        self.stage_box0 = {int(k): box for k, box in arrays.get("stage_box0", {}).items()}
+        self.roses = dict(arrays.get("roses", {}))
+        return int(meta["stage"])
+
     # ----------------------------------------------------------------- results
-    def history(self) -> dict:
-        names = set.intersection(*(set(r) for r in self.rows))
-        h = {k: np.concatenate([r[k] for r in self.rows]) for k in sorted(names)}
+    def history(self, rows: list[dict] | None = None) -> dict:
+        """``/history`` of the finished stages (or of ``rows``); empty without any record."""
+        rows = self.rows if rows is None else rows
+        if not rows:
+            return {}
+        names = set.intersection(*(set(r) for r in rows))
+        h = {k: np.concatenate([r[k] for r in rows]) for k in sorted(names)}
         h["void_ratio"] = (np.abs(np.linalg.det(h["box"])) - self.solids) / self.solids
         # volumetric strain of each stage from its start, -ΔV/V0 (contraction positive)
         vol = np.abs(np.linalg.det(h["box"]))
@@ -315,15 +401,94 @@ class Protocol:
         return s
 
 
-def run_lab(cfg: dict):
-    """Run a biaxial/triaxial config; returns (history, final, trajectory, summary, extra groups)."""
+def run_lab(cfg: dict, *, checkpoint_path=None, resume=None):
+    """Run a biaxial/triaxial config; returns (history, final, trajectory, summary, extra groups).
+
+    Args:
+        checkpoint_path: where checkpoints go (every ``run.checkpoint_every`` steps, on an
+            interruption, and the last good state when a guard fires); None = nowhere.
+        resume: a checkpoint file of this config to continue from (the result is bitwise
+            that of the uninterrupted protocol).
+
+    Guards as in explicit runs: NaN/inf and a kinetic energy above ``run.ke_limit``
+    (default :data:`jaxdem.api.KE_LIMIT_FACTOR` x :func:`jaxdem.api.energy_budget` of
+    the generated sample; 0 = off) raise :class:`jaxdem.engine.SimulationError`; an
+    interruption raises :class:`jaxdem.engine.runner.RunInterrupted`. Both carry
+    ``partial``: the (history, final, trajectory, summary, extra) of the last good
+    state, the finished stages and the records of the running one, summary
+    ``"complete": false``.
+
+    Raises:
+        CheckpointError: ``resume`` is unreadable, not a lab protocol's checkpoint, or
+            was written for a different config.
+    """
+    from jaxdem.api import check_resume_config, check_time_step, default_ke_limit, energy_budget
+    from jaxdem.engine.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+    from jaxdem.engine.runner import RunInterrupted, SimulationError
+    from jaxdem.io.config import dump_toml
+    data = None
+    if resume is not None:
+        data = read_checkpoint(resume)
+        check_resume_config(data["config"], cfg, resume)
+        if "protocol" not in data["meta"].get("caller", {}):
+            raise CheckpointError(f"cannot resume from {resume}: it is not the checkpoint of a lab protocol")
+    scene, crit, notes = check_time_step(cfg, build_lab_scene(cfg))
+    # no energy source but the quasi-static deformation of the cell: the budget of the sample at the start
+    budget = energy_budget(cfg, scene, 0)
+    ke_limit = default_ke_limit(cfg, budget)
+    on_checkpoint = None
+    if checkpoint_path is not None:
+        config_text = dump_toml(cfg)
+
+        def on_checkpoint(snap):
+            save_checkpoint(checkpoint_path, snap, config_text)
+
+    proto = Protocol(cfg, scene, ke_limit=ke_limit, checkpoint_every=cfg["run"]["checkpoint_every"],
+                     on_checkpoint=on_checkpoint)
+    snap = load_checkpoint(resume, scene, data) if data is not None else None
+    base = {"critical_dt_s": crit, "ke_limit_j": ke_limit, "energy_budget_j": budget["total"]}
+    if notes:
+        base["warnings"] = notes
+    if snap is not None:
+        base["resumed_from_step"] = snap.step
+    start_step = snap.step if snap is not None else int(scene.state.step)
+    try:
+        proto.run_all(resume=snap)
+    except (RunInterrupted, SimulationError) as err:
+        if err.snapshot is not None:
+            if checkpoint_path is not None:
+                err.checkpoint = str(checkpoint_path)
+            err.partial = _lab_result(proto, base, start_step, err.snapshot, err)
+        raise
+    return _lab_result(proto, base, start_step)
+
+
+def _lab_result(proto: Protocol, base: dict, start_step: int, snap=None, err=None):
+    """(history, final, trajectory, summary, extra) of the protocol; with ``snap`` (the
+    last good state of the stage that was stopped by ``err``) of the run so far, the
+    finished stages plus the records of that stage (summary ``"complete": false``)."""
     from jaxdem.api import final_arrays
-    t0 = time.perf_counter()
-    proto = Protocol(cfg).run_all()
-    h = proto.history()
-    summary = proto.summary(h)
-    wall = time.perf_counter() - t0
-    summary["wall_time_s"] = wall
-    summary["particle_steps_per_s"] = proto.scene.n * proto.steps / wall
+    from jaxdem.engine.runner import RunInterrupted
+    rows, scene, steps = list(proto.rows), proto.scene, proto.steps
+    if snap is not None:
+        scene = snap.scene
+        steps += snap.step - snap.origin_step
+        if snap.history:
+            rows.append(proto._stage_rows(snap.meta["stage"], snap.history))
+    h = proto.history(rows)
+    summary = {**proto.summary(h), **base, "steps": steps}
+    session_wall = time.perf_counter() - proto.started
+    summary["wall_time_s"] = proto.wall_time_s
+    summary["particle_steps_per_s"] = scene.n * (int(scene.state.step) - start_step) / session_wall
+    if snap is None:
+        summary.update({"complete": True, "interrupted": False})
+    else:
+        interrupted = isinstance(err, RunInterrupted)
+        summary.update({"complete": False, "interrupted": interrupted, "failed": not interrupted, "error": str(err),
+                        "checkpoint": err.checkpoint, "running_stage": snap.meta["stage"],
+                        "steps_in_stage": snap.step - snap.origin_step})
+        if not interrupted:
+            summary["failure"] = {"step": err.step, "particle": err.particle, "quantity": err.quantity,
+                                  "value": err.value}
     extra = {"fabric": {f"rose_{k}_{part}": v[part] for k, v in proto.roses.items() for part in ("edges", "density")}}
-    return h, final_arrays(proto.scene), None, summary, extra
+    return h, final_arrays(scene), None, summary, extra
