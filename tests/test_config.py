@@ -706,3 +706,53 @@ def test_mutations_raise_only_config_error(data):
         assert isinstance(cfg, dict)
         text = dump_toml(cfg)
         assert validate_config(tomllib.loads(text)) == cfg
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_rejected_configs_exit_2_through_the_cli_and_write_nothing(data):
+    """The user's path: a malformed TOML file given to ``jaxdem run`` exits 2 with one
+    line naming the key, and creates no output file (nor its checkpoint)."""
+    import contextlib
+    import io
+    import tempfile
+
+    import tomli_w
+
+    from jaxdem.cli import main
+    raw = data.draw(st.sampled_from(_BASES))()
+    for _ in range(data.draw(st.integers(1, 3))):
+        _mutate(data, raw)
+    try:
+        text = tomli_w.dumps(raw)
+    except (TypeError, ValueError):
+        return  # not representable in TOML (None, NaN keys, ...): a user cannot write it
+    try:
+        validate_config(tomllib.loads(text))
+    except ConfigError as e:
+        key = e.key
+    else:
+        return  # a valid config would run a simulation: not this test's business
+    with tempfile.TemporaryDirectory() as d:
+        path, out = Path(d) / "c.toml", Path(d) / "out" / "r.h5"
+        path.write_text(text)
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            rc = main(["run", str(path), "--out", str(out)])
+        assert rc == 2
+        message = err.getvalue().strip()
+        assert key in message and "\n" not in message
+        assert not out.parent.exists() or not any(out.parent.iterdir())
+
+
+@pytest.mark.parametrize("dim, e, ok", [(2, 0.05, False), (2, 0.2, True), (3, 0.17, False), (3, 0.64, True),
+                                        (3, 2.5, False)])
+def test_void_ratio_targets_must_be_geometrically_possible(dim, e, ok):
+    raw = sample_2d() if dim == 2 else sample_3d()
+    raw["sample"]["solid_fraction"] = 0.3  # gas at e = 2.33
+    raw["stages"] = [{"kind": "compaction", "target_void_ratio": e}]
+    if ok:
+        assert validate_config(raw)["stages"][0]["target_void_ratio"] == e
+    else:
+        with pytest.raises(ConfigError, match=r"stages\[0\]\.target_void_ratio"):
+            validate_config(raw)

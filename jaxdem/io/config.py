@@ -887,8 +887,35 @@ def validate_config(raw: Mapping[str, Any], base_dir: Path | str | None = None) 
     out["neighbors"] = _check_table(raw.get("neighbors", {}), NEIGHBORS, "neighbors", dim)
     out["servo"] = _check_table(raw.get("servo", {}), SERVO, "servo", dim)
     out["stages"] = _stages(raw.get("stages"), dim)
+    _check_void_ratio_targets(out)
     out["output"] = _check_table(raw.get("output", {}), OUTPUT, "output", dim)
     return out
+
+
+#: Densest packings of equal discs (hexagonal, π/√12) and spheres (fcc, π/√18): no
+#: compaction of a (near-)monodisperse sample gets below these void ratios, and random
+#: packings stop well above them. Polydispersity allows somewhat denser packings, so a
+#: target is rejected only below half the monodisperse limit.
+_DENSEST_SOLID_FRACTION = {2: math.pi / math.sqrt(12.0), 3: math.pi / math.sqrt(18.0)}
+
+
+def _check_void_ratio_targets(out: dict) -> None:
+    """Compaction targets must be reachable: below the gas's void ratio, above a packing bound."""
+    dim = out["dim"]
+    e_min = 0.5 * (1.0 / _DENSEST_SOLID_FRACTION[dim] - 1.0)
+    e_start = 1.0 / out["sample"]["solid_fraction"] - 1.0 if "sample" in out else None
+    for k, st in enumerate(out["stages"]):
+        if "target_void_ratio" not in st:
+            continue
+        e = st["target_void_ratio"]
+        key = f"stages[{k}].target_void_ratio"
+        if e < e_min:
+            raise ConfigError(key, f"must be at least {e_min:.3f}: no {dim}D sphere packing is that dense "
+                                   f"(the densest monodisperse one has e = {2 * e_min:.3f})", e)
+        if e_start is not None and k == 0 and e >= e_start:
+            raise ConfigError(key, f"must be below the void ratio of the initial gas, {e_start:.3f} "
+                                   f"(sample.solid_fraction = {out['sample']['solid_fraction']}), for a "
+                                   f"compaction", e)
 
 
 _SEGMENT = re.compile(r"^([^\[\]]+)((?:\[\d+\])*)$")
