@@ -28,6 +28,7 @@ and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
 """
 from __future__ import annotations
 
+import dataclasses as std_dataclasses
 import math
 from dataclasses import dataclass
 
@@ -123,6 +124,23 @@ class PairList:
         return self.grid.format
 
 
+class _ValueArray(np.ndarray):
+    """A numpy array that compares and hashes by value (usable as static pytree metadata)."""
+
+    def __new__(cls, a):
+        return np.asarray(a).view(cls)
+
+    def __eq__(self, other):
+        return isinstance(other, np.ndarray) and self.shape == other.shape and bool(
+            np.array_equal(np.asarray(self), np.asarray(other)))
+
+    def __ne__(self, other):
+        return not self.__eq__(other)
+
+    def __hash__(self):
+        return hash((self.shape, np.asarray(self).tobytes()))
+
+
 class PairListFns:
     """``allocate``/``update`` of a :class:`PairList`, with jax-md's calling convention.
 
@@ -153,6 +171,11 @@ class PairListFns:
     def allocate(self, position, box=None, extra_capacity: int = 0) -> PairList:
         kw = {} if box is None else {"box": box}
         grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
+        if grid.cell_size is not None:
+            # jax-md keeps the cell size, static metadata of the list, as a jax array; jax then
+            # cannot compare the tree structures of two scenes with equal shapes in one process
+            # (a parameter sweep): "exception raised while checking equality of metadata fields".
+            grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
         _, count = self._prune(grid.idx, position, box_now, 1)
         n = position.shape[0]

@@ -1,0 +1,290 @@
+"""A feature a scene does not use is absent from its compiled step (``Features`` switches).
+
+Each check traces the pure step ``scene.step_fn()`` with ``jax.make_jaxpr`` (no XLA
+compile: the whole file runs in seconds) on a tiny periodic scene that has every
+feature's parameters set (friction, restitution < 1, global and local damping,
+gravity, five walls, a stress servo), and compares the feature compiled in with the
+same scene where only that feature is switched off (``scene.with_features``).
+
+The criterion is dependence, computed by a dead-code analysis of the jaxpr
+(:func:`live_inputs`): an input leaf is *live* if some output of the step depends on
+it. A switch that really compiles its code out leaves the leaves only that code reads
+dead (e.g. ``params.gravity`` with gravity off); a state field that code alone updates
+comes out as the very input variable (e.g. the angular velocity with rotation off).
+In every test the same criterion is applied to the scene with the feature on and must
+find the dependence there, so each test can fail; the equation count (sub-jaxprs
+included) must also drop strictly. Where the feature has a characteristic operation it
+is counted too (torque scatter-adds, the dashpot's √(m* k), arrays shaped by the walls).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+from jax.extend import core as jcore
+
+from jaxdem.engine import Material, Wall, make_scene
+from jaxdem.physics.contact import NormalLaw
+
+N_WALLS = 5  # an unusual count, so that arrays shaped (n, W, ...) cannot be mistaken for others
+
+
+# ----------------------------------------------------------------------------- jaxpr analysis
+
+def _is_var(v) -> bool:
+    return isinstance(v, jcore.Var) and not isinstance(v, jcore.DropVar)
+
+
+def live_inputs(jaxpr, live_out) -> list[bool]:
+    """Which inputs of ``jaxpr`` the outputs flagged in ``live_out`` depend on.
+
+    Backward liveness over the equations. Calls (``jit``/``pjit``) and ``cond`` are
+    analysed inside (a ``cond`` operand is live if any branch needs it); any other
+    equation with sub-jaxprs (``scan``, ``while``, custom derivatives) conservatively
+    needs all its inputs. Equations with effects are kept.
+    """
+    live = {v for v, keep in zip(jaxpr.outvars, live_out) if keep and _is_var(v)}
+    for eqn in reversed(jaxpr.eqns):
+        outs = [_is_var(v) and v in live for v in eqn.outvars]
+        if not any(outs) and not eqn.effects:
+            continue
+        name = eqn.primitive.name
+        if name in ("jit", "pjit") and "jaxpr" in eqn.params:
+            used = live_inputs(eqn.params["jaxpr"].jaxpr, outs)
+        elif name == "cond":
+            per_branch = [live_inputs(b.jaxpr, outs) for b in eqn.params["branches"]]
+            used = [True] + [any(u) for u in zip(*per_branch)]
+        else:
+            used = [True] * len(eqn.invars)
+        for v, u in zip(eqn.invars, used):
+            if u and _is_var(v):
+                live.add(v)
+    return [_is_var(v) and v in live for v in jaxpr.invars]
+
+
+def _count(jaxpr, counts: dict) -> dict:
+    for eqn in jaxpr.eqns:
+        counts[eqn.primitive.name] = counts.get(eqn.primitive.name, 0) + 1
+        for sub in jcore.jaxprs_in_params(eqn.params):
+            _count(sub, counts)
+    return counts
+
+
+def _shapes(jaxpr, out: set) -> set:
+    for eqn in jaxpr.eqns:
+        for v in eqn.outvars:
+            out.add(tuple(getattr(v.aval, "shape", ())))
+        for sub in jcore.jaxprs_in_params(eqn.params):
+            _shapes(sub, out)
+    return out
+
+
+class Traced:
+    """The step of a scene as a jaxpr, with its inputs/outputs as (params, state) pytrees."""
+
+    def __init__(self, scene):
+        closed = jax.make_jaxpr(scene.step_fn())(scene.params, scene.state)
+        jaxpr = closed.jaxpr
+        tree = jax.tree_util.tree_structure((scene.params, scene.state))
+        self.live_params, self.live_state = jax.tree_util.tree_unflatten(
+            tree, live_inputs(jaxpr, [True] * len(jaxpr.outvars)))
+        self.in_params, self.in_state = jax.tree_util.tree_unflatten(tree, jaxpr.invars)
+        self.out_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(scene.state), jaxpr.outvars)
+        self.counts = _count(jaxpr, {})
+        self.n_eqns = sum(self.counts.values())
+        self.shapes = _shapes(jaxpr, set())
+
+    def live(self, path: str) -> bool:
+        """Whether any output depends on the leaf (or on any leaf under) ``params.x.y`` / ``state.x``."""
+        root, *names = path.split(".")
+        node = self.live_params if root == "params" else self.live_state
+        for name in names:
+            node = getattr(node, name)
+        return any(jax.tree_util.tree_leaves(node))
+
+    def passthrough(self, field: str) -> bool:
+        """The step returns the input ``state.<field>`` unchanged (the very same variable)."""
+        return getattr(self.out_state, field) is getattr(self.in_state, field)
+
+    def count(self, *prefixes: str) -> int:
+        return sum(c for k, c in self.counts.items() if k.startswith(prefixes))
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def full_scene(dim: int):
+    """2^dim spheres on a periodic lattice with every feature on and its parameters set."""
+    k, d = 2, 1.0e-3
+    a = d * (1.0 - 1.0e-3)
+    grid = np.stack(np.meshgrid(*([np.arange(k)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    position = (grid + 0.5) * a
+    n = len(position)
+    side = k * a
+    walls = []
+    for w in range(N_WALLS):  # planes outside the cell: their code runs, they touch nothing
+        axis = w % dim
+        sign = 1.0 if w % 2 == 0 else -1.0
+        point = np.zeros(dim)
+        point[axis] = -side if sign > 0 else 2.0 * side
+        normal = np.zeros(dim)
+        normal[axis] = sign
+        walls.append(Wall(tuple(point), tuple(normal)))
+    gravity = [0.0] * (dim - 1) + [-9.81]
+    mats = {"glass": Material(4.8e10, 0.2, 2800.0, friction=0.5, restitution=0.8)}
+    scene = make_scene(dim=dim, position=position, radius=np.full(n, 0.5 * d), species=np.zeros(n, np.int32),
+                       materials=mats, species_names=["glass"], box_rows=np.eye(dim) * side, walls=walls,
+                       damping=10.0, local_damping=0.1, gravity=gravity, deforming=True, linear_stiffness=1.0e6)
+    f = scene.features
+    assert (f.rotation and f.tangential and f.normal_damping and f.gravity and f.deforming and f.global_damping
+            and f.local_damping and f.n_walls == N_WALLS and f.law is NormalLaw.HERTZ), f
+    return scene
+
+
+@pytest.fixture(scope="module", params=[2, 3], ids=["2d", "3d"])
+def traced(request):
+    """(scene, traced step with every feature on, cache of traced variants)."""
+    scene = full_scene(request.param)
+    cache = {}
+
+    def variant(**changes):
+        key = tuple(sorted((k, str(v)) for k, v in changes.items()))
+        if key not in cache:
+            cache[key] = Traced(scene.with_features(**changes) if changes else scene)
+        return cache[key]
+
+    return scene, variant
+
+
+def _fewer_eqns(off: Traced, on: Traced):
+    assert off.n_eqns < on.n_eqns, f"switching the feature off did not remove code ({off.n_eqns} vs {on.n_eqns})"
+
+
+# ----------------------------------------------------------------------------- the analysis itself
+
+
+def test_liveness_analysis_on_known_functions():
+    """The criterion sees a dependence through jit and cond, and no phantom one."""
+    inner = jax.jit(lambda u, w: u * 2.0)  # w unused inside the call
+
+    def f(a, b, c, d, e):
+        y = lax.cond(a.sum() > 0, lambda t: t[0] + 1.0, lambda t: t[0] * t[1], (b, c))  # c: one branch only
+        unused = jnp.sin(d) * 3.0  # computed, not returned
+        del unused
+        return y + inner(a, e), d
+
+    x = jnp.ones(3)
+    closed = jax.make_jaxpr(f)(x, x, x, x, x)
+    live = live_inputs(closed.jaxpr, [True, False])  # d is only returned as the second output
+    assert live == [True, True, True, False, False]
+    assert live_inputs(closed.jaxpr, [True, True]) == [True, True, True, True, False]
+
+
+# ----------------------------------------------------------------------------- one test per switch
+
+
+def test_rotation_off(traced):
+    _, v = traced
+    on, off = v(), v(rotation=False)
+    assert on.live("params.inv_inertia") and not on.passthrough("angular_velocity")
+    assert not off.live("params.inv_inertia"), "rotation off still reads the moments of inertia"
+    assert off.passthrough("angular_velocity"), "rotation off still updates angular velocities"
+    assert off.count("scatter") < on.count("scatter"), "torque scatter still present"
+    _fewer_eqns(off, on)
+
+
+def test_tangential_off(traced):
+    _, v = traced
+    on, off = v(), v(tangential=False)
+    for leaf in ("state.pair_history", "state.wall_history", "params.pairs.friction", "params.pairs.stiffness_ratio",
+                 "params.walls.friction", "params.walls.stiffness_ratio"):
+        assert on.live(leaf), leaf
+        assert not off.live(leaf), f"tangential off: the step still depends on {leaf}"
+    _fewer_eqns(off, on)
+
+
+def test_normal_damping_off(traced):
+    _, v = traced
+    on, off = v(), v(normal_damping=False)
+    for leaf in ("params.pairs.damping", "params.walls.damping"):
+        assert on.live(leaf), leaf
+        assert not off.live(leaf), f"dashpot off: the step still depends on {leaf}"
+    # the dashpot's sqrt(m* k), pairs and walls
+    assert off.count("sqrt") <= on.count("sqrt") - 2, (off.count("sqrt"), on.count("sqrt"))
+    _fewer_eqns(off, on)
+
+
+def test_walls_off(traced):
+    scene, v = traced
+    on, off = v(), v(n_walls=0)
+    n = scene.n
+    wall_shaped = {s for s in on.shapes if len(s) >= 2 and s[:2] == (n, N_WALLS)}
+    assert wall_shaped, "the scene with walls has no (n, W) arrays: the check is void"
+    for leaf in ("params.wall_point", "params.wall_normal", "params.walls"):
+        assert on.live(leaf), leaf
+        assert not off.live(leaf), f"walls off: the step still depends on {leaf}"
+    assert off.passthrough("wall_history") and not on.passthrough("wall_history")
+    assert not {s for s in off.shapes if len(s) >= 2 and s[:2] == (n, N_WALLS)}, "walls off: (n, W) arrays remain"
+    _fewer_eqns(off, on)
+
+
+def test_gravity_off(traced):
+    _, v = traced
+    on, off = v(), v(gravity=False)
+    assert on.live("params.gravity")
+    assert not off.live("params.gravity"), "gravity off: the step still reads params.gravity"
+    _fewer_eqns(off, on)
+
+
+def test_deforming_off(traced):
+    _, v = traced
+    on, off = v(), v(deforming=False)
+    assert on.live("params.control") and not on.passthrough("box") and not on.passthrough("strain_rate")
+    assert not off.live("params.control"), "deforming off: the servo still runs"
+    assert off.passthrough("box") and off.passthrough("strain_rate"), "deforming off: the cell still moves"
+    _fewer_eqns(off, on)
+
+
+def test_global_damping_off(traced):
+    _, v = traced
+    on, off = v(), v(global_damping=False)
+    assert on.live("params.damping")
+    assert not off.live("params.damping"), "global damping off: alpha still in the update"
+    _fewer_eqns(off, on)
+
+
+def test_local_damping_off(traced):
+    _, v = traced
+    on, off = v(), v(local_damping=False)
+    assert on.live("params.local_damping")
+    assert not off.live("params.local_damping"), "local damping off: the step still reads its coefficient"
+    assert off.count("sign") < on.count("sign")
+    _fewer_eqns(off, on)
+
+
+def test_hertz_versus_linear(traced):
+    """The elastic law is static: Hertz never reads the linear stiffness, and its
+    δ^{3/2}, δ^{1/4}, √δ powers disappear under the linear law."""
+    _, v = traced
+    hertz, linear = v(), v(law=NormalLaw.LINEAR)
+    assert linear.live("params.linear_stiffness")
+    assert not hertz.live("params.linear_stiffness"), "Hertz step reads the linear stiffness"
+    assert linear.count("sqrt") < hertz.count("sqrt")
+    _fewer_eqns(linear, hertz)
+
+
+def test_everything_off_is_the_smallest_step(traced):
+    """All switches off together: a bare frictionless linear step, no parameter of any
+    optional feature read, far fewer equations than with everything on."""
+    _, v = traced
+    on = v()
+    bare = v(rotation=False, tangential=False, normal_damping=False, n_walls=0, gravity=False, deforming=False,
+             global_damping=False, local_damping=False, law=NormalLaw.LINEAR)
+    for leaf in ("params.inv_inertia", "params.pairs.friction", "params.pairs.damping", "params.wall_point",
+                 "params.gravity", "params.control", "params.damping", "params.local_damping", "state.pair_history"):
+        assert not bare.live(leaf), leaf
+    for field in ("angular_velocity", "wall_history", "box", "strain_rate"):
+        assert bare.passthrough(field), field
+    assert bare.n_eqns < 0.7 * on.n_eqns, (bare.n_eqns, on.n_eqns)
