@@ -458,7 +458,9 @@ def part_drift(quick: bool, precisions=("float64", "float32")) -> dict:
 
 
 def part_reuse(quick: bool) -> dict:
-    """Two jaxdem.api.run calls of the same config (a sweep would change only dt)."""
+    """Two jaxdem.api.run calls of the same config (a sweep would change only dt). Failed with
+    "exception raised while checking equality of metadata fields of pytree" until jax-md's
+    cell size was stored as a value-comparable array (commit 2e155db)."""
     from jaxdem import api
     cfg = packing_config(100, 3, 0.6, seed=2, friction=0.3, steps=100)
     jax.clear_caches()
@@ -494,14 +496,18 @@ def main() -> None:
     load0 = os.getloadavg()
     t0 = time.perf_counter()
     results = {}
-    for name in a.only:
-        t = time.perf_counter()
-        results[name] = PARTS[name](a.quick)
-        results[name]["wall_time_s"] = time.perf_counter() - t
     import subprocess
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
                                 capture_output=True, text=True).stdout.strip())
+    for name in a.only:
+        t = time.perf_counter()
+        load = os.getloadavg()
+        results[name] = PARTS[name](a.quick)
+        results[name]["run"] = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+                                "git_commit": commit, "git_dirty": dirty, "quick": a.quick,
+                                "load_average_start": list(load), "load_average_end": list(os.getloadavg()),
+                                "wall_time_s": time.perf_counter() - t}
     meta = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
             "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "versions": versions(),
             "git": {"commit": commit, "dirty": dirty}, "quick": a.quick,
@@ -511,6 +517,8 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     previous = json.loads(out.read_text()) if out.exists() and set(a.only) != set(PARTS) else {}
     merged = {**previous.get("results", {}), **results}
+    runs = {**previous.get("meta", {}).get("runs", {}), **{k: results[k]["run"] for k in results}}
+    meta["runs"] = runs  # each part's own date, commit and load (a partial rerun keeps the others)
     out.write_text(json.dumps({"meta": meta, "results": merged}, indent=1, default=float))
     log(f"\nload average {load0[0]:.2f} (start) / {meta['load_average_end'][0]:.2f} (end), "
         f"{meta['wall_time_s']:.0f} s; wrote {out}")
