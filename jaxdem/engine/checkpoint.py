@@ -121,13 +121,9 @@ def _static_neighbor_fields(nbrs) -> dict:
             "format": str(nbrs.format)}
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
 def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") -> Path:
     """Write ``snap`` to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
-    from jaxdem.io.output import _write_group
+    from jaxdem.io.output import _tmp_path, _write_group
 
     path = Path(path)
     scene = snap.scene
@@ -144,7 +140,7 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
         "caller": snap.meta,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
+    tmp = _tmp_path(path)
     try:
         with h5py.File(tmp, "w") as h5:
             h5.attrs["format"] = FORMAT
