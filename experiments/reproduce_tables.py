@@ -6,9 +6,10 @@ table comparing our numbers with the paper's. ``--half-rate`` also reruns the de
 tests at half the shearing rate (quasi-static check: the peak angle must not move).
 
 Each test runs as its own ``jaxdem run`` process; ``--jobs 2`` runs the dense and the
-loose test of a pair at the same time, one per core (a 1000-particle step is too
-small to gain from XLA's intra-op threads, so each process is kept to one thread), and
-the table reports the wall time of each pair as well as of each test.
+loose test of a pair at the same time, each process pinned to a core of its own (a
+1000-particle step runs as fast on one core as on two), and the table reports the wall
+time of each pair as well as of each test. (An earlier version passed malformed
+XLA_FLAGS to the processes instead, which made each step 3x slower.)
 
     .venv/bin/python experiments/reproduce_tables.py --jobs 2        # all four, two at a time
     .venv/bin/python experiments/reproduce_tables.py --only biaxial_2d_dense --half-rate
@@ -20,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import queue
 import subprocess
 import sys
 import time
@@ -38,21 +40,26 @@ PAPER = {  # Table I (2D) and Table II (3D) of the reference paper
 }
 
 
-def run_one(name: str, overrides=(), tag: str = "", single_thread: bool = False) -> dict:
+_FREE_CORES: "queue.Queue[int]" = queue.Queue()
+
+
+def run_one(name: str, overrides=(), tag: str = "", pin: bool = False) -> dict:
     """One whole test as a ``jaxdem run`` process; returns its summary (plus start/end times)."""
     out = RESULTS / f"{name}{tag}.h5"
     cmd = [sys.executable, "-m", "jaxdem", "run", str(ROOT / "configs" / f"{name}.toml"), "--out", str(out),
            "--set", "run.progress=false"]
     for o in overrides:
         cmd += ["--set", o]
-    env = dict(os.environ)
-    if single_thread:
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-                            " intra_op_parallelism_threads=1").strip()
+    core = _FREE_CORES.get() if pin else None
+    pin_to = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
     t0 = time.time()
     log = RESULTS / f"{name}{tag}.log"
-    with open(log, "w") as f:
-        rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    try:
+        with open(log, "w") as f:
+            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=pin_to).returncode
+    finally:
+        if core is not None:
+            _FREE_CORES.put(core)
     t1 = time.time()
     if rc != 0:
         raise SystemExit(f"{name}{tag} failed (exit {rc}); see {log}")
@@ -117,6 +124,11 @@ def main() -> None:
     if a.reuse:
         results = {(n, t): load(n, t) for n, _, t in jobs}
     else:
+        cores = sorted(os.sched_getaffinity(0))
+        if a.jobs > len(cores):
+            raise SystemExit(f"--jobs {a.jobs}: this process may use only {len(cores)} cores")
+        for c in cores[:a.jobs]:
+            _FREE_CORES.put(c)
         with ThreadPoolExecutor(max_workers=a.jobs) as pool:
             futures = {(n, t): pool.submit(run_one, n, o, t, a.jobs > 1) for n, o, t in jobs}
             results = {k: f.result() for k, f in futures.items()}
