@@ -37,13 +37,25 @@ def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
     build = time.perf_counter() - t0
     out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
     contacts = float(out.history["contacts"][-1])
+    # cost of one neighbor-list rebuild (jax-md cell list + our per-pair pruning), compiled alone
+    import jax
+    st = out.scene.state
+    rebuild = jax.jit(lambda pos, nb, box: out.scene.neighbor_fns.update(pos, nb, box=box))
+    jax.block_until_ready(rebuild(st.position, st.neighbors, st.box))
+    times = []
+    for _ in range(5):
+        t1 = time.perf_counter()
+        jax.block_until_ready(rebuild(st.position, st.neighbors, st.box))
+        times.append(time.perf_counter() - t1)
+    rebuild_ms = 1e3 * sorted(times)[len(times) // 2]
     return {"dim": dim, "n": scene.n, "precision": precision, "steps": out.steps, "build_s": build,
             "compile_s": out.compile_time_s, "run_s": out.run_time_s,
             "ms_per_step": 1e3 * out.run_time_s / out.steps,
             "particle_steps_per_s": scene.n * out.steps / out.run_time_s,
             "contacts": contacts, "contact_steps_per_s": contacts * out.steps / out.run_time_s,
             "neighbor_capacity": int(out.scene.state.neighbors.idx.shape[1]),
-            "rebuilds": int(out.scene.state.rebuilds),
+            "rebuilds": int(out.scene.state.rebuilds), "rebuild_ms": rebuild_ms,
+            "rebuild_share": int(out.scene.state.rebuilds) * rebuild_ms / (1e3 * out.run_time_s),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
@@ -62,7 +74,7 @@ def main() -> None:
     import jax
     rows = []
     header = f"{'dim':>3} {'N':>8} {'precision':>9} {'steps':>6} {'compile s':>9} {'ms/step':>9} " \
-             f"{'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'peak MB':>8}"
+             f"{'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'rebuild ms':>10} {'peak MB':>8}"
     print(header)
     for dim in a.dims:
         for n in a.sizes:
@@ -78,9 +90,12 @@ def main() -> None:
                 rows.append(r)
                 print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['steps']:>6} {r['compile_s']:>9.1f} "
                       f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
-                      f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['peak_rss_mb']:>8.0f}",
+                      f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['rebuild_ms']:>10.2f} "
+                      f"{r['peak_rss_mb']:>8.0f}",
                       flush=True)
-    meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+    import datetime
+    meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "load_average": os.getloadavg(),
+            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
             "python": platform.python_version(), "jax": jax.__version__, "device": str(jax.devices()[0]),
             "scene": "periodic cubic lattice, overlap 0.1 % d, Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
     out = Path(a.out)
