@@ -104,6 +104,10 @@ def table(summaries: dict, half: dict) -> str:
     return "\n".join(lines)
 
 
+def wall_end(summaries) -> float:
+    return max(s["process_end"] for s in summaries)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="+", default=list(PAPER))
@@ -145,12 +149,16 @@ def main() -> None:
         if all(s is not None and "process_start" in s for s in ss):
             wall = max(s["process_end"] for s in ss) - min(s["process_start"] for s in ss)
             lines.append(f"Wall time of the pair {pair[0]} + {pair[1]} ({a.jobs} at a time, whole processes "
-                         f"including start-up and compiling): {wall:.0f} s.")
+                         f"including start-up and compiling, {time.strftime('%Y-%m-%d %H:%M', time.localtime(wall_end(ss)))}): "
+                         f"{wall:.0f} s.")
+    # keep the lines of the pairs that were not run this time
+    path = RESULTS / "pair_times.md"
+    old = path.read_text().splitlines() if path.exists() else []
+    ran = {line.split(" (")[0] for line in lines}
+    lines = [line for line in old if line.strip() and line.split(" (")[0] not in ran] + lines
     if lines:
         text += "\n\n" + "\n".join(lines)
-        (RESULTS / "pair_times.md").write_text("\n".join(lines) + "\n")
-    elif (RESULTS / "pair_times.md").exists():
-        text += "\n\n" + (RESULTS / "pair_times.md").read_text()
+        path.write_text("\n".join(lines) + "\n")
     print(text)
     (RESULTS / "tables.md").write_text(
         f"Machine: {platform.machine()} ({os.cpu_count()} cores), Python {platform.python_version()}.\n\n"

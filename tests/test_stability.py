@@ -12,9 +12,10 @@ an all-pairs overlap search (``test_physics_common.brute_force_contacts``).
    1 to 3 x stop with :class:`SimulationError` naming step, particle and quantity,
    the last good state finite.
 2. Impacts of two spheres at 10, 100, 1000 m/s and initial overlaps of 10, 50, 90 % of
-   d: they bounce apart, no guard fires, energy is kept (1 % / 10 %). Two cases that are
-   *not* handled are kept as strict xfails: coincident centres (no force, no error)
-   and a 10 km/s impact (the spheres pass through each other in one step, silently).
+   d: they bounce apart, no guard fires, energy is kept (1 % / 10 %). Two cases
+   that no contact law can handle are refused with a clear error by the runtime guards:
+   coincident centres (no contact normal) and a 10 km/s impact (the spheres would pass
+   through each other in one step: 1.3 radii of travel per step, the limit is 0.5).
 3. A rapid 2D compaction (64 frictionless discs) forces two neighbor-list reallocations
    (capacity overflow, then cells too small); the active contacts equal an all-pairs
    count at every record.
@@ -200,28 +201,21 @@ def test_large_initial_overlap_pushes_apart(pair_base, fraction):
     assert abs(res["ke_end"] / res["e_in"] - 1) < 0.1, res["ke_end"] / res["e_in"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "NOT HANDLED: two spheres with coincident centres (overlap = d) get a zero normal "
-    "(branch / |branch| with |branch| = 0 -> 0), hence no force: they stay fully overlapped, every "
-    "guard stays quiet and max_overlap_ratio = 1 is written as a normal result"))
-def test_coincident_centres_are_refused_or_separated(pair_base):
-    try:
-        res = run_pair(pair_base, 2 * RADIUS, 0.0)
-    except (SimulationError, ValueError):
-        return  # refused with a clear error: fine
-    assert res["gap_end"] > 0, f"still overlapping by {-res['gap_end']:.3e} m after 400 steps, no error"
+def test_coincident_centres_are_refused(pair_base):
+    # Two spheres with coincident centres (overlap = d) have no contact normal, hence no force:
+    # without the guard they stayed fully overlapped and the run ended "normally".
+    with pytest.raises(SimulationError, match=r"particles 0 and 1 have coincident centres at step 1\b") as e:
+        run_pair(pair_base, 2 * RADIUS, 0.0)
+    assert e.value.quantity == "position" and e.value.particle == 0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "NOT HANDLED: at 10 km/s (dt = 0.2 Rayleigh = 2.6e-6 s) the spheres move 1.3 d per step, overlap "
-    "past their centres and are pushed through each other; the run completes silently with the "
-    "spheres still approaching direction and 38 % more kinetic energy (no pair analogue of the wall guard)"))
-def test_hypervelocity_impact_is_not_silently_wrong(pair_base):
-    try:
-        res = run_pair(pair_base, -1.0e-4, 1.0e4)
-    except SimulationError:
-        return
-    assert res["v_rel_end"] > 0 and abs(res["ke_end"] / res["e_in"] - 1) < 0.1, res
+def test_hypervelocity_impact_is_refused(pair_base):
+    # At 10 km/s relative (dt = 0.2 Rayleigh = 2.6e-6 s) each sphere moves 1.3 R per step; they
+    # passed through each other silently, with 38 % more kinetic energy, before the travel guard.
+    with pytest.raises(SimulationError, match=r"particle [01] moves \d\.\d\d of its radius per step at step 1\b") as e:
+        run_pair(pair_base, -1.0e-4, 1.0e4)
+    expected = 0.5e4 * float(pair_base.params.dt) / RADIUS
+    assert e.value.quantity == "velocity" and e.value.value == pytest.approx(expected, rel=1e-3)
 
 
 # ----------------------------------------------------------------------------- 3. reallocations

@@ -186,6 +186,10 @@ class RunOutput:
 
 TRAJECTORY_FIELDS = ("position", "velocity", "angular_velocity")
 QUANTITIES = ("position", "velocity", "angular_velocity")
+#: A guard fires when a sphere travels more than this fraction of its radius in one step.
+MAX_TRAVEL = 0.5
+#: Centres closer than this fraction of R_i + R_j count as coincident (no contact normal).
+COINCIDENT = 1.0e-9
 
 
 def _guard_fields(features, space, params, state) -> dict:
@@ -211,6 +215,22 @@ def _guard_fields(features, space, params, state) -> dict:
         g["_wall_depth"] = depth.reshape(-1)[k]
         g["_wall_particle"] = (k // nw).astype(jnp.int32)
         g["_wall_index"] = (k % nw).astype(jnp.int32)
+    # travel per step against the radius: a sphere that moves more than half its radius in
+    # one step can pass through a partner before any contact force acts
+    speed = jnp.sqrt(jnp.sum(v**2, axis=-1))
+    travel = speed * params.dt / params.radius
+    g["_travel"] = jnp.max(travel)
+    g["_travel_particle"] = jnp.argmax(travel).astype(jnp.int32)
+    # coincident centres: the contact normal is undefined (no force would ever separate them)
+    n = x.shape[0]
+    idx = state.neighbors.idx
+    valid = idx[0] < n
+    i, j = jnp.where(valid, idx[0], 0), jnp.where(valid, idx[1], 0)
+    d = jax.vmap(space.displacement, (0, 0, None))(x[j], x[i], state.box)
+    close = valid & (jnp.sum(d * d, axis=-1) <= (COINCIDENT * (params.radius[i] + params.radius[j]))**2)
+    k = jnp.argmax(close)
+    g["_coincident"] = jnp.sum(close).astype(jnp.int32)
+    g["_coincident_pair"] = jnp.stack([i[k], j[k]]).astype(jnp.int32)
     g["_nbr_error"] = state.neighbors.error.code.astype(jnp.int32)
     return g
 
@@ -319,7 +339,9 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
     bad |= ~finite
     over = np.zeros(m, bool) if ke_limit is None else (ke > ke_limit)
     through = np.asarray(rows["_wall_depth"]) > 0 if "_wall_depth" in rows else np.zeros(m, bool)
-    any_bad = bad | over | through
+    fast = np.asarray(rows["_travel"]) > MAX_TRAVEL if "_travel" in rows else np.zeros(m, bool)
+    coincide = np.asarray(rows["_coincident"]) > 0 if "_coincident" in rows else np.zeros(m, bool)
+    any_bad = bad | over | through | fast | coincide
     if not any_bad.any():
         return None
     j = int(np.argmax(any_bad))
@@ -338,6 +360,13 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
         msg = (f"non-finite {q.replace('_', ' ')}{who} at step {step}{last}: the run blew up "
                f"({_critical_note(scene)}; time step too large?)")
         return j, msg, {"step": step, "particle": p, "quantity": q, "value": float("nan")}
+    if coincide[j]:
+        pi, pj = (int(a) for a in rows["_coincident_pair"][j])
+        count = int(rows["_coincident"][j])
+        more = f" (and {count - 1} more pairs)" if count > 1 else ""
+        msg = (f"particles {pi} and {pj} have coincident centres at step {step}{more}{last}: their contact "
+               f"normal is undefined and no force can separate them (overlapping input positions?)")
+        return j, msg, {"step": step, "particle": pi, "quantity": "position", "value": 0.0, "partner": pj}
     if through[j]:
         p = int(rows["_wall_particle"][j])
         w = int(rows["_wall_index"][j])
@@ -345,6 +374,13 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
         msg = (f"particle {p} passed through wall {w} at step {step} (its surface is {d:.3e} m behind the "
                f"wall plane){last}: time step too large or impact too fast ({_critical_note(scene)})")
         return j, msg, {"step": step, "particle": p, "quantity": "wall", "value": d, "wall": w}
+    if fast[j]:
+        p = int(rows["_travel_particle"][j])
+        t = float(rows["_travel"][j])
+        msg = (f"particle {p} moves {t:.2f} of its radius per step at step {step} (limit {MAX_TRAVEL}){last}: "
+               f"too fast for the time step, it could pass through a partner before the contact acts "
+               f"({_critical_note(scene)}; reduce the time step or the speeds)")
+        return j, msg, {"step": step, "particle": p, "quantity": "velocity", "value": t}
     p = int(rows["_ke_particle"][j]) if "_ke_particle" in rows else None
     pv = float(rows["_ke_particle_value"][j]) if "_ke_particle_value" in rows else float("nan")
     who = f" (particle {p} carries the most, {pv:.3e} J)" if p is not None else ""
