@@ -204,7 +204,8 @@ def test_blowup_is_stopped_with_a_partial_result(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1, err
     assert "exceeds the critical time step" in err and "simulation failed" in err
-    assert "blew up" in err or "non-finite" in err
+    # whichever guard sees the instability first: energy, NaN, or travel of more than R/2 per step
+    assert "blew up" in err or "non-finite" in err or "of its radius per step" in err
     part = read_result(out)
     s = part["summary"]
     assert s["complete"] is False and s["failed"] is True and s["warnings"]
