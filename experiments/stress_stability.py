@@ -57,8 +57,8 @@ from jaxdem.engine import SimulationError, make_scene, run  # noqa: E402
 from jaxdem.engine import runner as R  # noqa: E402
 from jaxdem.engine.servo import strain_rate_control  # noqa: E402
 from jaxdem.io.config import validate_config  # noqa: E402
-from test_physics_common import (brute_force_contacts, glass, minimum_image, relaxed_packing,  # noqa: E402
-                                 xla_dot_reduce_is_correct)
+from test_physics_common import (brute_force_contacts, elastic_energy, glass, minimum_image,  # noqa: E402
+                                 relaxed_packing, xla_dot_reduce_is_correct)
 
 GLASS = {"young_modulus": 4.8e10, "poisson_ratio": 0.2, "density": 2800.0}
 
@@ -79,16 +79,6 @@ def packing_config(n, dim, phi, seed, friction, *, model="hertz_mindlin", precis
         "contact": {"model": model},
         "particles": {"material": "glass", "radius": r.tolist(), "position": x.tolist(), "velocity": v.tolist()},
         "cell": {"box": rows.tolist()}, "run": {"steps": 1000, "record_every": 50, "progress": False, **run_keys}})
-
-
-def elastic_energy(scene, frac, box, model):
-    r = np.asarray(scene.params.radius, float)
-    e_star = float(scene.params.pairs.effective_young[0, 0])
-    total = 0.0
-    for (i, j), d in brute_force_contacts(frac, box, r).items():
-        rs = r[i] * r[j] / (r[i] + r[j])
-        total += 8.0 / 15.0 * e_star * np.sqrt(rs) * d**2.5 if model == "hertz_mindlin" else e_star * rs * d**2
-    return total
 
 
 def energies(scene, out, model):

@@ -160,6 +160,19 @@ def brute_force_contacts(frac, box, radius):
     return {(int(a), int(b)): float(overlap[a, b]) for a, b in zip(i, j)}
 
 
+
+def elastic_energy(scene, frac, box, model="hertz_mindlin"):
+    """Elastic energy of all overlapping pairs (all periodic images) of a one-material scene, numpy:
+    Hertz 8/15 E* √R* δ^{5/2}, linear E* R* δ² (k_n = 2E*R*)."""
+    r = np.asarray(scene.params.radius, float)
+    e_star = float(scene.params.pairs.effective_young[0, 0])
+    total = 0.0
+    for (i, j), d in brute_force_contacts(frac, box, r).items():
+        rs = r[i] * r[j] / (r[i] + r[j])
+        total += 8.0 / 15.0 * e_star * np.sqrt(rs) * d**2.5 if model == "hertz_mindlin" else e_star * rs * d**2
+    return total
+
+
 def hertz_potential(frac, box, radius, e_star):
     """Elastic energy 8/15 E* √R* δ^{5/2} summed over overlapping pairs."""
     c = brute_force_contacts(frac, box, radius)

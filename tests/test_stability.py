@@ -39,7 +39,7 @@ from jaxdem.engine import runner as R
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.io.config import validate_config
 
-from test_physics_common import brute_force_contacts, glass, relaxed_packing
+from test_physics_common import brute_force_contacts, elastic_energy, glass, relaxed_packing
 
 GLASS_CFG = {"young_modulus": 4.8e10, "poisson_ratio": 0.2, "density": 2800.0}
 
@@ -59,17 +59,6 @@ def packing_config(n, dim, phi, seed, friction, *, model="hertz_mindlin", precis
            "cell": {"box": rows.tolist()},
            "run": {"steps": 1000, "record_every": 50, "progress": False, **run_keys}}
     return validate_config(raw)
-
-
-def elastic_energy(scene, frac, box, model="hertz_mindlin"):
-    """Elastic energy of all overlapping pairs (all periodic images), numpy."""
-    r = np.asarray(scene.params.radius)
-    e_star = float(scene.params.pairs.effective_young[0, 0])
-    total = 0.0
-    for (i, j), d in brute_force_contacts(frac, box, r).items():
-        rs = r[i] * r[j] / (r[i] + r[j])
-        total += 8.0 / 15.0 * e_star * np.sqrt(rs) * d**2.5 if model == "hertz_mindlin" else e_star * rs * d**2
-    return total
 
 
 def total_energy(scene, out, model="hertz_mindlin"):
