@@ -341,7 +341,8 @@ def part_compaction(quick: bool) -> dict:
                      "records_with_extra_contacts": int(np.sum(recorded > brute)),
                      "equal_at_every_record": bool(np.array_equal(recorded, brute)),
                      "final_capacity": int(out.scene.state.neighbors.idx.shape[1]),
-                     "alloc_box_factor": float(out.scene.alloc_box_factor), "wall_s": wall,
+                     "cells_sized_for_box_diag": np.diag(np.asarray(out.scene.info.get("neighbor_alloc", {}).get(
+                         "box", out.scene.info["cell_box"]))).tolist(), "wall_s": wall,
                      "compile_s": out.compile_time_s})
     table("3. rapid compaction, capacity multiplier 1 (reallocations forced)",
           ["dim", "N", "phi0 -> phi1", "steps", "reallocations (step:code)", "contacts", "lost records", "equal"],
@@ -350,7 +351,7 @@ def part_compaction(quick: bool) -> dict:
             f"{r['contacts_first_last'][0]} -> {r['contacts_first_last'][1]}", r["records_with_lost_contacts"],
             r["equal_at_every_record"]] for r in rows])
     return {"rows": rows, "xla_dot_reduce_canary_ok": xla_dot_reduce_is_correct(),
-            "codes": "1/2: neighbor/cell-list capacity overflow, 4: cells too small for the compressed box"}
+            "codes": "1/2: jax-md neighbor/cell-list capacity overflow, 4: cells too small for the compressed box, 16: pair-list capacity overflow"}
 
 
 # ----------------------------------------------------------------------------- 4./5. drift, precision

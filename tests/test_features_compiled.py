@@ -3,7 +3,7 @@
 Each check traces the pure step ``scene.step_fn()`` with ``jax.make_jaxpr`` (no XLA
 compile: the whole file runs in seconds) on a tiny periodic scene that has every
 feature's parameters set (friction, restitution < 1, global and local damping,
-gravity, five walls, a stress servo), and compares the feature compiled in with the
+gravity, seven walls, a stress servo), and compares the feature compiled in with the
 same scene where only that feature is switched off (``scene.with_features``).
 
 The criterion is dependence, computed by a dead-code analysis of the jaxpr
@@ -14,7 +14,7 @@ comes out as the very input variable (e.g. the angular velocity with rotation of
 In every test the same criterion is applied to the scene with the feature on and must
 find the dependence there, so each test can fail; the equation count (sub-jaxprs
 included) must also drop strictly. Where the feature has a characteristic operation it
-is counted too (torque scatter-adds, the dashpot's √(m* k), arrays shaped by the walls).
+is counted too (the moment columns of the slot sums, the dashpot's √(m* k), arrays shaped by the walls).
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from jax.extend import core as jcore
 from jaxdem.engine import Material, Wall, make_scene
 from jaxdem.physics.contact import NormalLaw
 
-N_WALLS = 5  # an unusual count, so that arrays shaped (n, W, ...) cannot be mistaken for others
+N_WALLS = 7  # an unusual count, so that arrays shaped (n, W, ...) cannot be mistaken for others
 
 
 # ----------------------------------------------------------------------------- jaxpr analysis
@@ -186,12 +186,15 @@ def test_liveness_analysis_on_known_functions():
 
 
 def test_rotation_off(traced):
-    _, v = traced
+    scene, v = traced
     on, off = v(), v(rotation=False)
     assert on.live("params.inv_inertia") and not on.passthrough("angular_velocity")
     assert not off.live("params.inv_inertia"), "rotation off still reads the moments of inertia"
     assert off.passthrough("angular_velocity"), "rotation off still updates angular velocities"
-    assert off.count("scatter") < on.count("scatter"), "torque scatter still present"
+    # the slot sums gather force columns, plus two moment columns each with rotation on
+    dim, slots = scene.features.dim, scene.state.neighbors.slots
+    with_moments = (scene.n, slots.shape[1], dim + 2 * (1 if dim == 2 else 3))
+    assert with_moments in on.shapes and with_moments not in off.shapes, "torque sums still present"
     _fewer_eqns(off, on)
 
 

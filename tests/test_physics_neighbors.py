@@ -84,11 +84,12 @@ def test_contacts_match_brute_force_during_compaction(dim):
         counts.append(len(brute_force_contacts(frac, box, r)))
     counts = np.array(counts)
     print(f"{dim}D: contacts brute force {counts[:3]}...{counts[-3:]}, rebuilds {h['neighbor_rebuilds'][-1]}, "
-          f"alloc box factor {out.scene.alloc_box_factor}")
+          f"cells sized for {out.scene.info.get('neighbor_alloc', {}).get('box')}")
     assert counts[-1] > len(r)  # compacted into a contact network
     assert h["neighbor_rebuilds"][-1] > 0
-    if dim == 2:  # the cells became too small for the compressed box: the runner reallocated
-        assert out.scene.alloc_box_factor < 1.0
+    if dim == 2:  # the cells became too small for the compressed box: the runner reallocated them
+        cell_box = np.asarray(out.scene.info["neighbor_alloc"]["box"])  # for a box more compressed than at start
+        assert np.all(np.diag(cell_box) < np.diag(rows.T))
     # an active pair is an overlap (by jaxdem's own distance): equal counts at every record mean no lost pair
     np.testing.assert_array_equal(h["contacts"], counts,
                                   err_msg="" if xla_dot_reduce_is_correct() else XLA_BUG)

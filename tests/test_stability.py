@@ -38,6 +38,7 @@ from jaxdem.engine import SimulationError, make_scene, run
 from jaxdem.engine import runner as R
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.io.config import validate_config
+from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW
 
 from test_physics_common import brute_force_contacts, elastic_energy, glass, relaxed_packing
 
@@ -255,7 +256,7 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
     codes = [c for _, c in calls]
     print(f"reallocations (step, code): {calls}; contacts {counts.tolist()}")
     assert len(calls) >= 2, calls
-    assert any(c & 3 for c in codes) and any(c & 4 for c in codes), codes  # capacity and cell size
+    assert any(c & (3 | PAIR_LIST_OVERFLOW) for c in codes) and any(c & 4 for c in codes), codes  # capacity, cells
     assert counts.sum() >= 3 * len(counts)  # contacts to lose: 4 per record on average
     np.testing.assert_array_equal(h["contacts"], counts)
 

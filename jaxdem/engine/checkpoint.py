@@ -11,7 +11,8 @@ A checkpoint holds everything needed to continue a run bitwise identically:
 ``/params/leaf_000 ...``  every leaf of :class:`~jaxdem.engine.state.Params` (all of it
                           can change: friction, damping, servo control, ...);
 ``/neighbor_alloc/*``     the inputs of the last neighbor-list (re)allocation, when the
-                          run reallocated (positions, box, extra capacity);
+                          run reallocated (positions, cell and count boxes, extra and
+                          minimum capacities);
 ``/history/*``            the rows recorded so far;
 ``/trajectory/*``         the trajectory frames so far;
 ``/extra/*``              the caller's arrays (:attr:`RunSnapshot.arrays`, nested groups),
@@ -45,7 +46,7 @@ import h5py
 import numpy as np
 
 FORMAT = "jaxdem-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the neighbor list carries its slot map; allocation inputs gained count box and minima
 
 
 class CheckpointError(ValueError):
@@ -157,6 +158,9 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
                 g.create_dataset("position", data=np.asarray(alloc["position"]))
                 g.create_dataset("box", data=np.asarray(alloc["box"]))
                 g.attrs["extra_capacity"] = int(alloc["extra_capacity"])
+                g.create_dataset("count_box", data=np.asarray(alloc["count_box"]))
+                g.attrs["min_capacity"] = int(alloc["min_capacity"])
+                g.attrs["min_width"] = int(alloc["min_width"])
             _write_group(h5, "history", snap.history or {})
             if snap.trajectory:
                 _write_group(h5, "trajectory", snap.trajectory)
@@ -205,7 +209,10 @@ def read_checkpoint(path: str | Path) -> dict:
         if "neighbor_alloc" in h5:
             g = h5["neighbor_alloc"]
             out["neighbor_alloc"] = {"position": np.asarray(g["position"][()]), "box": np.asarray(g["box"][()]),
-                                     "extra_capacity": int(g.attrs["extra_capacity"])}
+                                     "extra_capacity": int(g.attrs["extra_capacity"]),
+                                     "count_box": np.asarray(g["count_box"][()]),
+                                     "min_capacity": int(g.attrs["min_capacity"]),
+                                     "min_width": int(g.attrs["min_width"])}
         else:
             out["neighbor_alloc"] = None
         out["history"] = {k: np.asarray(v[()]) for k, v in h5["history"].items()} if "history" in h5 else {}
@@ -248,7 +255,9 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
     if alloc is not None:
         import jax.numpy as jnp
         nbrs = allocate(scene.neighbor_fns, jnp.asarray(alloc["position"]), jnp.asarray(alloc["box"]),
-                        scene.space.periodic, extra_capacity=alloc["extra_capacity"])
+                        scene.space.periodic, extra_capacity=alloc["extra_capacity"],
+                        count_box=jnp.asarray(alloc["count_box"]), min_capacity=alloc["min_capacity"],
+                        min_width=alloc["min_width"])
     else:
         nbrs = scene.state.neighbors
     if _static_neighbor_fields(nbrs) != meta["neighbors"]:

@@ -2,8 +2,9 @@ r"""Assemble contact forces: geometry (Ig2) → pair parameters (Ip2) → law (L
 
 The law of :mod:`jaxdem.physics.contact` is applied to every neighbor slot at once
 (array-wise, which is what ``vmap`` of the one-contact law produces) and the
-results are scattered onto particles with ``segment_sum``. Padded slots (index n)
-land in a dump segment that is dropped. Sign conventions: **n** points from i to j,
+results are summed onto particles through the list's slot map: one gather of the
+slots each particle takes part in and a row sum (:func:`sum_onto_particles`), which
+on the CPU costs a fraction of a scatter-add. Padded slots carry zero forces. Sign conventions: **n** points from i to j,
 the branch vector is x_j − x_i (minimum image), the stored tangential force acts on
 i; the force on j is the opposite of the force on i.
 """
@@ -13,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.measure.contacts import ContactSet
@@ -39,8 +41,30 @@ def _levers(ri, rj, overlap):
     return ri - half, rj - half
 
 
-def _scatter(values, index, n):
-    return jax.ops.segment_sum(values, index, num_segments=n + 1)[:n]
+def sum_onto_particles(slots, capacity: int, columns, j_signs, ready):
+    """Σ over the slots of each particle of per-slot quantities, ``(C, k)`` → ``(n, k)``.
+
+    ``slots`` are the codes of :func:`jaxdem.space.neighbors.slot_map`. Column ``c`` of
+    a slot counts once for its particle i and ``j_signs[c]`` times for its particle j
+    (−1 for the force on j, +1 for a quantity shared by both ends). The columns get a
+    zero row at index C, where empty entries point.
+
+    The columns pass through a ``lax.cond`` on the traced, always-true ``ready``
+    first. XLA does not fuse across it, so they are computed once and then gathered;
+    without it, XLA:CPU fuses the whole contact law into the gather and recomputes it
+    for every gathered entry (1.2 ms instead of 0.2 ms per step on 8,000 spheres).
+    ``lax.optimization_barrier`` does not do this on the CPU (its pipeline drops it).
+    """
+    def gather_and_sum(columns):
+        on_j = slots >= capacity
+        gathered = columns.at[slots - capacity * on_j].get(mode="fill", fill_value=0)   # (n, width, k)
+        sign = jnp.where(on_j[..., None], jnp.asarray(j_signs, columns.dtype), 1.0)
+        return jnp.sum(sign * gathered, axis=1)
+
+    def never(columns):
+        return jnp.zeros((slots.shape[0], columns.shape[1]), columns.dtype)
+
+    return lax.cond(ready, gather_and_sum, never, columns)
 
 
 def pair_contacts(features: Features, space, params: Params, state: State):
@@ -123,15 +147,24 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     """All contact forces and moments at the current positions (velocities at t − ½)."""
     n, dim = state.position.shape
     pairs, ft = pair_contacts(features, space, params, state)
+    slots, capacity = state.neighbors.slots, ft.shape[0]
+    ready = state.step >= 0
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
-    force = _scatter(f_i, pairs.i, n) - _scatter(f_i, pairs.j, n)
-    torque = zeros_angular(n, dim, force.dtype)
+    torque = zeros_angular(n, dim, f_i.dtype)
     if features.rotation and features.tangential:
+        # the moment on either end is (R_p − δ/2) n × F_t (the levers of _levers): sum
+        # n × F_t and (δ/2) n × F_t, then scale the first by R_p
         ri = params.radius[jnp.minimum(pairs.i, n - 1)]
         rj = params.radius[jnp.minimum(pairs.j, n - 1)]
-        li, lj = _levers(ri, rj, ri + rj - safe_norm(pairs.branch))
-        torque = (_scatter(moment(li[:, None] * pairs.normal, ft), pairs.i, n)
-                  + _scatter(moment(lj[:, None] * pairs.normal, ft), pairs.j, n))
+        half = 0.5 * jnp.maximum(ri + rj - safe_norm(pairs.branch), 0.0)
+        n_x_ft = moment(pairs.normal, ft).reshape(capacity, -1)
+        a = n_x_ft.shape[1]
+        sums = sum_onto_particles(slots, capacity, jnp.concatenate([f_i, n_x_ft, half[:, None] * n_x_ft], axis=1),
+                                  [-1.0] * dim + [1.0] * (2 * a), ready)
+        force = sums[:, :dim]
+        torque = (params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]).reshape(torque.shape)
+    else:
+        force = sum_onto_particles(slots, capacity, f_i, [-1.0] * dim, ready)
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
         fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)

@@ -120,7 +120,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         deforming: compile the servo-driven cell deformation in.
         skin_ratio: neighbor skin as a fraction of the largest diameter.
         alloc_box_factor: cells are sized for the box scaled by this factor (< 1 when
-            the cell will be compressed).
+            the cell will be compressed), until a reallocation sizes them anew.
         force_all_features: keep rotation/tangential/damping code compiled in even if
             the initial values make them unnecessary (used by multi-stage protocols).
     """
@@ -206,4 +206,5 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         wall_history=jnp.zeros((n, len(walls), dim), dtype), reference_position=f(pos_internal),
         reference_box=box_j, step=jnp.asarray(0, jnp.int32), time=f(0.0), rebuilds=jnp.asarray(0, jnp.int32))
     return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
-                 info={"dt": float(dt), "critical_dt_factor": dt_factor})
+                 info={"dt": float(dt), "critical_dt_factor": dt_factor,
+                       "cell_box": np.asarray(box_j * alloc_box_factor)})

@@ -42,10 +42,14 @@ from jax_md import dataclasses, partition
 from jaxdem.physics.vector import safe_norm
 from jaxdem.space.cell import small_inverse
 
+#: Our own error bit, beside jax-md's: the pruned pair list (or its slot map) overflowed.
+PAIR_LIST_OVERFLOW = 16
+
 #: Error bits that mean contacts may have been missed.
 LOSSY_BITS = (int(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW)
               | int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)
-              | int(partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL))
+              | int(partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL)
+              | PAIR_LIST_OVERFLOW)
 
 
 @dataclass(frozen=True)
@@ -91,8 +95,12 @@ class PairList:
 
     Attributes:
         idx: ``(2, capacity)`` int32 pairs (i < j, sorted by i); padding slots hold n.
+        slots: ``(n, width)`` int32, for each particle the slots it takes part in
+            (:func:`slot_map`): per-slot results are summed onto particles by a gather
+            and a row sum instead of a scatter-add.
         grid: the jax-md OrderedSparse list (global cutoff) the pairs are pruned from.
-        overflow: more pairs than ``capacity`` at the last build (some were dropped).
+        overflow: more pairs than ``capacity``, or a particle in more than ``width``
+            pairs, at the last build (some were dropped).
 
     It reads like a jax-md ``NeighborList`` where the runner and checkpoints look at
     one: ``error`` (the grid's error bits, plus overflow of ``idx``), the static
@@ -100,12 +108,13 @@ class PairList:
     """
 
     idx: jnp.ndarray
+    slots: jnp.ndarray
     grid: object
     overflow: jnp.ndarray
 
     @property
     def error(self):
-        return self.grid.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW, self.overflow)
+        return self.grid.error.update(PAIR_LIST_OVERFLOW, self.overflow)
 
     @property
     def max_occupancy(self):
@@ -168,7 +177,12 @@ class PairListFns:
         count = jnp.sum(keep)
         return idx, count
 
-    def allocate(self, position, box=None, extra_capacity: int = 0) -> PairList:
+    def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
+                 min_width: int = 0) -> PairList:
+        """A new list. ``box`` sizes jax-md's cells (and grid capacity, ``extra_capacity``
+        per particle and per cell); the pair capacity and the slot-map width are
+        ``capacity_multiplier`` times the pairs and the largest particle degree counted in
+        ``count_box`` (default ``box``), and at least ``min_capacity``/``min_width``."""
         kw = {} if box is None else {"box": box}
         grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
         if grid.cell_size is not None:
@@ -177,11 +191,15 @@ class PairListFns:
             # (a parameter sweep): "exception raised while checking equality of metadata fields".
             grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
-        _, count = self._prune(grid.idx, position, box_now, 1)
+        count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
+        _, count = self._prune(grid.idx, position, count_at, 1)
         n = position.shape[0]
-        capacity = max(1, min(int(int(count) * self.capacity_multiplier) + n * extra_capacity, grid.idx.shape[1]))
-        idx, _ = self._prune(grid.idx, position, box_now, capacity)
-        return PairList(idx, grid, jnp.asarray(False))
+        capacity = max(1, min(max(int(int(count) * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]))
+        idx, _ = self._prune(grid.idx, position, count_at, capacity)
+        degree = int(jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])) if n else 0
+        width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
+        slots, _ = slot_map(idx, n, width)
+        return PairList(idx, slots, grid, jnp.asarray(False))
 
     def update(self, position, pairs: PairList, box=None) -> PairList:
         kw = {} if box is None else {"box": box}
@@ -189,15 +207,44 @@ class PairListFns:
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
         capacity = pairs.idx.shape[1]
         idx, count = self._prune(grid.idx, position, box_now, capacity)
-        return PairList(idx, grid, count > capacity)
+        n = position.shape[0]
+        slots, too_many = slot_map(idx, n, pairs.slots.shape[1])
+        return PairList(idx, slots, grid, (count > capacity) | too_many)
 
 
-def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0):
+def slot_map(idx, n: int, width: int):
+    """For each particle, the neighbor slots it takes part in, as ``(n, width)`` codes.
+
+    Code ``s`` (0 ≤ s < C) means "particle i of slot s", ``C + s`` "particle j of slot
+    s", and ``2C`` an empty entry (C = capacity). Built once per rebuild: a sort of the
+    2C slot ends by particle, and each entry's rank within its particle. The
+    step then sums per-slot forces onto particles with one gather and a row sum
+    (:func:`jaxdem.engine.forces.sum_onto_particles`), which on the CPU costs a
+    fraction of a scatter-add. Returns the codes and whether a particle has more than
+    ``width`` slots (its extra slots are dropped: the caller must reallocate).
+    """
+    c = idx.shape[1]
+    owner = idx.reshape(-1).astype(jnp.int64)     # ends i of every slot, then ends j; padding = n
+    # one sort of int64 keys (particle, position): 6× faster on the CPU than a stable argsort
+    key = jnp.sort(owner * (2 * c) + jnp.arange(2 * c, dtype=jnp.int64))
+    sorted_owner = (key // (2 * c)).astype(jnp.int32)
+    order = (key % (2 * c)).astype(jnp.int32)
+    start = jnp.searchsorted(sorted_owner, jnp.arange(n + 1, dtype=jnp.int32), side="left")
+    rank = jnp.arange(2 * c, dtype=jnp.int32) - start[sorted_owner]
+    slots = jnp.full((n + 1, width), 2 * c, jnp.int32).at[sorted_owner, rank].set(order, mode="drop")
+    degree = start[1:] - start[:-1]
+    return slots[:n], jnp.max(degree, initial=0) > width
+
+
+def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
+             min_width: int = 0):
     """Allocate a list (host side, not jittable). ``box`` sizes the cells: pass the
-    most compressed box expected before the next reallocation."""
+    most compressed box expected before the next reallocation; ``count_box`` (default
+    ``box``) is the box whose pairs size the capacity (see :meth:`PairListFns.allocate`)."""
+    kw = dict(extra_capacity=extra_capacity, count_box=count_box, min_capacity=min_capacity, min_width=min_width)
     if periodic:
-        return fns.allocate(position, box=jnp.asarray(box), extra_capacity=extra_capacity)
-    return fns.allocate(position, extra_capacity=extra_capacity)
+        return fns.allocate(position, box=jnp.asarray(box), **kw)
+    return fns.allocate(position, **kw)
 
 
 def error_bits(nbrs) -> int:
@@ -210,6 +257,7 @@ def describe_error(code: int) -> str:
     names = []
     pec = partition.PartitionErrorCode
     for bit, name in ((pec.NEIGHBOR_LIST_OVERFLOW, "neighbor-list capacity overflow"),
+                      (PAIR_LIST_OVERFLOW, "pair-list capacity overflow"),
                       (pec.CELL_LIST_OVERFLOW, "cell-list capacity overflow"),
                       (pec.CELL_SIZE_TOO_SMALL, "cells too small for the compressed box")):
         if code & int(bit):
