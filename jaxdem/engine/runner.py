@@ -13,10 +13,10 @@ Between chunks, on the host (all decisions are taken per *record*, never per chu
 so that they too are independent of the chunking):
 
 * neighbor-list error bits (capacity overflow, cells too small for the compressed
-  box) are recorded per record; at the first record with a set bit the chunk is
-  rerun up to the record before it, the list is reallocated there (more capacity,
-  cells sized for a box compressed further), the tangential history is remapped and
-  the run goes on, so no contact is ever lost silently;
+  box) are recorded per record; the first record with a set bit ends the chunk,
+  which returns the state of the record before it; the list is reallocated there
+  (more capacity, cells sized for a box compressed further), the tangential history
+  is remapped and the run goes on, so no contact is ever lost silently;
 * runtime guards (NaN/inf, runaway kinetic energy, particles through walls) are
   evaluated per record; at the first bad record the chunk is rerun up to the record
   before it (the last good state), a checkpoint of that state is handed to
@@ -255,20 +255,25 @@ def _chunk_fn(scene: Scene, capacity: int, record_every: int, trajectory: bool, 
         rows = jax.tree.map(lambda s: jnp.zeros((capacity,) + s.shape, s.dtype), shapes)
 
         def cond(carry):
-            i, _, done, _ = carry
-            return (i < n) & ~done
+            i, _, _, done, _, lost = carry
+            return (i < n) & ~done & ~lost
 
         def body(carry):
-            i, state, done, rows = carry
+            i, state, _, done, rows, _ = carry
+            start = state
             state = lax.fori_loop(0, record_every, lambda _, st: step(params, st), state)
             row = record(params, state)
             rows = jax.tree.map(lambda buf, r: lax.dynamic_update_index_in_dim(buf, r, i, 0), rows, row)
+            lost = (row["_nbr_error"] & LOSSY_BITS) != 0
             if stop_fn is not None:
-                done = done | stop_fn(goal, params, state, row)
-            return i + 1, state, done, rows
+                done = done | (stop_fn(goal, params, state, row) & ~lost)
+            return i + 1, state, start, done, rows, lost
 
-        m, state, done, rows = lax.while_loop(cond, body, (jnp.asarray(0, jnp.int32), state,
-                                                           jnp.asarray(False), rows))
+        m, state, start, done, rows, lost = lax.while_loop(
+            cond, body, (jnp.asarray(0, jnp.int32), state, state, jnp.asarray(False), rows, jnp.asarray(False)))
+        # a record with a neighbor-list error ends the chunk; the state returned is the one
+        # before it (the last good one), so the host reallocates there without a rerun
+        state = jax.tree.map(lambda a, b: jnp.where(lost, b, a), state, start)
         return state, done, rows, m
 
     return jax.jit(chunk)
@@ -578,10 +583,14 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
                 fail = first_failure(scene, rows, ke_limit)
                 j_fail = fail[0] if fail is not None else None
                 cut = min(j for j in (j_nbr, j_fail, m) if j is not None)
+                bad_step = int(rows["step"][cut]) if cut < m else None
                 if cut == m:
                     accept(rows, m, new_state, new_done)
+                elif cut == m - 1 and j_nbr == cut:
+                    # the chunk stopped at its first record with a neighbor-list error and returned
+                    # the state before it: the good rows are committed as they are
+                    accept(rows, cut, new_state, False)
                 else:
-                    bad_step = int(rows["step"][cut])
                     if cut > 0:
                         # rerun up to the last good record: same compiled function, same inputs
                         new_state, new_done, rows, m2 = fn(scene.params, state, goal, jnp.asarray(cut, jnp.int32))
