@@ -192,3 +192,42 @@ def test_remap_pair_history_matches_dict_remap(n):
         want = _dict_remap(old_idx, hist, new_idx, n)
         np.testing.assert_array_equal(got, want)
         assert np.count_nonzero(np.any(want != 0, axis=1)) == len(keep)
+
+
+@pytest.mark.parametrize("x64", [True, False], ids=["x64", "x32"])
+def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
+    """The slot map lists, for each particle, the slot ends it owns in slot order; the packed
+    integer-key sort and the two-operand sort agree with numpy's stable argsort, with and without
+    64-bit integers (float32 scenes run without x64: the packed keys must then not overflow)."""
+    from jaxdem.space.neighbors import slot_map, sort_by_owner
+    rng = np.random.default_rng(5)
+    n, c, width = 50, 120, 12
+    i = rng.integers(0, n, c)
+    j = rng.integers(0, n, c)
+    i, j = np.minimum(i, j), np.maximum(i, j)
+    i[-15:] = n
+    j[-15:] = n  # padding slots
+    idx = np.stack([i, j]).astype(np.int32)
+    owner = idx.reshape(-1)
+    with jax.enable_x64(x64):
+        for packed in (True, False):
+            s, order = sort_by_owner(jnp.asarray(owner), n, packed=packed)
+            np.testing.assert_array_equal(np.asarray(order), np.argsort(owner, kind="stable"))
+            np.testing.assert_array_equal(np.asarray(s), owner[np.argsort(owner, kind="stable")])
+        slots, too_many = slot_map(jnp.asarray(idx), n, width)
+        slots = np.asarray(slots)
+    assert not bool(too_many)
+    for p in range(n):
+        codes = [k for k in range(2 * c) if owner[k] == p]  # ends i (k < C) then ends j, in slot order
+        row = slots[p]
+        assert row[:len(codes)].tolist() == codes
+        assert (row[len(codes):] == 2 * c).all()
+    with jax.enable_x64(x64):
+        _, too_many = slot_map(jnp.asarray(idx), n, 1)
+    assert bool(too_many)  # a particle with two slots does not fit a width of 1
+    # ids so large that packed keys id × m + position overflow int32: the automatic choice must cope
+    big_n = 10_000_000
+    big = rng.integers(0, big_n + 1, 4000).astype(np.int32)
+    with jax.enable_x64(x64):
+        s, order = sort_by_owner(jnp.asarray(big), big_n)
+    np.testing.assert_array_equal(np.asarray(order), np.argsort(big, kind="stable"))

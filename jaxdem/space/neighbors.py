@@ -212,6 +212,26 @@ class PairListFns:
         return PairList(idx, slots, grid, (count > capacity) | too_many)
 
 
+def sort_by_owner(owner, n: int, packed: bool | None = None):
+    """Stable sort of int32 particle ids ``owner`` (values 0..n): ``(sorted ids, positions)``.
+
+    Packed: one sort of integer keys id × m + position (m = len(owner)), 6× faster on
+    the CPU than a stable ``argsort``; it needs (n + 1) m < 2⁶³ with 64-bit integers, or
+    < 2³¹ when jax runs without x64 (float32 scenes), and falls back to a stable
+    two-operand ``lax.sort`` otherwise (``packed`` forces either path, for tests).
+    """
+    m = owner.shape[0]
+    wide = jax.dtypes.canonicalize_dtype(jnp.int64) == np.dtype(np.int64)
+    if packed is None:
+        packed = (n + 1) * m < (2**62 if wide else 2**31 - 1)
+    if packed:
+        dt = jnp.int64 if wide else jnp.int32
+        key = jnp.sort(owner.astype(dt) * m + jnp.arange(m, dtype=dt))
+        return (key // m).astype(jnp.int32), (key % m).astype(jnp.int32)
+    s, order = lax.sort((owner.astype(jnp.int32), jnp.arange(m, dtype=jnp.int32)), num_keys=1, is_stable=True)
+    return s, order
+
+
 def slot_map(idx, n: int, width: int):
     """For each particle, the neighbor slots it takes part in, as ``(n, width)`` codes.
 
@@ -224,11 +244,7 @@ def slot_map(idx, n: int, width: int):
     ``width`` slots (its extra slots are dropped: the caller must reallocate).
     """
     c = idx.shape[1]
-    owner = idx.reshape(-1).astype(jnp.int64)     # ends i of every slot, then ends j; padding = n
-    # one sort of int64 keys (particle, position): 6× faster on the CPU than a stable argsort
-    key = jnp.sort(owner * (2 * c) + jnp.arange(2 * c, dtype=jnp.int64))
-    sorted_owner = (key // (2 * c)).astype(jnp.int32)
-    order = (key % (2 * c)).astype(jnp.int32)
+    sorted_owner, order = sort_by_owner(idx.reshape(-1), n)   # ends i of every slot, then ends j; padding = n
     start = jnp.searchsorted(sorted_owner, jnp.arange(n + 1, dtype=jnp.int32), side="left")
     rank = jnp.arange(2 * c, dtype=jnp.int32) - start[sorted_owner]
     slots = jnp.full((n + 1, width), 2 * c, jnp.int32).at[sorted_owner, rank].set(order, mode="drop")
