@@ -41,19 +41,20 @@ def _levers(ri, rj, overlap):
     return ri - half, rj - half
 
 
-def sum_onto_particles(slots, capacity: int, columns, j_signs, ready):
+def sum_onto_particles(slots, capacity: int, columns, j_signs):
     """Σ over the slots of each particle of per-slot quantities, ``(C, k)`` → ``(n, k)``.
 
     ``slots`` are the codes of :func:`jaxdem.space.neighbors.slot_map`. Column ``c`` of
     a slot counts once for its particle i and ``j_signs[c]`` times for its particle j
-    (−1 for the force on j, +1 for a quantity shared by both ends). The columns get a
-    zero row at index C, where empty entries point.
+    (−1 for the force on j, +1 for a quantity shared by both ends). Empty entries (code
+    2C) become index C, out of range, and gather zeros.
 
-    The columns pass through a ``lax.cond`` on the traced, always-true ``ready``
-    first. XLA does not fuse across it, so they are computed once and then gathered;
-    without it, XLA:CPU fuses the whole contact law into the gather and recomputes it
-    for every gathered entry (1.2 ms instead of 0.2 ms per step on 8,000 spheres).
-    ``lax.optimization_barrier`` does not do this on the CPU (its pipeline drops it).
+    The gather and sum run inside a ``lax.cond`` on a predicate that always holds but
+    that XLA cannot know (slot codes are never negative). XLA does not fuse across it,
+    so the columns are computed once and then gathered; without it, XLA:CPU fuses the
+    whole contact law into the gather and recomputes it for every gathered entry
+    (1.2 ms instead of 0.2–0.3 ms per step on 8,000 spheres). ``lax.optimization_barrier``
+    does not do this on the CPU (its pipeline drops it).
     """
     def gather_and_sum(columns):
         on_j = slots >= capacity
@@ -64,7 +65,7 @@ def sum_onto_particles(slots, capacity: int, columns, j_signs, ready):
     def never(columns):
         return jnp.zeros((slots.shape[0], columns.shape[1]), columns.dtype)
 
-    return lax.cond(ready, gather_and_sum, never, columns)
+    return lax.cond(slots[0, 0] >= 0, gather_and_sum, never, columns)
 
 
 def pair_contacts(features: Features, space, params: Params, state: State):
@@ -148,7 +149,6 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     n, dim = state.position.shape
     pairs, ft = pair_contacts(features, space, params, state)
     slots, capacity = state.neighbors.slots, ft.shape[0]
-    ready = state.step >= 0
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
     torque = zeros_angular(n, dim, f_i.dtype)
     if features.rotation and features.tangential:
@@ -160,11 +160,11 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
         n_x_ft = moment(pairs.normal, ft).reshape(capacity, -1)
         a = n_x_ft.shape[1]
         sums = sum_onto_particles(slots, capacity, jnp.concatenate([f_i, n_x_ft, half[:, None] * n_x_ft], axis=1),
-                                  [-1.0] * dim + [1.0] * (2 * a), ready)
+                                  [-1.0] * dim + [1.0] * (2 * a))
         force = sums[:, :dim]
         torque = (params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]).reshape(torque.shape)
     else:
-        force = sum_onto_particles(slots, capacity, f_i, [-1.0] * dim, ready)
+        force = sum_onto_particles(slots, capacity, f_i, [-1.0] * dim)
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
         fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)
