@@ -309,13 +309,14 @@ def _reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     compressed one, whose extra pairs would only be padding that every step computes).
     The allocation inputs are kept in ``scene.info["neighbor_alloc"]`` so that a
     checkpoint can rebuild exactly this list (same static fields) on resume."""
-    last = scene.info.get("neighbor_alloc", {}).get("box", scene.info.get("cell_box"))
-    if code & 4 or last is None:
+    prev = scene.info.get("neighbor_alloc", {})
+    last_cells = prev.get("box", scene.info.get("cell_box"))
+    if code & 4 or last_cells is None:
         alloc_box = state.box * (0.85 if code & 4 else scene.alloc_box_factor)
     else:
-        alloc_box = jnp.asarray(last, state.box.dtype)
+        alloc_box = jnp.asarray(last_cells, state.box.dtype)
     nb = state.neighbors
-    prev = scene.info.get("neighbor_alloc", {})  # growth is kept: the two lists must not take turns
+    # growth is kept: without it the grid and the pair list took turns overflowing
     extra, min_capacity, min_width = (prev.get(k, 0) for k in ("extra_capacity", "min_capacity", "min_width"))
     if code & 3:
         extra = max(16, 2 * extra)
