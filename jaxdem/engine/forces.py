@@ -4,7 +4,8 @@ The law of :mod:`jaxdem.physics.contact` is applied to every neighbor slot at on
 (array-wise, which is what ``vmap`` of the one-contact law produces) and the
 results are summed onto particles through the list's slot map: one gather of the
 slots each particle takes part in and a row sum (:func:`sum_onto_particles`), which
-on the CPU costs a fraction of a scatter-add. Padded slots carry zero forces. Sign conventions: **n** points from i to j,
+on the CPU costs a fraction of a scatter-add. Padded slots carry zero forces.
+Sign conventions: **n** points from i to j,
 the branch vector is x_j − x_i (minimum image), the stored tangential force acts on
 i; the force on j is the opposite of the force on i.
 """
