@@ -47,6 +47,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 CONFIG = ROOT / "configs" / "bench" / "periodic_3d.toml"
+RANDOM_CONFIG = ROOT / "configs" / "bench" / "random_3d.toml"
+RANDOM_PACKING = HERE / "results" / "peers_random_packing.npz"
 CODES = ("jaxdem", "yade", "liggghts", "lammps")
 BINARIES = {"yade": ("yade", "yadedaily", "yade-double"), "liggghts": ("liggghts", "lmp_liggghts"),
             "lammps": ("lmp", "lmp_serial", "lmp_mpi", "lammps")}
@@ -57,31 +59,102 @@ MARK = "PEERS_RESULT "
 
 
 # ----------------------------------------------------------------------------- scene
-def scene_arrays(n: int, v0: float, seed: int) -> dict:
-    """Lattice, velocities, dt and material of the benchmark scene, from the jaxdem config."""
+def _material(cfg) -> dict:
+    from jaxdem.api import materials_from_config
+    (name, mat), = materials_from_config(cfg).items()
+    return {"young": mat.young_modulus, "shear": mat.shear_modulus, "poisson": mat.poisson_ratio,
+            "density": mat.density, "friction": mat.friction, "restitution": mat.restitution, "material": name}
+
+
+def _velocities(shape, v0: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    velocity = rng.normal(0.0, v0, shape) if v0 > 0 else np.zeros(shape)
+    return velocity - velocity.mean(axis=0)
+
+
+def lattice_scene(n: int, v0: float, seed: int) -> dict:
+    """Lattice, velocities, dt and material of the lattice scene, from the jaxdem config."""
     import jaxdem
-    from jaxdem.api import materials_from_config, sample_arrays
+    from jaxdem.api import sample_arrays
     from jaxdem.physics.timestep import rayleigh_time_step
     cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={n}"])
     box, position, radius = sample_arrays(cfg)
-    (name, mat), = materials_from_config(cfg).items()
-    rng = np.random.default_rng(seed)
-    velocity = rng.normal(0.0, v0, position.shape) if v0 > 0 else np.zeros_like(position)
-    velocity -= velocity.mean(axis=0)
+    m = _material(cfg)
     d = 2.0 * float(radius[0])
-    dt = cfg["run"]["dt_factor"] * rayleigh_time_step(radius, mat.density, mat.shear_modulus, mat.poisson_ratio)
-    e, nu = mat.young_modulus, mat.poisson_ratio
-    e_star = e / (2.0 * (1.0 - nu * nu))
-    r_star = 0.25 * d
+    dt = cfg["run"]["dt_factor"] * rayleigh_time_step(radius, m["density"], m["shear"], m["poisson"])
+    e_star = m["young"] / (2.0 * (1.0 - m["poisson"] ** 2))
     a = float(box[0, 0]) / round(len(radius) ** (1 / 3))
     delta = d - a
-    f_hertz = 4.0 / 3.0 * e_star * math.sqrt(r_star) * delta ** 1.5
-    return {"n": len(radius), "box": float(box[0, 0]), "position": position, "radius": radius,
-            "velocity": velocity, "dt": float(dt), "diameter": d, "spacing": a, "overlap": delta,
-            "young": e, "shear": mat.shear_modulus, "poisson": nu, "density": mat.density,
-            "friction": mat.friction, "restitution": mat.restitution, "material": name,
+    f_hertz = 4.0 / 3.0 * e_star * math.sqrt(0.25 * d) * delta ** 1.5
+    return {"name": "lattice", "n": len(radius), "box": [float(box[0, 0])] * 3, "position": position,
+            "radius": radius, "velocity": _velocities(position.shape, v0, seed), "dt": float(dt),
+            "diameter": d, "spacing": a, "overlap": delta, **m,
             "skin": cfg["neighbors"]["skin"] * d, "v0": v0, "seed": seed,
-            "hertz_force": f_hertz, "hertz_pressure": f_hertz / a ** 2}
+            "reference_contacts_per_particle": 3.0, "reference_pressure": f_hertz / a ** 2,
+            "reference": "6 touching neighbours; Hertz pressure F/a^2, F = 4/3 E* sqrt(R*) delta^1.5",
+            "description": "periodic simple-cubic lattice, overlap 0.1 % d"}
+
+
+def random_packing(n: int, path: Path) -> dict:
+    """Positions, radii and cell of the dense random packing, from ``path`` or made by jaxdem
+    (configs/bench/random_3d.toml: ~14 min for 8,000 spheres on 2 cores) and saved there."""
+    if path.exists():
+        data = dict(np.load(path))
+        if len(data["radius"]) == n:
+            return data
+        print(f"{path} holds {len(data['radius'])} spheres, not {n}: making a new packing", flush=True)
+    import h5py
+    import jaxdem
+    print(f"making the dense random packing of {n} spheres with {RANDOM_CONFIG.name} "
+          "(~14 min for 8,000 spheres on 2 cores) ...", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "packing.h5"
+        jaxdem.run(RANDOM_CONFIG, out, [f"sample.n_particles={n}", "run.progress=false"])
+        with h5py.File(out) as f:
+            data = {k: f[f"final/{k}"][...] for k in ("position", "radius", "cell")}
+    cell = data["cell"]
+    if np.any(np.abs(cell - np.diag(np.diag(cell))) > 0):
+        raise RuntimeError("the packing's cell is not rectangular; the peers' inputs assume it is")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **data)
+    return data
+
+
+def random_scene(n: int, v0: float, seed: int, packing: Path) -> dict:
+    """The dense random packing with the lattice scene's material, law, dt rule and skin."""
+    import jaxdem
+    from jaxdem.physics.timestep import rayleigh_time_step
+    cfg = jaxdem.load_config(CONFIG, [])
+    data = random_packing(n, packing)
+    position, radius = np.asarray(data["position"], float), np.asarray(data["radius"], float)
+    lengths = [float(x) for x in np.diag(data["cell"])]
+    position = np.mod(position, lengths)
+    m = _material(cfg)
+    dt = cfg["run"]["dt_factor"] * rayleigh_time_step(radius, m["density"], m["shear"], m["poisson"])
+    contacts, pressure = _jaxdem_initial_state(position, radius, lengths, cfg)
+    sizes, counts = np.unique(np.round(2.0 * radius, 12), return_counts=True)
+    return {"name": "random", "n": len(radius), "box": lengths, "position": position, "radius": radius,
+            "velocity": _velocities(position.shape, v0, seed), "dt": float(dt),
+            "diameter": float(2.0 * radius.max()), "diameters": {f"{d:.4g}": int(c) for d, c in zip(sizes, counts)},
+            "void_ratio": float(np.prod(lengths) / np.sum(4.0 / 3.0 * np.pi * radius ** 3) - 1.0), **m,
+            "skin": cfg["neighbors"]["skin"] * float(2.0 * radius.max()), "v0": v0, "seed": seed,
+            "reference_contacts_per_particle": contacts / len(radius), "reference_pressure": pressure,
+            "reference": "contacts and mean pressure of the packing at the start (jaxdem, before any step)",
+            "description": f"dense random packing ({RANDOM_CONFIG.name}), 3 sizes"}
+
+
+def _jaxdem_initial_state(position, radius, lengths, cfg) -> tuple[float, float]:
+    """Contacts and mean pressure (Pa) of a packing before any step, from jaxdem's force pass."""
+    import jax
+    from jaxdem.api import scene_kwargs
+    from jaxdem.engine import make_scene
+    from jaxdem.engine.forces import evaluate
+    from jaxdem.measure.contacts import love_stress
+    scene = make_scene(position=position, radius=radius, species=np.zeros(len(radius), np.int32),
+                       box_rows=np.diag(lengths), **scene_kwargs(cfg))
+    c = jax.jit(lambda p, st: evaluate(scene.features, scene.space, p, st))(scene.params, scene.state)
+    stress = np.asarray(love_stress(c.pairs, float(np.prod(lengths))))
+    return float(np.sum(np.asarray(c.pairs.active))), abs(float(np.trace(stress))) / 3.0
 
 
 # ----------------------------------------------------------------------------- jaxdem
@@ -96,7 +169,7 @@ def jaxdem_case(scene_file: str, steps: int) -> dict:
     data = np.load(Path(scene_file).with_suffix(".npz"))
     n = len(data["radius"])
     scene = make_scene(position=data["position"], radius=data["radius"], species=np.zeros(n, np.int32),
-                       velocity=data["velocity"], box_rows=np.eye(3) * s["box"], **scene_kwargs(cfg))
+                       velocity=data["velocity"], box_rows=np.diag(s["box"]), **scene_kwargs(cfg))
     out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
     h = out.history
     stress = np.asarray(h["stress"][-1])
@@ -121,8 +194,8 @@ def g(x) -> str:
 def write_data_file(path: Path, s: dict, atom_line) -> None:
     """LAMMPS/LIGGGHTS data file: atom_style sphere/granular (id type diameter density x y z)."""
     L = s["box"]
-    lines = ["jaxdem bench_peers lattice", "", f"{s['n']} atoms", "1 atom types", "",
-             f"0 {g(L)} xlo xhi", f"0 {g(L)} ylo yhi", f"0 {g(L)} zlo zhi", "", "Atoms", ""]
+    lines = [f"jaxdem bench_peers {s['name']}", "", f"{s['n']} atoms", "1 atom types", "",
+             f"0 {g(L[0])} xlo xhi", f"0 {g(L[1])} ylo yhi", f"0 {g(L[2])} zlo zhi", "", "Atoms", ""]
     for i, (x, r) in enumerate(zip(s["position"], s["radius"]), 1):
         lines.append(atom_line(i, 2.0 * r, s["density"], x))
     lines += ["", "Velocities", ""]
@@ -187,7 +260,7 @@ from yade import utils
 P = json.load(open("scene.json"))
 x = np.loadtxt("lattice.txt")
 O.periodic = True
-O.cell.setBox(P["box"], P["box"], P["box"])
+O.cell.setBox(*P["box"])
 mat = O.materials.append(FrictMat(young=P["young"], poisson=P["poisson"], density=P["density"],
                                   frictionAngle=math.atan(P["friction"])))
 bodies = []
@@ -464,7 +537,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     ax.set_xlabel("code (processes x threads)", fontsize=8)
     m = meta["machine"]
     loads = [r["load_before"][0] for r in rows if r.get("load_before")]
-    ax.set_title(f"N = {meta['scene']['n']} periodic Hertz-Mindlin lattice, {meta['threads']} cores, "
+    what = "lattice" if meta["scene"].get("name", "lattice") == "lattice" else "dense random packing"
+    ax.set_title(f"N = {meta['scene']['n']} periodic Hertz-Mindlin {what}, {meta['threads']} cores, "
                  f"{meta['date'][:10]}\n{m.get('model_name', '?')}, load average "
                  f"{min(loads) if loads else '?'}-{max(loads) if loads else '?'}", fontsize=9)
     ax.grid(alpha=0.3, which="both", axis="y")
@@ -475,7 +549,11 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=8000, help="particles (rounded to k^3)")
+    ap.add_argument("--scene", choices=("lattice", "random"), default="lattice",
+                    help="lattice: simple-cubic lattice (configs/bench/periodic_3d.toml); random: the dense random "
+                         "packing of configs/bench/random_3d.toml, read from experiments/results/"
+                         "peers_random_packing.npz (made and saved there when absent or of another N)")
+    ap.add_argument("--n", type=int, default=8000, help="particles (lattice: rounded to k^3)")
     ap.add_argument("--steps", type=int, default=4000, help="steps per timed block, the same for every code")
     ap.add_argument("--mpi-blocks", type=int, default=7,
                     help="timed blocks for LIGGGHTS and LAMMPS (jaxdem and YADE: 1); the median is reported")
@@ -497,20 +575,19 @@ def main() -> int:
         return 0
 
     codes = list(a.only) if a.only else list(CODES)
-    out = Path(a.out) if a.out else HERE / "results" / ("peers" if not a.only else "peers_" + "_".join(codes))
-    s = scene_arrays(a.n, a.v0, a.seed)
+    stem = "peers" if a.scene == "lattice" else "peers_random"
+    out = Path(a.out) if a.out else HERE / "results" / (stem if not a.only else stem + "_" + "_".join(codes))
+    s = lattice_scene(a.n, a.v0, a.seed) if a.scene == "lattice" else random_scene(a.n, a.v0, a.seed, RANDOM_PACKING)
     work = Path(tempfile.mkdtemp(prefix="jaxdem_bench_peers_"))
     meta = {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "machine": machine_info(),
             "jaxdem_git": git_state(),
             "threads": a.threads, "steps_per_block": a.steps, "mpi_blocks": a.mpi_blocks, "polite": a.polite,
-            "scene": {k: s[k] for k in ("n", "box", "diameter", "spacing", "overlap", "dt", "young", "shear",
-                                        "poisson", "density", "friction", "restitution", "skin", "v0", "seed",
-                                        "hertz_force", "hertz_pressure")},
-            "description": "periodic simple-cubic lattice, overlap 0.1 % d, Hertz + Mindlin tangential history, "
+            "scene": {k: v for k, v in s.items() if k not in ("position", "radius", "velocity")},
+            "description": s["description"] + ", Hertz + Mindlin tangential history, "
                            "mu 0.5, no damping, no gravity, dt = 0.25 Rayleigh; random initial velocities "
                            "(v0 per component, zero mean), no initial spin; only the stepping is timed",
             "issue_reference_particle_steps_per_s": ISSUE_REFERENCE, "work_dir": str(work) if a.keep else None}
-    print(f"N = {s['n']}, dt = {s['dt']:.4g} s, {a.steps} steps/block, {a.threads} threads/processes, "
+    print(f"scene {s['name']}: N = {s['n']}, dt = {s['dt']:.4g} s, {a.steps} steps/block, {a.threads} threads/processes, "
           f"v0 = {a.v0} m/s, machine: {meta['machine'].get('model_name', '?')} ({os.cpu_count()} CPUs)",
           flush=True)
 
@@ -538,7 +615,7 @@ def main() -> int:
             t = statistics.median(r["blocks_s"])
             row.update(status="ok", timed_s=t, particle_steps_per_s=s["n"] * r["steps"] / t,
                        contacts_per_particle=(r["contacts"] / s["n"]) if r.get("contacts") is not None else None,
-                       pressure_over_hertz=(r["pressure"] / s["hertz_pressure"]) if r.get("pressure") else None)
+                       pressure_over_reference=(r["pressure"] / s["reference_pressure"]) if r.get("pressure") else None)
         except TimedOut as exc:
             if exc.partial:  # the timed blocks that finished still measure the rate
                 r = exc.partial
@@ -567,7 +644,7 @@ def main() -> int:
 
     print()
     hdr = (f"{'code':>9} {'procs':>5} {'thr':>3} {'steps':>11} {'timed s':>8} {'part-steps/s':>12} {'jaxdem/peer':>11} "
-           f"{'contacts/p':>10} {'p/p_Hertz':>9} {'load before -> after':>22}  version")
+           f"{'contacts/p':>10} {'p/p_ref':>9} {'load before -> after':>22}  version")
     print(hdr)
     for r in rows:
         la = lambda x: "?" if not x else f"{x[0]:.2f}"
@@ -579,14 +656,15 @@ def main() -> int:
         steps = f"{nb}x{r['steps']}" if nb > 1 else str(r["steps"])
         ratio = f"{r['jaxdem_over_peer']:.3g}" if r.get("jaxdem_over_peer") else "-"
         cpp = f"{r['contacts_per_particle']:.3f}" if r.get("contacts_per_particle") is not None else "?"
-        ph = f"{r['pressure_over_hertz']:.4f}" if r.get("pressure_over_hertz") else "?"
+        ph = f"{r['pressure_over_reference']:.4f}" if r.get("pressure_over_reference") else "?"
         ver = r.get("version", "")
         if r.get("debian_package"):
             ver += f" (deb {r['debian_package']})"
         print(f"{r['code']:>9} {r.get('processes') or '?':>5} {r.get('threads') or '?':>3} {steps:>11} {r['timed_s']:>8.2f} "
               f"{r['particle_steps_per_s']:>12.3g} {ratio:>11} {cpp:>10} {ph:>9} {load:>22}  {ver}")
-    print("(contacts/p: contact pairs per particle, the lattice has 3; p/p_Hertz: mean pressure over "
-          "F_Hertz/a^2; procs: MPI ranks, thr: threads per rank)")
+    print(f"(contacts/p: contact pairs per particle at the end, {s['reference_contacts_per_particle']:.3f} at the "
+          f"start; p/p_ref: mean pressure at the end over the reference {s['reference_pressure']:.6g} Pa "
+          f"({s['reference']}); procs: MPI ranks, thr: threads per rank)")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1, default=float))
