@@ -232,7 +232,7 @@ def lammps_input(s: dict, steps: int, blocks: int) -> str:
         # E, normal damping eta_n0 = 0, nu; Mindlin k_t = 8 G* a (NULL: from E, nu), tangential
         # damping 0, mu. mindlin/force keeps the elastic tangential force and increments it by
         # -k_t dxi (jaxdem's and YADE's scheme); 'mindlin' keeps the displacement instead.
-        f"pair_style granular",
+        "pair_style granular",
         f"pair_coeff * * hertz/material {g(s['young'])} 0.0 {g(s['poisson'])} "
         f"tangential mindlin/force NULL 0.0 {g(mu)} damping viscoelastic",
         f"timestep {g(s['dt'])}", "fix integrate all nve/sphere", _tail(steps, blocks, "stress/atom NULL")])

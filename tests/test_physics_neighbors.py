@@ -218,10 +218,12 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
         slots = np.asarray(slots)
     assert not bool(too_many)
     for p in range(n):
-        codes = [k for k in range(2 * c) if owner[k] == p]  # ends i (k < C) then ends j, in slot order
+        ends = [k for k in range(2 * c) if owner[k] == p]  # ends i (k < C) then ends j, in slot order
+        codes = [k if k < c else -(k - c) - 1 for k in ends]  # end j of slot s is ~s
         row = slots[p]
         assert row[:len(codes)].tolist() == codes
-        assert (row[len(codes):] == 2 * c).all()
+        assert (row[len(codes):] == c - 1).all()  # empty entries point at the last slot, a padded one
+    assert idx[0, -1] == n
     with jax.enable_x64(x64):
         _, too_many = slot_map(jnp.asarray(idx), n, 1)
     assert bool(too_many)  # a particle with two slots does not fit a width of 1
@@ -231,3 +233,34 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
     with jax.enable_x64(x64):
         s, order = sort_by_owner(jnp.asarray(big), big_n)
     np.testing.assert_array_equal(np.asarray(order), np.argsort(big, kind="stable"))
+
+
+@pytest.mark.parametrize("fractions", [(0.7, 0.85), (0.2, 0.4)], ids=["prefix", "whole"])
+def test_prefix_evaluation_gives_the_forces_of_the_whole_list(monkeypatch, fractions):
+    """Running the contact law on a prefix of the slots (large lists) changes forces, moments and
+    history by round-off only (XLA fuses arrays of another length differently): with the threshold lowered to this small scene, evaluate's lax.switch picks
+    the 0.7 prefix (the list's pairs fill ~2/3 of it) or, when every prefix is too short, the
+    whole list, and both agree with the plain whole-list evaluation."""
+    import jaxdem.engine.forces as forces
+    rows, x, r = relaxed_packing(300, 3, 0.62, seed=41, iters=200)
+    rng = np.random.default_rng(42)
+    sc = make_scene(dim=3, position=x, radius=r, species=[0] * len(r), materials=glass(friction=0.5),
+                    species_names=["glass"], velocity=rng.normal(0.0, 0.05, x.shape),
+                    angular_velocity=rng.normal(0.0, 50.0, x.shape), dt=2e-7, box_rows=rows)
+    state = run(sc, 200, record_every=200, progress=False).scene.state  # tangential history built up
+    n, cap = len(r), state.neighbors.idx.shape[1]
+    count = int(np.sum(np.asarray(state.neighbors.idx[0]) < n))
+    assert 0.2 * cap < count < 0.7 * cap and float(jnp.max(jnp.abs(state.pair_history))) > 0
+    whole = jax.jit(lambda p, s: evaluate(sc.features, sc.space, p, s))(sc.params, state)
+    monkeypatch.setattr(forces, "PREFIX_MIN_SLOTS", 1)
+    monkeypatch.setattr(forces, "PREFIX_FRACTIONS", fractions)
+    assert len(forces.prefix_sizes(cap)) == 3
+    part = jax.jit(lambda p, s: evaluate(sc.features, sc.space, p, s))(sc.params, state)
+    np.testing.assert_array_equal(np.asarray(whole.pairs.i), np.asarray(part.pairs.i))
+    np.testing.assert_array_equal(np.asarray(whole.pairs.active), np.asarray(part.pairs.active))
+    for a, b in [(whole.force, part.force), (whole.torque, part.torque), (whole.pair_history, part.pair_history),
+                 (whole.pairs.normal_force, part.pairs.normal_force)]:
+        # the same arithmetic, fused differently for another array length: round-off only
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.max(np.abs(a)))
+    assert float(jnp.max(jnp.abs(whole.torque))) > 0

@@ -45,7 +45,7 @@ def _same(a, b):
 
 def test_reference_run_reallocates_and_records(base):
     cfg, scene, limit, out = base
-    assert scene.state.neighbors.idx.shape[1] == 1
+    assert scene.state.neighbors.idx.shape[1] == 2               # the one pair and the padded last slot
     assert out.scene.state.neighbors.idx.shape[1] > 1          # the list grew mid-run
     assert "neighbor_alloc" in out.scene.info
     n_rec = -(-STEPS // EVERY)

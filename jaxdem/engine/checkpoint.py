@@ -46,7 +46,8 @@ import h5py
 import numpy as np
 
 FORMAT = "jaxdem-checkpoint"
-FORMAT_VERSION = 2  # 2: the neighbor list carries its slot map; allocation inputs gained count box and minima
+FORMAT_VERSION = 3  # 2: the neighbor list carries its slot map; allocation inputs gained count box and minima;
+#                      3: slot-map codes ~s for ends j, empty entries point at the last (padded) slot
 
 
 class CheckpointError(ValueError):

@@ -11,6 +11,8 @@ i; the force on j is the opposite of the force on i.
 """
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -42,37 +44,41 @@ def _levers(ri, rj, overlap):
     return ri - half, rj - half
 
 
-def sum_onto_particles(slots, capacity: int, columns, j_signs):
-    """Σ over the slots of each particle of per-slot quantities, ``(C, k)`` → ``(n, k)``.
+def sum_onto_particles(slots, columns, j_signs):
+    """Σ over the slots of each particle of per-slot quantities, ``(S, k)`` → ``(n, k)``.
 
-    ``slots`` are the codes of :func:`jaxdem.space.neighbors.slot_map`. Column ``c`` of
-    a slot counts once for its particle i and ``j_signs[c]`` times for its particle j
-    (−1 for the force on j, +1 for a quantity shared by both ends). Empty entries (code
-    2C) become index C, out of range, and gather zeros.
+    ``slots`` are the codes of :func:`jaxdem.space.neighbors.slot_map`: ``s`` for end i of
+    slot s, ``~s`` for end j. Column ``c`` of a slot counts once for its particle i and
+    ``j_signs[c]`` times for its particle j (−1 for the force on j, +1 for a quantity
+    shared by both ends). Empty entries point at a padded slot, whose columns are zero.
+    ``columns`` may cover only the first S slots of the list when slot S − 1 is padding:
+    indices are clamped, so entries beyond it read that padded slot.
 
     The gather and sum run inside a ``lax.cond`` on a predicate that always holds but
-    that XLA cannot know (slot codes are never negative). XLA does not fuse across it,
-    so the columns are computed once and then gathered; without it, XLA:CPU fuses the
+    that XLA cannot know (codes are below the int32 maximum). XLA does not fuse across
+    it, so the columns are computed once and then gathered; without it, XLA:CPU fuses the
     whole contact law into the gather and recomputes it for every gathered entry
     (1.2 ms instead of 0.2–0.3 ms per step on 8,000 spheres). ``lax.optimization_barrier``
     does not do this on the CPU (its pipeline drops it).
     """
     def gather_and_sum(columns):
-        on_j = slots >= capacity
-        gathered = columns.at[slots - capacity * on_j].get(mode="fill", fill_value=0)   # (n, width, k)
+        on_j = slots < 0
+        gathered = columns.at[jnp.where(on_j, ~slots, slots)].get(mode="clip")   # (n, width, k)
         sign = jnp.where(on_j[..., None], jnp.asarray(j_signs, columns.dtype), 1.0)
         return jnp.sum(sign * gathered, axis=1)
 
     def never(columns):
         return jnp.zeros((slots.shape[0], columns.shape[1]), columns.dtype)
 
-    return lax.cond(slots[0, 0] >= 0, gather_and_sum, never, columns)
+    return lax.cond(slots[0, 0] < jnp.iinfo(jnp.int32).max, gather_and_sum, never, columns)
 
 
-def pair_contacts(features: Features, space, params: Params, state: State):
-    """Sphere–sphere contacts of every neighbor slot."""
+def pair_contacts(features: Features, space, params: Params, state: State, idx=None, history=None):
+    """Sphere–sphere contacts of every neighbor slot, or of the slots ``idx`` (with their
+    tangential ``history``)."""
     n = params.radius.shape[0]
-    idx = state.neighbors.idx
+    idx = state.neighbors.idx if idx is None else idx
+    history = state.pair_history if history is None else history
     valid = idx[0] < n
     i = jnp.where(valid, idx[0], 0)
     j = jnp.where(valid, idx[1], 0)
@@ -106,7 +112,7 @@ def pair_contacts(features: Features, space, params: Params, state: State):
             spin = li[:, None] * w[i] + lj[:, None] * w[j] if w.ndim == 2 else li * w[i] + lj * w[j]
             v_c = v_rel + omega_cross(spin, normal)
         k_t = pt.stiffness_ratio[si, sj] * elastic_tangent_stiffness(features.law, overlap, k)
-        ft, _ = tangential_force(state.pair_history, normal, v_c, params.dt, k_t, mu, fn, active)
+        ft, _ = tangential_force(history, normal, v_c, params.dt, k_t, mu, fn, active)
     else:
         ft = jnp.zeros_like(branch)
     contacts = ContactSet(i=jnp.where(valid, idx[0], n), j=jnp.where(valid, idx[1], n), active=active,
@@ -145,11 +151,35 @@ def wall_contacts(features: Features, space, params: Params, state: State):
     return force, torque, ft, fn
 
 
-def evaluate(features: Features, space, params: Params, state: State) -> Contacts:
-    """All contact forces and moments at the current positions (velocities at t − ½)."""
+#: Lists with at least this many slots evaluate the contact law on a prefix of their slots
+#: (see :func:`evaluate`); smaller ones always on all (a compile-time choice).
+PREFIX_MIN_SLOTS = 16384
+#: Prefix sizes, as fractions of the capacity, besides the whole list.
+PREFIX_FRACTIONS = (0.7, 0.85)
+
+
+def prefix_sizes(capacity: int) -> tuple[int, ...]:
+    """Slot counts the contact law may run on, smallest first; the last is the capacity."""
+    if capacity < PREFIX_MIN_SLOTS:
+        return (capacity,)
+    return tuple(sorted({math.ceil(f * capacity) for f in PREFIX_FRACTIONS} - {capacity}) + [capacity])
+
+
+def _pad(x, capacity: int, fill):
+    extra = capacity - x.shape[0]
+    if extra == 0:
+        return x
+    return jnp.concatenate([x, jnp.full((extra,) + x.shape[1:], fill, x.dtype)])
+
+
+def _pair_sums(features: Features, space, params: Params, state: State, size: int):
+    """Contacts of the first ``size`` slots, their sums onto particles, and the contact set
+    and new history padded back to the capacity."""
     n, dim = state.position.shape
-    pairs, ft = pair_contacts(features, space, params, state)
-    slots, capacity = state.neighbors.slots, ft.shape[0]
+    capacity = state.neighbors.idx.shape[1]
+    pairs, ft = pair_contacts(features, space, params, state, state.neighbors.idx[:, :size],
+                              state.pair_history[:size])
+    slots = state.neighbors.slots
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
     torque = zeros_angular(n, dim, f_i.dtype)
     if features.rotation and features.tangential:
@@ -158,14 +188,44 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
         ri = params.radius[jnp.minimum(pairs.i, n - 1)]
         rj = params.radius[jnp.minimum(pairs.j, n - 1)]
         half = 0.5 * jnp.maximum(ri + rj - safe_norm(pairs.branch), 0.0)
-        n_x_ft = moment(pairs.normal, ft).reshape(capacity, -1)
+        n_x_ft = moment(pairs.normal, ft).reshape(size, -1)
         a = n_x_ft.shape[1]
-        sums = sum_onto_particles(slots, capacity, jnp.concatenate([f_i, n_x_ft, half[:, None] * n_x_ft], axis=1),
+        sums = sum_onto_particles(slots, jnp.concatenate([f_i, n_x_ft, half[:, None] * n_x_ft], axis=1),
                                   [-1.0] * dim + [1.0] * (2 * a))
         force = sums[:, :dim]
         torque = (params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]).reshape(torque.shape)
     else:
-        force = sum_onto_particles(slots, capacity, f_i, [-1.0] * dim)
+        force = sum_onto_particles(slots, f_i, [-1.0] * dim)
+    if size < capacity:
+        pairs = ContactSet(i=_pad(pairs.i, capacity, n), j=_pad(pairs.j, capacity, n),
+                           active=_pad(pairs.active, capacity, False), branch=_pad(pairs.branch, capacity, 0.0),
+                           normal=_pad(pairs.normal, capacity, 0.0),
+                           normal_force=_pad(pairs.normal_force, capacity, 0.0),
+                           tangential_force=_pad(pairs.tangential_force, capacity, 0.0),
+                           friction=_pad(jnp.broadcast_to(pairs.friction, (size,)), capacity, 0.0))
+        ft = _pad(ft, capacity, 0.0)
+    return pairs, force, torque, ft
+
+
+def evaluate(features: Features, space, params: Params, state: State) -> Contacts:
+    """All contact forces and moments at the current positions (velocities at t − ½).
+
+    The pairs of the list fill its first slots and the rest is padding (up to a third
+    of the list, from its head-room). A large list (:data:`PREFIX_MIN_SLOTS`) runs the
+    contact law on the shortest prefix of :func:`prefix_sizes` whose last slot is
+    padding, chosen at run time by ``lax.switch``: the forces are the same, the padded
+    slots cost nothing, and each prefix size is one more compiled branch.
+    """
+    n = state.position.shape[0]
+    sizes = prefix_sizes(state.neighbors.idx.shape[1])
+    if len(sizes) == 1:
+        pairs, force, torque, ft = _pair_sums(features, space, params, state, sizes[0])
+    else:
+        first = state.neighbors.idx[0]
+        fits = jnp.stack([first[s - 1] >= n for s in sizes[:-1]] + [jnp.asarray(True)])
+        pairs, force, torque, ft = lax.switch(
+            jnp.argmax(fits), [functools.partial(_pair_sums, features, space, params, size=s) for s in sizes],
+            state)
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
         fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)

@@ -172,7 +172,9 @@ class PairListFns:
         radius = jnp.asarray(self.radius, position.dtype)
         reach = radius[ic] + radius[jc] + self.skin
         keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
-        slot = jnp.where(keep, jnp.cumsum(keep) - 1, capacity)  # slot `capacity` = dropped
+        slot = jnp.cumsum(keep) - 1
+        # slot `capacity` = dropped; the last slot stays padding even on overflow (see slot_map)
+        slot = jnp.where(keep & (slot < capacity - 1), slot, capacity)
         idx = jnp.full((2, capacity), n, jnp.int32).at[:, slot].set(grid_idx, mode="drop")
         count = jnp.sum(keep)
         return idx, count
@@ -194,7 +196,9 @@ class PairListFns:
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         _, count = self._prune(grid.idx, position, count_at, 1)
         n = position.shape[0]
-        capacity = max(1, min(max(int(int(count) * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]))
+        # one slot more than the pairs, always: the last slot stays padding (see slot_map)
+        capacity = max(min(max(int(int(count) * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]),
+                       int(count) + 1)
         idx, _ = self._prune(grid.idx, position, count_at, capacity)
         degree = int(jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])) if n else 0
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
@@ -209,7 +213,7 @@ class PairListFns:
         idx, count = self._prune(grid.idx, position, box_now, capacity)
         n = position.shape[0]
         slots, too_many = slot_map(idx, n, pairs.slots.shape[1])
-        return PairList(idx, slots, grid, (count > capacity) | too_many)
+        return PairList(idx, slots, grid, (count >= capacity) | too_many)  # the last slot must stay padding
 
 
 def sort_by_owner(owner, n: int, packed: bool | None = None):
@@ -235,19 +239,22 @@ def sort_by_owner(owner, n: int, packed: bool | None = None):
 def slot_map(idx, n: int, width: int):
     """For each particle, the neighbor slots it takes part in, as ``(n, width)`` codes.
 
-    Code ``s`` (0 ≤ s < C) means "particle i of slot s", ``C + s`` "particle j of slot
-    s", and ``2C`` an empty entry (C = capacity). Built once per rebuild: a sort of the
-    2C slot ends by particle, and each entry's rank within its particle. The
-    step then sums per-slot forces onto particles with one gather and a row sum
-    (:func:`jaxdem.engine.forces.sum_onto_particles`), which on the CPU costs a
-    fraction of a scatter-add. Returns the codes and whether a particle has more than
-    ``width`` slots (its extra slots are dropped: the caller must reallocate).
+    Code ``s`` ≥ 0 means "particle i of slot s", ``~s = −s − 1`` "particle j of slot s";
+    an empty entry holds ``C − 1`` (C = capacity), the last slot, which the list keeps
+    padding (it overflows when a pair would need it), so empty entries gather the zero
+    results of a padded slot and every code decodes to an index in range with no test.
+    Built once per rebuild: a sort of the 2C slot ends by particle, and each entry's rank
+    within its particle. The step then sums per-slot forces onto particles with one
+    gather and a row sum (:func:`jaxdem.engine.forces.sum_onto_particles`), which on the
+    CPU costs a fraction of a scatter-add. Returns the codes and whether a particle has
+    more than ``width`` slots (its extra slots are dropped: the caller must reallocate).
     """
     c = idx.shape[1]
     sorted_owner, order = sort_by_owner(idx.reshape(-1), n)   # ends i of every slot, then ends j; padding = n
     start = jnp.searchsorted(sorted_owner, jnp.arange(n + 1, dtype=jnp.int32), side="left")
     rank = jnp.arange(2 * c, dtype=jnp.int32) - start[sorted_owner]
-    slots = jnp.full((n + 1, width), 2 * c, jnp.int32).at[sorted_owner, rank].set(order, mode="drop")
+    code = jnp.where(order < c, order, ~(order - c))
+    slots = jnp.full((n + 1, width), c - 1, jnp.int32).at[sorted_owner, rank].set(code, mode="drop")
     degree = start[1:] - start[:-1]
     return slots[:n], jnp.max(degree, initial=0) > width
 
