@@ -512,7 +512,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     xs = np.arange(len(rows))
     vals = [r.get("particle_steps_per_s") or np.nan for r in rows]
     ax.bar(xs, vals, width=0.6, color=["tab:red" if r["code"] == "jaxdem" else "tab:blue" for r in rows])
-    ref = [ISSUE_REFERENCE.get(r["code"], np.nan) for r in rows]
+    lattice = meta["scene"].get("name", "lattice") == "lattice"  # the issue's numbers are for the lattice
+    ref = [ISSUE_REFERENCE.get(r["code"], np.nan) if lattice else np.nan for r in rows]
     ax.set_yscale("log")
     finite = [v for v in vals + ref if np.isfinite(v)]
     lo, hi = (min(finite) / 5, max(finite) * 8) if finite else (1e4, 1e8)
@@ -537,7 +538,7 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     ax.set_xlabel("code (processes x threads)", fontsize=8)
     m = meta["machine"]
     loads = [r["load_before"][0] for r in rows if r.get("load_before")]
-    what = "lattice" if meta["scene"].get("name", "lattice") == "lattice" else "dense random packing"
+    what = "lattice" if lattice else "dense random packing"
     ax.set_title(f"N = {meta['scene']['n']} periodic Hertz-Mindlin {what}, {meta['threads']} cores, "
                  f"{meta['date'][:10]}\n{m.get('model_name', '?')}, load average "
                  f"{min(loads) if loads else '?'}-{max(loads) if loads else '?'}", fontsize=9)
