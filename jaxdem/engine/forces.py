@@ -213,8 +213,9 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     The pairs of the list fill its first slots and the rest is padding (up to a third
     of the list, from its head-room). A large list (:data:`PREFIX_MIN_SLOTS`) runs the
     contact law on the shortest prefix of :func:`prefix_sizes` whose last slot is
-    padding, chosen at run time by ``lax.switch``: the forces are the same, the padded
-    slots cost nothing, and each prefix size is one more compiled branch.
+    padding, chosen at run time by ``lax.switch``: the forces are those of the whole list
+    (to round-off: XLA fuses another array length differently), the padded slots cost
+    nothing, and each prefix size is one more compiled branch.
     """
     n = state.position.shape[0]
     sizes = prefix_sizes(state.neighbors.idx.shape[1])

@@ -94,13 +94,14 @@ class PairList:
     """Candidate contact pairs: those closer than R_i + R_j + skin at the last build.
 
     Attributes:
-        idx: ``(2, capacity)`` int32 pairs (i < j, sorted by i); padding slots hold n.
+        idx: ``(2, capacity)`` int32 pairs (i < j, sorted by i) in the first slots;
+            padding slots after them hold n, and the last slot is always padding.
         slots: ``(n, width)`` int32, for each particle the slots it takes part in
             (:func:`slot_map`): per-slot results are summed onto particles by a gather
             and a row sum instead of a scatter-add.
         grid: the jax-md OrderedSparse list (global cutoff) the pairs are pruned from.
-        overflow: more pairs than ``capacity``, or a particle in more than ``width``
-            pairs, at the last build (some were dropped).
+        overflow: more than ``capacity − 1`` pairs, or a particle in more than
+            ``width`` pairs, at the last build (some were dropped).
 
     It reads like a jax-md ``NeighborList`` where the runner and checkpoints look at
     one: ``error`` (the grid's error bits, plus overflow of ``idx``), the static
@@ -242,7 +243,7 @@ def slot_map(idx, n: int, width: int):
     Code ``s`` ≥ 0 means "particle i of slot s", ``~s = −s − 1`` "particle j of slot s";
     an empty entry holds ``C − 1`` (C = capacity), the last slot, which the list keeps
     padding (it overflows when a pair would need it), so empty entries gather the zero
-    results of a padded slot and every code decodes to an index in range with no test.
+    results of a padded slot and every code decodes to an index in range.
     Built once per rebuild: a sort of the 2C slot ends by particle, and each entry's rank
     within its particle. The step then sums per-slot forces onto particles with one
     gather and a row sum (:func:`jaxdem.engine.forces.sum_onto_particles`), which on the
