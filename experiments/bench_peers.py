@@ -48,7 +48,11 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 CONFIG = ROOT / "configs" / "bench" / "periodic_3d.toml"
 RANDOM_CONFIG = ROOT / "configs" / "bench" / "random_3d.toml"
-RANDOM_PACKING = HERE / "results" / "peers_random_packing.npz"
+
+
+def random_packing_path(n: int) -> Path:
+    """Where the dense random packing of n spheres is kept (8,000: the committed one)."""
+    return HERE / "results" / ("peers_random_packing.npz" if n == 8000 else f"peers_random_packing_n{n}.npz")
 CODES = ("jaxdem", "yade", "liggghts", "lammps")
 BINARIES = {"yade": ("yade", "yadedaily", "yade-double"), "liggghts": ("liggghts", "lmp_liggghts"),
             "lammps": ("lmp", "lmp_serial", "lmp_mpi", "lammps")}
@@ -102,7 +106,7 @@ def random_packing(n: int, path: Path) -> dict:
         data = dict(np.load(path))
         if len(data["radius"]) == n:
             return data
-        print(f"{path} holds {len(data['radius'])} spheres, not {n}: making a new packing", flush=True)
+        print(f"{path} holds {len(data['radius'])} spheres, not {n}: making it again", flush=True)
     import h5py
     import jaxdem
     print(f"making the dense random packing of {n} spheres with {RANDOM_CONFIG.name} "
@@ -553,7 +557,8 @@ def main() -> int:
     ap.add_argument("--scene", choices=("lattice", "random"), default="lattice",
                     help="lattice: simple-cubic lattice (configs/bench/periodic_3d.toml); random: the dense random "
                          "packing of configs/bench/random_3d.toml, read from experiments/results/"
-                         "peers_random_packing.npz (made and saved there when absent or of another N)")
+                         "peers_random_packing.npz (N = 8000; other N: peers_random_packing_nN.npz), made and "
+                         "saved there when absent")
     ap.add_argument("--n", type=int, default=8000, help="particles (lattice: rounded to k^3)")
     ap.add_argument("--steps", type=int, default=4000, help="steps per timed block, the same for every code")
     ap.add_argument("--mpi-blocks", type=int, default=7,
@@ -578,7 +583,7 @@ def main() -> int:
     codes = list(a.only) if a.only else list(CODES)
     stem = "peers" if a.scene == "lattice" else "peers_random"
     out = Path(a.out) if a.out else HERE / "results" / (stem if not a.only else stem + "_" + "_".join(codes))
-    s = lattice_scene(a.n, a.v0, a.seed) if a.scene == "lattice" else random_scene(a.n, a.v0, a.seed, RANDOM_PACKING)
+    s = lattice_scene(a.n, a.v0, a.seed) if a.scene == "lattice" else random_scene(a.n, a.v0, a.seed, random_packing_path(a.n))
     work = Path(tempfile.mkdtemp(prefix="jaxdem_bench_peers_"))
     meta = {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "machine": machine_info(),
             "jaxdem_git": git_state(),
