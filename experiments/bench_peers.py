@@ -49,10 +49,6 @@ ROOT = HERE.parent
 CONFIG = ROOT / "configs" / "bench" / "periodic_3d.toml"
 RANDOM_CONFIG = ROOT / "configs" / "bench" / "random_3d.toml"
 
-
-def random_packing_path(n: int) -> Path:
-    """Where the dense random packing of n spheres is kept (8,000: the committed one)."""
-    return HERE / "results" / ("peers_random_packing.npz" if n == 8000 else f"peers_random_packing_n{n}.npz")
 CODES = ("jaxdem", "yade", "liggghts", "lammps")
 BINARIES = {"yade": ("yade", "yadedaily", "yade-double"), "liggghts": ("liggghts", "lmp_liggghts"),
             "lammps": ("lmp", "lmp_serial", "lmp_mpi", "lammps")}
@@ -97,6 +93,11 @@ def lattice_scene(n: int, v0: float, seed: int) -> dict:
             "reference_contacts_per_particle": 3.0, "reference_pressure": f_hertz / a ** 2,
             "reference": "6 touching neighbours; Hertz pressure F/a^2, F = 4/3 E* sqrt(R*) delta^1.5",
             "description": "periodic simple-cubic lattice, overlap 0.1 % d"}
+
+
+def random_packing_path(n: int) -> Path:
+    """Where the dense random packing of n spheres is kept (8,000: the committed one)."""
+    return HERE / "results" / ("peers_random_packing.npz" if n == 8000 else f"peers_random_packing_n{n}.npz")
 
 
 def random_packing(n: int, path: Path) -> dict:

@@ -73,12 +73,10 @@ def sum_onto_particles(slots, columns, j_signs):
     return lax.cond(slots[0, 0] < jnp.iinfo(jnp.int32).max, gather_and_sum, never, columns)
 
 
-def pair_contacts(features: Features, space, params: Params, state: State, idx=None, history=None):
-    """Sphere–sphere contacts of every neighbor slot, or of the slots ``idx`` (with their
-    tangential ``history``)."""
+def pair_contacts(features: Features, space, params: Params, state: State, idx, history):
+    """Sphere–sphere contacts of the neighbor slots ``idx`` (``(2, S)``, a prefix of the
+    list) with their tangential ``history``."""
     n = params.radius.shape[0]
-    idx = state.neighbors.idx if idx is None else idx
-    history = state.pair_history if history is None else history
     valid = idx[0] < n
     i = jnp.where(valid, idx[0], 0)
     j = jnp.where(valid, idx[1], 0)
@@ -202,7 +200,7 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
                            normal=_pad(pairs.normal, capacity, 0.0),
                            normal_force=_pad(pairs.normal_force, capacity, 0.0),
                            tangential_force=_pad(pairs.tangential_force, capacity, 0.0),
-                           friction=_pad(jnp.broadcast_to(pairs.friction, (size,)), capacity, 0.0))
+                           friction=_pad(pairs.friction, capacity, 0.0))
         ft = _pad(ft, capacity, 0.0)
     return pairs, force, torque, ft
 
