@@ -238,9 +238,10 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
 @pytest.mark.parametrize("fractions", [(0.7, 0.85), (0.2, 0.4)], ids=["prefix", "whole"])
 def test_prefix_evaluation_gives_the_forces_of_the_whole_list(monkeypatch, fractions):
     """Running the contact law on a prefix of the slots (large lists) changes forces, moments and
-    history by round-off only (XLA fuses arrays of another length differently): with the threshold lowered to this small scene, evaluate's lax.switch picks
-    the 0.7 prefix (the list's pairs fill ~2/3 of it) or, when every prefix is too short, the
-    whole list, and both agree with the plain whole-list evaluation."""
+    history by round-off only (XLA fuses arrays of another length differently). With the
+    threshold lowered to this small scene, evaluate's lax.switch picks the 0.7 prefix (the
+    list's pairs fill ~2/3 of it) or, when every prefix is too short, the whole list, and both
+    agree with the plain whole-list evaluation."""
     import jaxdem.engine.forces as forces
     rows, x, r = relaxed_packing(300, 3, 0.62, seed=41, iters=200)
     rng = np.random.default_rng(42)

@@ -11,6 +11,7 @@ i; the force on j is the opposite of the force on i.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import NamedTuple
@@ -195,12 +196,9 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
     else:
         force = sum_onto_particles(slots, f_i, [-1.0] * dim)
     if size < capacity:
-        pairs = ContactSet(i=_pad(pairs.i, capacity, n), j=_pad(pairs.j, capacity, n),
-                           active=_pad(pairs.active, capacity, False), branch=_pad(pairs.branch, capacity, 0.0),
-                           normal=_pad(pairs.normal, capacity, 0.0),
-                           normal_force=_pad(pairs.normal_force, capacity, 0.0),
-                           tangential_force=_pad(pairs.tangential_force, capacity, 0.0),
-                           friction=_pad(pairs.friction, capacity, 0.0))
+        fill = {"i": n, "j": n, "active": False}   # padded slots: particle index n, inactive, zeros
+        pairs = ContactSet(**{f.name: _pad(getattr(pairs, f.name), capacity, fill.get(f.name, 0.0))
+                              for f in dataclasses.fields(pairs)})
         ft = _pad(ft, capacity, 0.0)
     return pairs, force, torque, ft
 
