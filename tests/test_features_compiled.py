@@ -15,6 +15,10 @@ In every test the same criterion is applied to the scene with the feature on and
 find the dependence there, so each test can fail; the equation count (sub-jaxprs
 included) must also drop strictly. Where the feature has a characteristic operation it
 is counted too (the moment columns of the slot sums, the dashpot's √(m* k), arrays shaped by the walls).
+
+These scenes use the ``jax.numpy`` pair pass (``pair_kernel="xla"``), whose operations the
+jaxpr shows. The fused CPU pass is one opaque call that branches on the same switches;
+``tests/test_engine_fused.py`` checks that it never reads what a switched-off feature needs.
 """
 from __future__ import annotations
 
@@ -136,7 +140,8 @@ def full_scene(dim: int):
     mats = {"glass": Material(4.8e10, 0.2, 2800.0, friction=0.5, restitution=0.8)}
     scene = make_scene(dim=dim, position=position, radius=np.full(n, 0.5 * d), species=np.zeros(n, np.int32),
                        materials=mats, species_names=["glass"], box_rows=np.eye(dim) * side, walls=walls,
-                       damping=10.0, local_damping=0.1, gravity=gravity, deforming=True, linear_stiffness=1.0e6)
+                       damping=10.0, local_damping=0.1, gravity=gravity, deforming=True, linear_stiffness=1.0e6,
+                       pair_kernel="xla")
     f = scene.features
     assert (f.rotation and f.tangential and f.normal_damping and f.gravity and f.deforming and f.global_damping
             and f.local_damping and f.n_walls == N_WALLS and f.law is NormalLaw.HERTZ), f

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdem.engine import fused
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.engine.step import make_step
@@ -100,12 +101,27 @@ def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e
     return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
 
 
+def use_fused_pairs(pair_kernel: str) -> bool:
+    """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused."""
+    if pair_kernel not in ("auto", "fused", "xla"):
+        raise ValueError(f"run.pair_kernel must be 'auto', 'fused' or 'xla', got {pair_kernel!r}")
+    on_cpu = jax.default_backend() == "cpu"
+    if pair_kernel == "fused":
+        if not fused.available():
+            raise ValueError("run.pair_kernel = 'fused' needs numba (pip install numba); use 'xla' or 'auto'")
+        if not on_cpu:
+            raise ValueError(f"run.pair_kernel = 'fused' runs on the CPU only; jax runs on "
+                             f"{jax.default_backend()} here: use 'xla' or 'auto'")
+        return True
+    return pair_kernel == "auto" and on_cpu and fused.available()
+
+
 def make_scene(*, dim: int, position, radius, species, materials: dict[str, Material], species_names,
                velocity=None, angular_velocity=None, box_rows=None, walls=(), model="hertz_mindlin",
                rotation=True, tangential=True, linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
-               precision="float64", alloc_box_factor=1.0, force_all_features=False) -> Scene:
+               precision="float64", alloc_box_factor=1.0, force_all_features=False, pair_kernel="auto") -> Scene:
     """Build a scene from plain arrays (SI units).
 
     Args:
@@ -123,6 +139,9 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             the cell will be compressed), until a reallocation sizes them anew.
         force_all_features: keep rotation/tangential/damping code compiled in even if
             the initial values make them unnecessary (used by multi-stage protocols).
+        pair_kernel: ``"fused"`` (the compiled CPU loop of :mod:`jaxdem.engine.fused`),
+            ``"xla"`` (the ``jax.numpy`` pass), or ``"auto"``: fused when jax runs on the
+            CPU and numba is installed (see :func:`use_fused_pairs`).
     """
     dtype = _dtype(precision)
     law = NormalLaw(model)
@@ -169,7 +188,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         normal_damping=any_damping or force_all_features,
         n_walls=len(walls), gravity=gravity is not None and any(g != 0 for g in gravity),
         periodic=periodic, deforming=bool(deforming),
-        global_damping=damping > 0 or force_all_features, local_damping=local_damping > 0)
+        global_damping=damping > 0 or force_all_features, local_damping=local_damping > 0,
+        fused_pairs=use_fused_pairs(pair_kernel))
 
     r_contact = 2.0 * float(radius.max())
     skin = skin_ratio * r_contact

@@ -32,6 +32,8 @@ class Features:
         deforming: the cell is driven by the servo (velocity gradient L).
         global_damping: Cundall mass-proportional damping α (eqs. 2–3).
         local_damping: Cundall local non-viscous damping.
+        fused_pairs: the sphere–sphere pass runs as the compiled CPU loop of
+            :mod:`jaxdem.engine.fused` (same forces to round-off, same derivatives).
     """
 
     dim: int
@@ -45,6 +47,7 @@ class Features:
     deforming: bool = False
     global_damping: bool = False
     local_damping: bool = False
+    fused_pairs: bool = False
 
 
 @dataclasses.dataclass

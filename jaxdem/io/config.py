@@ -362,6 +362,9 @@ RUN = Section(
         "local_damping": F("float", "Cundall local non-viscous damping coefficient.", default=0.0, range="[0, 1)"),
         "gravity": F("vector", "Gravitational acceleration (m/s^2)."),
         "chunk_steps": F("int", "Steps per compiled chunk between host interactions.", default=2000, range=">= 1"),
+        "pair_kernel": F("str", "Sphere-sphere pass: 'fused' (one compiled CPU loop, numba), 'xla' (jax.numpy, "
+                         "any device), or 'auto' (fused on the CPU, xla elsewhere). Same forces to round-off "
+                         "and the same gradients.", default="auto", choices=("auto", "fused", "xla")),
         "progress": F("bool", "Show a progress bar.", default=True),
         "checkpoint_every": F("int", "Steps between checkpoints (0 = off).", default=0, range=">= 0"),
         "ke_limit": F("float", "Kinetic energy (J) above which a run (explicit or lab) stops as unstable; default "
