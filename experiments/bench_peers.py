@@ -12,6 +12,10 @@ after a 10-step warm-up, the "Loop time" of LIGGGHTS and LAMMPS after a 10-step 
 short-running MPI codes run --mpi-blocks timed blocks (median reported). A peer whose binary is
 absent gets a "not installed" row (apt-get install yade liggghts lammps on Debian/Ubuntu).
 
+jaxdem runs twice: "jaxdem" with its default sphere-sphere pass (run.pair_kernel = "auto": the
+fused CPU loop of jaxdem/engine/fused.py) and "jaxdem-xla" with the jax.numpy pass; the ratios of
+the peers are those of the "jaxdem" row (the "jaxdem-xla" row's ratio is fused over xla).
+
 Checks printed beside the speed: contacts per particle as each code counts them (lattice: 3, i.e.
 6 neighbours) and the mean pressure over the Hertz value F/a^2, F = 4/3 E* sqrt(R*) delta^1.5.
 
@@ -49,7 +53,9 @@ ROOT = HERE.parent
 CONFIG = ROOT / "configs" / "bench" / "periodic_3d.toml"
 RANDOM_CONFIG = ROOT / "configs" / "bench" / "random_3d.toml"
 
-CODES = ("jaxdem", "yade", "liggghts", "lammps")
+CODES = ("jaxdem", "jaxdem-xla", "yade", "liggghts", "lammps")
+#: run.pair_kernel of each jaxdem row: the default (the fused CPU pass) and the jax.numpy pass
+JAXDEM_KERNELS = {"jaxdem": "auto", "jaxdem-xla": "xla"}
 BINARIES = {"yade": ("yade", "yadedaily", "yade-double"), "liggghts": ("liggghts", "lmp_liggghts"),
             "lammps": ("lmp", "lmp_serial", "lmp_mpi", "lammps")}
 DEBIAN_PACKAGE = {"yade": "yade", "liggghts": "liggghts", "lammps": "lammps"}
@@ -163,14 +169,15 @@ def _jaxdem_initial_state(position, radius, lengths, cfg) -> tuple[float, float]
 
 
 # ----------------------------------------------------------------------------- jaxdem
-def jaxdem_case(scene_file: str, steps: int) -> dict:
+def jaxdem_case(scene_file: str, steps: int, kernel: str = "auto") -> dict:
     """Run jaxdem on the scene in this process (called in a subprocess by the driver)."""
     import jax
     import jaxdem
     from jaxdem.api import scene_kwargs
     from jaxdem.engine import make_scene, run
     s = json.loads(Path(scene_file).read_text())
-    cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={s['n']}", f"run.steps={steps}"])
+    cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={s['n']}", f"run.steps={steps}",
+                                      f"run.pair_kernel={kernel}"])
     data = np.load(Path(scene_file).with_suffix(".npz"))
     n = len(data["radius"])
     scene = make_scene(position=data["position"], radius=data["radius"], species=np.zeros(n, np.int32),
@@ -186,7 +193,9 @@ def jaxdem_case(scene_file: str, steps: int) -> dict:
             "neighbor_rebuilds": int(out.scene.state.rebuilds), "processes": 1,
             "threads": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
             "version": f"jaxdem {getattr(jaxdem, '__version__', '?')}, jax {jax.__version__}, "
-                       f"{scene.dtype.__name__ if hasattr(scene.dtype, '__name__') else scene.dtype}",
+                       f"{scene.dtype.__name__ if hasattr(scene.dtype, '__name__') else scene.dtype}, "
+                       f"{'fused' if scene.features.fused_pairs else 'xla'} pair pass",
+            "pair_kernel": "fused" if scene.features.fused_pairs else "xla",
             "device": str(jax.devices()[0])}
 
 
@@ -442,13 +451,13 @@ def run_yade(exe: str, s: dict, steps: int, blocks: int, threads: int, work: Pat
     return r
 
 
-def run_jaxdem(s: dict, steps: int, threads: int, work: Path, timeout: float) -> dict:
-    d = work / "jaxdem"
+def run_jaxdem(s: dict, steps: int, threads: int, work: Path, timeout: float, kernel: str = "auto") -> dict:
+    d = work / f"jaxdem-{kernel}"
     d.mkdir()
     meta = {"n": s["n"], "box": s["box"]}
     (d / "scene.json").write_text(json.dumps(meta))
     np.savez(d / "scene.npz", position=s["position"], radius=s["radius"], velocity=s["velocity"])
-    cmd = _pin([sys.executable, __file__, "--jaxdem-case", str(d / "scene.json"), str(steps)], threads)
+    cmd = _pin([sys.executable, __file__, "--jaxdem-case", str(d / "scene.json"), str(steps), kernel], threads)
     try:
         p = _run(cmd, timeout)
     except subprocess.TimeoutExpired:
@@ -516,7 +525,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     xs = np.arange(len(rows))
     vals = [r.get("particle_steps_per_s") or np.nan for r in rows]
-    ax.bar(xs, vals, width=0.6, color=["tab:red" if r["code"] == "jaxdem" else "tab:blue" for r in rows])
+    ax.bar(xs, vals, width=0.6, color=["tab:red" if r["code"] == "jaxdem" else "tab:orange" if r["code"] == "jaxdem-xla" else "tab:blue"
+                                      for r in rows])
     lattice = meta["scene"].get("name", "lattice") == "lattice"  # the issue's numbers are for the lattice
     ref = [ISSUE_REFERENCE.get(r["code"], np.nan) if lattice else np.nan for r in rows]
     ax.set_yscale("log")
@@ -575,10 +585,10 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per code")
     ap.add_argument("--out", help="output stem (default experiments/results/peers[_CODES])")
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs and logs")
-    ap.add_argument("--jaxdem-case", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--jaxdem-case", nargs=3, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.jaxdem_case:
-        print(json.dumps(jaxdem_case(a.jaxdem_case[0], int(a.jaxdem_case[1]))))
+        print(json.dumps(jaxdem_case(a.jaxdem_case[0], int(a.jaxdem_case[1]), a.jaxdem_case[2])))
         return 0
 
     codes = list(a.only) if a.only else list(CODES)
@@ -603,8 +613,8 @@ def main() -> int:
         row = {"code": code, "load_before": loadavg()}
         t0 = time.perf_counter()
         try:
-            if code == "jaxdem":
-                r = run_jaxdem(s, a.steps, a.threads, work, a.timeout)
+            if code in JAXDEM_KERNELS:
+                r = run_jaxdem(s, a.steps, a.threads, work, a.timeout, JAXDEM_KERNELS[code])
             else:
                 exe = next((shutil.which(b) for b in BINARIES[code] if shutil.which(b)), None)
                 if exe is None:

@@ -244,7 +244,8 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     nothing, and each prefix size is one more compiled branch.
     """
     n = state.position.shape[0]
-    sizes = prefix_sizes(state.neighbors.idx.shape[1])
+    # the fused loops skip padded slots themselves: they always run on the whole list
+    sizes = (state.neighbors.idx.shape[1],) if features.fused_pairs else prefix_sizes(state.neighbors.idx.shape[1])
     if len(sizes) == 1:
         pairs, force, torque, ft = _sums(features, space, params, state, sizes[0])
     else:
