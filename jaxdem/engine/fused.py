@@ -182,7 +182,7 @@ if HAVE_NUMBA:
             if d == 3:
                 ft_out[s, 2] = tz
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def particle_pass(lo, hi, flags, slots, radius, fn_out, normal, ft_out, over_out, force, torque):
+    def particle_pass(lo, hi, n_slots, flags, slots, radius, fn_out, normal, ft_out, over_out, force, torque):
         """Loop 2 over the particles ``lo ≤ p < hi`` (outputs indexed by p − lo): the sums over
         each particle's slots, in slot-map order (the same order whatever the split)."""
         tangential = (flags & FLAG_TANGENTIAL) != 0
@@ -191,6 +191,7 @@ if HAVE_NUMBA:
         a = torque.shape[1]
         width = slots.shape[1]
         n_run = fn_out.shape[0]
+        last = n_slots - 1            # always padding (see jaxdem.space.neighbors.slot_map)
         for p in range(lo, hi):
             q = p - lo
             fx, fy, fz = 0.0, 0.0, 0.0
@@ -198,6 +199,8 @@ if HAVE_NUMBA:
             rp = radius[p]
             for c in range(width):
                 code = slots[p, c]
+                if code == last:      # a row's entries fill its head; the rest name the last slot
+                    break
                 on_j = code < 0
                 s = ~code if on_j else code
                 if s >= n_run:        # beyond the slots this call ran: padding, nothing to add
@@ -244,7 +247,8 @@ if HAVE_NUMBA:
         for k in prange(chunks):
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
-            particle_pass(lo, hi, flags, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi], torque[lo:hi])
+            particle_pass(lo, hi, idx.shape[1], flags, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi],
+                          torque[lo:hi])
 
     # --- the typed XLA FFI calling convention, read with pointer arithmetic -------------
     # (xla/ffi/api/c_api.h; every field used here is 8 bytes wide on 64-bit platforms)
