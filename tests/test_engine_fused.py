@@ -54,11 +54,10 @@ def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=T
         species[::3] = 1
     kw = {}
     if walls:   # free space, a floor and a side wall cutting into the packing
-        lo, hi = x.min(0), x.max(0)
+        lo = x.min(0)
         kw["walls"] = [Wall(tuple(np.r_[0.0, lo[1] + 0.5 * r.mean()]), (0.0, 1.0), "a"),
                        Wall(tuple(np.r_[lo[0] + 0.5 * r.mean(), 0.0]), (1.0, 0.0), "rigid")]
         rows = None
-        del hi
     sc = make_scene(dim=dim, position=x, radius=r, species=species, materials=mats, species_names=names,
                     box_rows=rows, model=model, rotation=rotation, deforming=deforming, precision=precision,
                     pair_kernel=pair_kernel, **kw)

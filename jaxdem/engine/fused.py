@@ -1,4 +1,4 @@
-r"""The sphere–sphere pass as one compiled CPU loop (an XLA FFI call written with Numba).
+r"""The sphere–sphere pass as two compiled CPU loops (one XLA FFI call, written with Numba).
 
 :func:`jaxdem.engine.forces._pair_sums` is the reference: array-wise ``jax.numpy``,
 differentiable, and what runs on a GPU. On the CPU, XLA evaluates that pass as a chain
@@ -15,8 +15,8 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
 
 It is called from the jitted step through ``jax.ffi.ffi_call`` (a typed XLA FFI
 handler, compiled by Numba to a C function), so it stays inside the ``lax.scan`` with
-no host round trip. Gradients are not lost: :func:`pair_sums` is a ``custom_jvp``
-whose tangent rule is the forward-mode derivative of the ``jax.numpy`` pass, so
+no host round trip. Gradients are not lost: :func:`jaxdem.engine.forces._fused_sums`
+wraps it in a ``custom_jvp`` whose tangent rule is the forward-mode derivative of the ``jax.numpy`` pass, so
 ``grad``/``jvp`` give exactly the reference path's derivatives. The two paths agree to
 round-off, which ``tests/test_engine_fused.py`` checks feature by feature.
 
