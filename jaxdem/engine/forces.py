@@ -196,41 +196,27 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
         torque = (params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]).reshape(torque.shape)
     else:
         force = sum_onto_particles(slots, f_i, [-1.0] * dim)
-    pairs, ft = _padded(pairs, ft, capacity, n)
+    if size < capacity:
+        fill = {"i": n, "j": n, "active": False}   # padded slots: particle index n, inactive, zeros
+        pairs = ContactSet(**{f.name: _pad(getattr(pairs, f.name), capacity, fill.get(f.name, 0.0))
+                              for f in dataclasses.fields(pairs)})
+        ft = _pad(ft, capacity, 0.0)
     return pairs, force, torque, ft
 
 
-def _padded(pairs, ft, capacity: int, n: int):
-    """The contact set and history of a prefix of the slots, padded back to the capacity."""
-    if ft.shape[0] == capacity:
-        return pairs, ft
-    fill = {"i": n, "j": n, "active": False}   # padded slots: particle index n, inactive, zeros
-    pairs = ContactSet(**{f.name: _pad(getattr(pairs, f.name), capacity, fill.get(f.name, 0.0))
-                          for f in dataclasses.fields(pairs)})
-    return pairs, _pad(ft, capacity, 0.0)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 4))
-def _fused_sums(features: Features, space, params: Params, state: State, size: int):
-    """:func:`_pair_sums` computed by the compiled CPU loops of :mod:`jaxdem.engine.fused`;
-    its derivatives are those of :func:`_pair_sums` (forward mode, hence also reverse)."""
-    pairs, force, torque, ft = fused.fused_pair_sums(features, params, state, size)
-    pairs, ft = _padded(pairs, ft, state.neighbors.idx.shape[1], state.position.shape[0])
-    return pairs, force, torque, ft
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _fused_sums(features: Features, space, params: Params, state: State):
+    """:func:`_pair_sums` over the whole list, computed by the compiled CPU loops of
+    :mod:`jaxdem.engine.fused`; its derivatives are those of :func:`_pair_sums` (forward
+    mode, hence also reverse)."""
+    return fused.fused_pair_sums(features, params, state)
 
 
 @_fused_sums.defjvp
-def _fused_sums_jvp(features, space, size, primals, tangents):
-    reference = functools.partial(_pair_sums, features, space, size=size)
+def _fused_sums_jvp(features, space, primals, tangents):
+    reference = functools.partial(_pair_sums, features, space, size=primals[1].neighbors.idx.shape[1])
     _, tangent_out = jax.jvp(reference, primals, tangents)
-    return _fused_sums(features, space, *primals, size), tangent_out
-
-
-def _sums(features: Features, space, params: Params, state: State, size: int):
-    """The sphere–sphere pass over the first ``size`` slots, by the path the features choose."""
-    if features.fused_pairs:
-        return _fused_sums(features, space, params, state, size)
-    return _pair_sums(features, space, params, state, size)
+    return _fused_sums(features, space, *primals), tangent_out
 
 
 def evaluate(features: Features, space, params: Params, state: State) -> Contacts:
@@ -244,15 +230,16 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     nothing, and each prefix size is one more compiled branch.
     """
     n = state.position.shape[0]
-    # the fused loops skip padded slots themselves: they always run on the whole list
-    sizes = (state.neighbors.idx.shape[1],) if features.fused_pairs else prefix_sizes(state.neighbors.idx.shape[1])
-    if len(sizes) == 1:
-        pairs, force, torque, ft = _sums(features, space, params, state, sizes[0])
+    sizes = prefix_sizes(state.neighbors.idx.shape[1])
+    if features.fused_pairs:   # its loops skip the padded slots themselves
+        pairs, force, torque, ft = _fused_sums(features, space, params, state)
+    elif len(sizes) == 1:
+        pairs, force, torque, ft = _pair_sums(features, space, params, state, sizes[0])
     else:
         first = state.neighbors.idx[0]
         fits = jnp.stack([first[s - 1] >= n for s in sizes[:-1]] + [jnp.asarray(True)])
         pairs, force, torque, ft = lax.switch(
-            jnp.argmax(fits), [functools.partial(_sums, features, space, params, size=s) for s in sizes],
+            jnp.argmax(fits), [functools.partial(_pair_sums, features, space, params, size=s) for s in sizes],
             state)
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:

@@ -190,7 +190,6 @@ if HAVE_NUMBA:
         d = normal.shape[1]
         a = torque.shape[1]
         width = slots.shape[1]
-        n_run = fn_out.shape[0]
         last = n_slots - 1            # always padding (see jaxdem.space.neighbors.slot_map)
         for p in range(lo, hi):
             q = p - lo
@@ -203,8 +202,6 @@ if HAVE_NUMBA:
                     break
                 on_j = code < 0
                 s = ~code if on_j else code
-                if s >= n_run:        # beyond the slots this call ran: padding, nothing to add
-                    continue
                 fn = fn_out[s]
                 nx, ny = normal[s, 0], normal[s, 1]
                 nz = normal[s, 2] if d == 3 else 0.0
@@ -232,12 +229,11 @@ if HAVE_NUMBA:
     def both_passes(chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
                     kratio, lin_k, dt, flags, history, slots, branch, normal, fn_out, ft_out, over_out,
                     force, torque):
-        """Both loops over ``chunks`` pieces each, run on Numba's threads. Loop 1 covers the
-        first ``len(fn_out)`` slots, loop 2 all particles; the pieces of loop 1 share out
-        the real pairs (the head of the list), the padding after them is zeroed apart."""
+        """Both loops over ``chunks`` pieces each, run on Numba's threads. The pieces of loop 1
+        share out the real pairs (the head of the list), the padding after them is zeroed apart."""
         n = pos.shape[0]
         size = fn_out.shape[0]
-        n_pairs = min(np.searchsorted(idx[0], n), size)   # pairs fill the first slots, then i = n
+        n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
         for k in prange(chunks + 1):
             lo = n_pairs if k == chunks else (k * n_pairs) // chunks
             hi = size if k == chunks else ((k + 1) * n_pairs) // chunks
@@ -297,9 +293,8 @@ if HAVE_NUMBA:
                 return _pointer(0)
             a = _words(frame[_ARGS], 17)
             r = _words(frame[_RETS], 7)
-            dims = carray(_data(a, 0), (9,), dtype=np.int32)
-            n, d, na, ns, w, n_sp2, flags, m, chunks = (dims[0], dims[1], dims[2], dims[3], dims[4], dims[5],
-                                                        dims[6], dims[7], dims[8])
+            dims = carray(_data(a, 0), (8,), dtype=np.int32)
+            n, d, na, ns, w, n_sp2, flags, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[6], dims[7]
             scalars = carray(_data(a, 14), (2,), dtype=f)
             both_passes(chunks, carray(_data(a, 1), (2, ns), dtype=np.int32), carray(_data(a, 2), (n, d), dtype=f),
                         carray(_data(a, 3), (n, d), dtype=f), carray(_data(a, 4), (n, na), dtype=f),
@@ -309,9 +304,9 @@ if HAVE_NUMBA:
                         carray(_data(a, 11), (n_sp2,), dtype=f), carray(_data(a, 12), (n_sp2,), dtype=f),
                         carray(_data(a, 13), (n_sp2,), dtype=f), scalars[0], scalars[1], flags,
                         carray(_data(a, 15), (ns, d), dtype=f), carray(_data(a, 16), (n, w), dtype=np.int32),
-                        carray(_data(r, 0), (m, d), dtype=f), carray(_data(r, 1), (m, d), dtype=f),
-                        carray(_data(r, 2), (m,), dtype=f), carray(_data(r, 3), (m, d), dtype=f),
-                        carray(_data(r, 4), (m,), dtype=f), carray(_data(r, 5), (n, d), dtype=f),
+                        carray(_data(r, 0), (ns, d), dtype=f), carray(_data(r, 1), (ns, d), dtype=f),
+                        carray(_data(r, 2), (ns,), dtype=f), carray(_data(r, 3), (ns, d), dtype=f),
+                        carray(_data(r, 4), (ns,), dtype=f), carray(_data(r, 5), (n, d), dtype=f),
                         carray(_data(r, 6), (n, na), dtype=f))
             return _pointer(0)
 
@@ -352,11 +347,11 @@ def flags_of(features) -> int:
 CHUNKS_PER_THREAD = 4
 
 
-def fused_pair_sums(features, params, state, size: int):
-    """Contacts of the first ``size`` slots and their sums onto particles, in one FFI call.
+def fused_pair_sums(features, params, state):
+    """Contacts of every slot of the list and their sums onto particles, in one FFI call.
 
-    Returns what :func:`jaxdem.engine.forces._pair_sums` returns, but only for the first
-    ``size`` slots (the caller pads): ``(ContactSet, force (n, dim), torque, history)``.
+    Returns what :func:`jaxdem.engine.forces._pair_sums` returns for the whole list:
+    ``(ContactSet, force (n, dim), torque, new history (capacity, dim))``.
     """
     n, dim = state.position.shape
     dtype = state.position.dtype
@@ -365,13 +360,13 @@ def fused_pair_sums(features, params, state, size: int):
     capacity, width = idx.shape[1], slots.shape[1]
     a = 1 if dim == 2 else 3
     pt = params.pairs
-    chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, size // 512))
-    dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags_of(features), size, chunks], np.int32)
+    chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
+    dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags_of(features), chunks], np.int32)
     flat = lambda t: jnp.asarray(t, dtype).reshape(-1)
     scalars = jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)])
     sd = jax.ShapeDtypeStruct
-    out_types = (sd((size, dim), dtype), sd((size, dim), dtype), sd((size,), dtype), sd((size, dim), dtype),
-                 sd((size,), dtype), sd((n, dim), dtype), sd((n, a), dtype))
+    out_types = (sd((capacity, dim), dtype), sd((capacity, dim), dtype), sd((capacity,), dtype),
+                 sd((capacity, dim), dtype), sd((capacity,), dtype), sd((n, dim), dtype), sd((n, a), dtype))
     call = jax.ffi.ffi_call(_target(dtype), out_types, vmap_method="sequential")
     branch, normal, fn, ft, overlap, force, torque = call(
         jnp.asarray(dims), idx.astype(jnp.int32), state.position, state.velocity,
@@ -379,9 +374,8 @@ def fused_pair_sums(features, params, state, size: int):
         state.strain_rate.astype(dtype), params.radius.astype(dtype), params.mass.astype(dtype),
         params.species.astype(jnp.int32), flat(pt.effective_young), flat(pt.damping), flat(pt.friction),
         flat(pt.stiffness_ratio), scalars, state.pair_history.astype(dtype), slots.astype(jnp.int32))
-    head = idx[:, :size]
-    valid = head[0] < n
-    i, j = jnp.where(valid, head[0], n), jnp.where(valid, head[1], n)
+    valid = idx[0] < n
+    i, j = jnp.where(valid, idx[0], n), jnp.where(valid, idx[1], n)
     mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
     pairs = ContactSet(i=i, j=j, active=valid & (overlap > 0), branch=branch, normal=normal,
                        normal_force=fn, tangential_force=ft, friction=mu)
