@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdem.measure.contacts import ContactSet
+from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
     import numba
@@ -334,8 +335,7 @@ def _target(dtype) -> str:
 
 
 def flags_of(features) -> int:
-    """The static features as the ``flags`` bits of :func:`pair_pass`."""
-    from jaxdem.physics.contact import NormalLaw
+    """The static features as the ``flags`` bits the loops branch on."""
     bits = ((features.law is NormalLaw.HERTZ, FLAG_HERTZ), (features.normal_damping, FLAG_DAMPED),
             (features.tangential, FLAG_TANGENTIAL), (features.rotation, FLAG_ROTATION),
             (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC))

@@ -139,7 +139,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             the cell will be compressed), until a reallocation sizes them anew.
         force_all_features: keep rotation/tangential/damping code compiled in even if
             the initial values make them unnecessary (used by multi-stage protocols).
-        pair_kernel: ``"fused"`` (the compiled CPU loop of :mod:`jaxdem.engine.fused`),
+        pair_kernel: ``"fused"`` (the compiled CPU loops of :mod:`jaxdem.engine.fused`),
             ``"xla"`` (the ``jax.numpy`` pass), or ``"auto"``: fused when jax runs on the
             CPU and numba is installed (see :func:`use_fused_pairs`).
     """

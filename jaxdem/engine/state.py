@@ -32,7 +32,7 @@ class Features:
         deforming: the cell is driven by the servo (velocity gradient L).
         global_damping: Cundall mass-proportional damping α (eqs. 2–3).
         local_damping: Cundall local non-viscous damping.
-        fused_pairs: the sphere–sphere pass runs as the compiled CPU loop of
+        fused_pairs: the sphere–sphere pass runs as the compiled CPU loops of
             :mod:`jaxdem.engine.fused` (same forces to round-off, same derivatives).
     """
 
