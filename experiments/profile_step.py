@@ -38,7 +38,7 @@ def _hlo_kinds(hlo_text: str) -> dict[str, str]:
     for c in comps:
         for line in c.splitlines():
             # the shape is one token, or a tuple "(f64[..], ..)" for multi-output ops (FFI calls)
-            m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (?:\([^=]*?\)|\S+) (\w[\w\-]*)\(", line)
+            m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = (?:\(.*?\)|\S+) (\w[\w\-]*)\(", line)
             if not m:
                 continue
             name, op = m.groups()

@@ -38,7 +38,9 @@ from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
     import numba
-    from numba import carray, cfunc, njit, prange, types
+    from llvmlite import ir
+    from numba import carray, cfunc, literally, njit, prange, types
+    from numba.core import cgutils
     from numba.extending import intrinsic
 
     HAVE_NUMBA = True
@@ -51,9 +53,15 @@ except ImportError:  # pragma: no cover - exercised only on installs without num
 
 #: Bits of the ``flags`` operand: static features the loop branches on (the branches
 #: are uniform over a call, so they cost a predictable jump per slot).
-FLAG_HERTZ, FLAG_DAMPED, FLAG_TANGENTIAL, FLAG_ROTATION, FLAG_DEFORMING, FLAG_PERIODIC = (1, 2, 4, 8, 16, 32)
+FLAG_HERTZ, FLAG_DAMPED, FLAG_TANGENTIAL, FLAG_ROTATION, FLAG_DEFORMING, FLAG_PERIODIC, FLAG_3D = (
+    1, 2, 4, 8, 16, 32, 64)
 
-_TARGET = "jaxdem_fused_pairs_{}"
+#: Slots per vector block of loop 1, and the rows of its stack block (one per output column).
+BLOCK = 64
+_BX, _BY, _BZ, _NX, _NY, _NZ, _OVERLAP, _FN, _TX, _TY, _TZ = range(11)
+_SCRATCH = 11 * BLOCK
+
+_TARGET = "jaxdem_fused_pairs_{}_{}"
 
 
 def available() -> bool:
@@ -63,125 +71,162 @@ def available() -> bool:
 
 if HAVE_NUMBA:
 
+    @intrinsic
+    def _stack(typingctx, count):
+        """A scratch block of ``count`` (a constant) floats on the stack. The compiler knows
+        that no argument array can overlap it, which is what lets it vectorise a loop that
+        gathers from the particle arrays and stores into the block."""
+        if not isinstance(count, types.IntegerLiteral):
+            return None
+
+        def codegen(context, builder, signature, args):
+            return cgutils.alloca_once(builder, ir.DoubleType(), size=count.literal_value)
+        return types.CPointer(types.float64)(count), codegen
+
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def slot_pass(lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
-                  kratio, lin_k, dt, flags, history, branch, normal, fn_out, ft_out, over_out):
+    def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
+                  kratio, lin_k, dt, history, branch, normal, fn_out, ft_out, over_out):
         """Loop 1 over the slots ``lo ≤ s < hi``; outputs are indexed by s − lo. Arrays are
-        C-ordered; angular arrays are ``(n, a)`` with a = 1 in 2D. Padded slots (i ≥ n)
-        get zeros (an overlap of 0 where the reference pass has 2 R_0: both inactive)."""
+        C-ordered; angular arrays are ``(n, a)`` with a = 1 in 2D. ``flags`` is a compile-time
+        constant (one specialisation per feature set), so the branches below fold away and
+        each block of :data:`BLOCK` slots runs as one vector loop: gathers, the contact law
+        written branch-free (inactive and padded slots select zeros), stores into a stack
+        block; a second loop copies the block out."""
         hertz = (flags & FLAG_HERTZ) != 0
         damped = (flags & FLAG_DAMPED) != 0
         tangential = (flags & FLAG_TANGENTIAL) != 0
         rotation = (flags & FLAG_ROTATION) != 0
         deforming = (flags & FLAG_DEFORMING) != 0
         periodic = (flags & FLAG_PERIODIC) != 0
-        n, d = pos.shape
-        a = omega.shape[1]
+        three = (flags & FLAG_3D) != 0
+        n = pos.shape[0]
         n_species = int(math.sqrt(e_star.shape[0]) + 0.5)
-        for slot in range(lo, hi):
-            s = slot - lo
-            i = idx[0, slot]
-            j = idx[1, slot]
-            if i >= n:
-                fn_out[s] = 0.0
-                over_out[s] = 0.0
-                for c in range(d):
-                    branch[s, c] = 0.0
-                    normal[s, c] = 0.0
-                    ft_out[s, c] = 0.0
-                continue
-            ic, jc = i, j
-            dx = pos[jc, 0] - pos[ic, 0]
-            dy = pos[jc, 1] - pos[ic, 1]
-            dz = pos[jc, 2] - pos[ic, 2] if d == 3 else 0.0
-            if periodic:   # minimum image in fractional coordinates, then B s
-                dx -= np.rint(dx)
-                dy -= np.rint(dy)
-                if d == 3:
+        out = carray(_stack(_SCRATCH), (_SCRATCH,))
+        b00, b01, b10, b11 = box[0, 0], box[0, 1], box[1, 0], box[1, 1]
+        l00, l01, l10, l11 = lgrad[0, 0], lgrad[0, 1], lgrad[1, 0], lgrad[1, 1]
+        b02 = b12 = b20 = b21 = b22 = l02 = l12 = l20 = l21 = l22 = 0.0
+        if three:
+            b02, b12, b20, b21, b22 = box[0, 2], box[1, 2], box[2, 0], box[2, 1], box[2, 2]
+            l02, l12, l20, l21, l22 = lgrad[0, 2], lgrad[1, 2], lgrad[2, 0], lgrad[2, 1], lgrad[2, 2]
+        for first in range(lo, hi, BLOCK):
+            m = min(BLOCK, hi - first)
+            for b in range(m):
+                slot = first + b
+                valid = idx[0, slot] < n
+                i = idx[0, slot] if valid else 0
+                j = idx[1, slot] if valid else 0
+                dx = pos[j, 0] - pos[i, 0]
+                dy = pos[j, 1] - pos[i, 1]
+                dz = pos[j, 2] - pos[i, 2] if three else 0.0
+                if periodic:   # minimum image in fractional coordinates, then B s
+                    dx -= np.rint(dx)
+                    dy -= np.rint(dy)
                     dz -= np.rint(dz)
-                    bx = box[0, 0] * dx + box[0, 1] * dy + box[0, 2] * dz
-                    by = box[1, 0] * dx + box[1, 1] * dy + box[1, 2] * dz
-                    bz = box[2, 0] * dx + box[2, 1] * dy + box[2, 2] * dz
+                    bx = b00 * dx + b01 * dy + b02 * dz
+                    by = b10 * dx + b11 * dy + b12 * dz
+                    bz = b20 * dx + b21 * dy + b22 * dz
                 else:
-                    bx = box[0, 0] * dx + box[0, 1] * dy
-                    by = box[1, 0] * dx + box[1, 1] * dy
-                    bz = 0.0
-            else:
-                bx, by, bz = dx, dy, dz
-            dist2 = bx * bx + by * by + bz * bz
-            dist = math.sqrt(dist2) if dist2 > 0 else 0.0
-            inv = 1.0 / dist if dist > 0 else 1.0
-            nx, ny, nz = bx * inv, by * inv, bz * inv
-            branch[s, 0], branch[s, 1] = bx, by
-            normal[s, 0], normal[s, 1] = nx, ny
-            if d == 3:
-                branch[s, 2], normal[s, 2] = bz, nz
-            ri, rj = radius[ic], radius[jc]
-            overlap = ri + rj - dist
-            over_out[s] = overlap
-            fn = 0.0
-            tx, ty, tz = 0.0, 0.0, 0.0
-            if overlap > 0:
-                q = species[ic] * n_species + species[jc]
+                    bx, by, bz = dx, dy, dz
+                dist2 = bx * bx + by * by + bz * bz
+                dist = math.sqrt(dist2 if dist2 > 0 else 1.0) if dist2 > 0 else 0.0
+                inv = 1.0 / dist if dist > 0 else 1.0
+                nx, ny, nz = bx * inv, by * inv, bz * inv
+                ri, rj = radius[i], radius[j]
+                overlap = ri + rj - dist
+                on = valid and overlap > 0
+                depth = overlap if on else 0.0
+                q = species[i] * n_species + species[j]
                 r_star = ri * rj / (ri + rj)
-                vx = vel[ic, 0] - vel[jc, 0]
-                vy = vel[ic, 1] - vel[jc, 1]
-                vz = vel[ic, 2] - vel[jc, 2] if d == 3 else 0.0
+                vx = vel[i, 0] - vel[j, 0]
+                vy = vel[i, 1] - vel[j, 1]
+                vz = vel[i, 2] - vel[j, 2] if three else 0.0
                 if deforming:   # homogeneous part of the velocity: L (x_i − x_j)
-                    vx -= lgrad[0, 0] * bx + lgrad[0, 1] * by + (lgrad[0, 2] * bz if d == 3 else 0.0)
-                    vy -= lgrad[1, 0] * bx + lgrad[1, 1] * by + (lgrad[1, 2] * bz if d == 3 else 0.0)
-                    if d == 3:
-                        vz -= lgrad[2, 0] * bx + lgrad[2, 1] * by + lgrad[2, 2] * bz
+                    vx -= l00 * bx + l01 * by + l02 * bz
+                    vy -= l10 * bx + l11 * by + l12 * bz
+                    vz -= l20 * bx + l21 * by + l22 * bz
                 rate = vx * nx + vy * ny + vz * nz
-                root = math.sqrt(overlap)
+                root = math.sqrt(depth)
                 if hertz:
                     k = 4.0 / 3.0 * e_star[q] * math.sqrt(r_star)
-                    fn = k * (overlap * root)
+                    fn = k * (depth * root)
                     kt_el = 1.5 * k * root
                 else:
                     k = lin_k if lin_k > 0 else 2.0 * e_star[q] * r_star
-                    fn = k * overlap
+                    fn = k * depth
                     kt_el = k
                 if damped:
-                    mi, mj = mass[ic], mass[jc]
+                    mi, mj = mass[i], mass[j]
                     shape = math.sqrt(root) if hertz else 1.0
                     fn = max(fn + damping[q] * math.sqrt(mi * mj / (mi + mj) * k) * shape * rate, 0.0)
+                fn = fn if on else 0.0
+                tx, ty, tz = 0.0, 0.0, 0.0
                 if tangential:
                     cx, cy, cz = vx, vy, vz
                     if rotation:   # ω × (lever n) at both ends, levers R − δ/2
-                        li, lj = ri - 0.5 * overlap, rj - 0.5 * overlap
-                        if a == 3:
-                            sx = li * omega[ic, 0] + lj * omega[jc, 0]
-                            sy = li * omega[ic, 1] + lj * omega[jc, 1]
-                            sz = li * omega[ic, 2] + lj * omega[jc, 2]
+                        li, lj = ri - 0.5 * depth, rj - 0.5 * depth
+                        if three:
+                            sx = li * omega[i, 0] + lj * omega[j, 0]
+                            sy = li * omega[i, 1] + lj * omega[j, 1]
+                            sz = li * omega[i, 2] + lj * omega[j, 2]
                             cx += sy * nz - sz * ny
                             cy += sz * nx - sx * nz
                             cz += sx * ny - sy * nx
                         else:
-                            w = li * omega[ic, 0] + lj * omega[jc, 0]
+                            w = li * omega[i, 0] + lj * omega[j, 0]
                             cx -= w * ny
                             cy += w * nx
                     vn = cx * nx + cy * ny + cz * nz
                     hx, hy = history[slot, 0], history[slot, 1]
-                    hz = history[slot, 2] if d == 3 else 0.0
+                    hz = history[slot, 2] if three else 0.0
                     hn = hx * nx + hy * ny + hz * nz
                     px, py, pz = hx - hn * nx, hy - hn * ny, hz - hn * nz
                     old2 = hx * hx + hy * hy + hz * hz
                     new2 = px * px + py * py + pz * pz
-                    keep = math.sqrt(old2 / new2) if new2 > 0 else 0.0   # rotate onto the plane, keep |F_t|
+                    # rotate onto the contact plane keeping |F_t| (the quotient guarded for new2 = 0)
+                    keep = math.sqrt(old2 / (new2 if new2 > 0 else 1.0)) if new2 > 0 else 0.0
                     ktdt = kratio[q] * kt_el * dt
                     tx = px * keep - ktdt * (cx - vn * nx)
                     ty = py * keep - ktdt * (cy - vn * ny)
                     tz = pz * keep - ktdt * (cz - vn * nz)
                     size2 = tx * tx + ty * ty + tz * tz
                     limit = friction[q] * fn
-                    if size2 >= limit * limit:   # Coulomb slider (the square root only when sliding)
-                        f = limit / math.sqrt(size2) if size2 > 0 else 1.0
-                        tx, ty, tz = tx * f, ty * f, tz * f
-            fn_out[s] = fn
-            ft_out[s, 0], ft_out[s, 1] = tx, ty
-            if d == 3:
-                ft_out[s, 2] = tz
+                    scale = limit / math.sqrt(size2 if size2 > 0 else 1.0) if size2 > 0 else 1.0
+                    scale = scale if size2 >= limit * limit else 1.0   # the Coulomb slider
+                    tx = tx * scale if on else 0.0
+                    ty = ty * scale if on else 0.0
+                    tz = tz * scale if on else 0.0
+                out[_BX * BLOCK + b] = bx if valid else 0.0
+                out[_BY * BLOCK + b] = by if valid else 0.0
+                out[_BZ * BLOCK + b] = bz if valid else 0.0
+                out[_NX * BLOCK + b] = nx if valid else 0.0
+                out[_NY * BLOCK + b] = ny if valid else 0.0
+                out[_NZ * BLOCK + b] = nz if valid else 0.0
+                out[_OVERLAP * BLOCK + b] = overlap if valid else 0.0
+                out[_FN * BLOCK + b] = fn
+                out[_TX * BLOCK + b] = tx
+                out[_TY * BLOCK + b] = ty
+                out[_TZ * BLOCK + b] = tz
+            for b in range(m):
+                s = first - lo + b
+                branch[s, 0], branch[s, 1] = out[_BX * BLOCK + b], out[_BY * BLOCK + b]
+                normal[s, 0], normal[s, 1] = out[_NX * BLOCK + b], out[_NY * BLOCK + b]
+                ft_out[s, 0], ft_out[s, 1] = out[_TX * BLOCK + b], out[_TY * BLOCK + b]
+                if three:
+                    branch[s, 2], normal[s, 2], ft_out[s, 2] = (out[_BZ * BLOCK + b], out[_NZ * BLOCK + b],
+                                                                out[_TZ * BLOCK + b])
+                over_out[s] = out[_OVERLAP * BLOCK + b]
+                fn_out[s] = out[_FN * BLOCK + b]
+
+    @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
+    def zero_slots(branch, normal, fn_out, ft_out, over_out):
+        """Padded slots: zero contacts (an overlap of 0 where the reference pass has 2 R_0:
+        both inactive)."""
+        branch[:] = 0.0
+        normal[:] = 0.0
+        fn_out[:] = 0.0
+        ft_out[:] = 0.0
+        over_out[:] = 0.0
+
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def particle_pass(lo, hi, n_slots, flags, slots, radius, fn_out, normal, ft_out, over_out, force, torque):
         """Loop 2 over the particles ``lo ≤ p < hi`` (outputs indexed by p − lo): the sums over
@@ -227,20 +272,23 @@ if HAVE_NUMBA:
                 torque[q, 0] = mz
 
     @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def both_passes(chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
-                    kratio, lin_k, dt, flags, history, slots, branch, normal, fn_out, ft_out, over_out,
+    def both_passes(flags, chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
+                    friction, kratio, lin_k, dt, history, slots, branch, normal, fn_out, ft_out, over_out,
                     force, torque):
         """Both loops over ``chunks`` pieces each, run on Numba's threads. The pieces of loop 1
-        share out the real pairs (the head of the list), the padding after them is zeroed apart."""
+        share out the real pairs (the head of the list), the padding after them is zeroed apart.
+        ``flags`` must be a compile-time constant: each feature set is its own compiled loop."""
+        literally(flags)
         n = pos.shape[0]
-        size = fn_out.shape[0]
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
         for k in prange(chunks + 1):
-            lo = n_pairs if k == chunks else (k * n_pairs) // chunks
-            hi = size if k == chunks else ((k + 1) * n_pairs) // chunks
-            slot_pass(lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                      friction, kratio, lin_k, dt, flags, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
-                      ft_out[lo:hi], over_out[lo:hi])
+            if k == chunks:
+                zero_slots(branch[n_pairs:], normal[n_pairs:], fn_out[n_pairs:], ft_out[n_pairs:], over_out[n_pairs:])
+            else:
+                lo, hi = (k * n_pairs) // chunks, ((k + 1) * n_pairs) // chunks
+                slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
+                          friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
+                          ft_out[lo:hi], over_out[lo:hi])
         for k in prange(chunks):
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
@@ -272,8 +320,9 @@ if HAVE_NUMBA:
         """Data pointer of buffer ``k`` of an args/rets pointer table."""
         return _pointer(_words(table[k], 4)[3])
 
-    def _make_handler(real):
+    def _make_handler(real, features):
         f = real
+        FLAGS = features            # a constant of the compiled handler: selects the specialised loops
 
         @njit(inline="always")
         def _metadata(frame):
@@ -295,15 +344,15 @@ if HAVE_NUMBA:
             a = _words(frame[_ARGS], 17)
             r = _words(frame[_RETS], 7)
             dims = carray(_data(a, 0), (8,), dtype=np.int32)
-            n, d, na, ns, w, n_sp2, flags, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[6], dims[7]
+            n, d, na, ns, w, n_sp2, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[7]   # dims[6]: FLAGS
             scalars = carray(_data(a, 14), (2,), dtype=f)
-            both_passes(chunks, carray(_data(a, 1), (2, ns), dtype=np.int32), carray(_data(a, 2), (n, d), dtype=f),
+            both_passes(FLAGS, chunks, carray(_data(a, 1), (2, ns), dtype=np.int32), carray(_data(a, 2), (n, d), dtype=f),
                         carray(_data(a, 3), (n, d), dtype=f), carray(_data(a, 4), (n, na), dtype=f),
                         carray(_data(a, 5), (d, d), dtype=f), carray(_data(a, 6), (d, d), dtype=f),
                         carray(_data(a, 7), (n,), dtype=f), carray(_data(a, 8), (n,), dtype=f),
                         carray(_data(a, 9), (n,), dtype=np.int32), carray(_data(a, 10), (n_sp2,), dtype=f),
                         carray(_data(a, 11), (n_sp2,), dtype=f), carray(_data(a, 12), (n_sp2,), dtype=f),
-                        carray(_data(a, 13), (n_sp2,), dtype=f), scalars[0], scalars[1], flags,
+                        carray(_data(a, 13), (n_sp2,), dtype=f), scalars[0], scalars[1],
                         carray(_data(a, 15), (ns, d), dtype=f), carray(_data(a, 16), (n, w), dtype=np.int32),
                         carray(_data(r, 0), (ns, d), dtype=f), carray(_data(r, 1), (ns, d), dtype=f),
                         carray(_data(r, 2), (ns,), dtype=f), carray(_data(r, 3), (ns, d), dtype=f),
@@ -317,9 +366,10 @@ if HAVE_NUMBA:
 _registered: dict = {}
 
 
-def _target(dtype) -> str:
-    """Register (once per process) and name the FFI target for ``dtype``."""
-    name = _TARGET.format(np.dtype(dtype).name)
+def _target(dtype, flags: int) -> str:
+    """Register (once per process) and name the FFI target for ``dtype`` and the feature
+    ``flags`` (:func:`flags_of`); the first use of a feature set compiles its handler."""
+    name = _TARGET.format(np.dtype(dtype).name, flags)
     if name not in _registered:
         if not HAVE_NUMBA:
             raise RuntimeError("the fused pair pass needs numba (pip install numba); "
@@ -327,7 +377,7 @@ def _target(dtype) -> str:
         new_capsule = ctypes.pythonapi.PyCapsule_New
         new_capsule.restype = ctypes.py_object
         new_capsule.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
-        handler = _make_handler(np.dtype(dtype).type)
+        handler = _make_handler(np.dtype(dtype).type, flags)
         jax.ffi.register_ffi_target(name, new_capsule(handler.address, b"xla._CUSTOM_CALL_TARGET", None),
                                     platform="cpu")
         _registered[name] = handler          # keeps the compiled function alive
@@ -338,7 +388,7 @@ def flags_of(features) -> int:
     """The static features as the ``flags`` bits the loops branch on."""
     bits = ((features.law is NormalLaw.HERTZ, FLAG_HERTZ), (features.normal_damping, FLAG_DAMPED),
             (features.tangential, FLAG_TANGENTIAL), (features.rotation, FLAG_ROTATION),
-            (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC))
+            (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC), (features.dim == 3, FLAG_3D))
     return sum(bit for on, bit in bits if on)
 
 
@@ -370,7 +420,7 @@ def fused_pair_sums(features, params, state):
     # the new tangential forces overwrite the history operand (15 → output 3): each slot reads its
     # own history before writing it, and the step consumes only the new one, so XLA neither
     # allocates a fresh buffer nor copies it back into the loop carry (≈ 85 µs a step at 8,000)
-    call = jax.ffi.ffi_call(_target(dtype), out_types, vmap_method="sequential", input_output_aliases={15: 3})
+    call = jax.ffi.ffi_call(_target(dtype, flags_of(features)), out_types, vmap_method="sequential", input_output_aliases={15: 3})
     branch, normal, fn, ft, overlap, force, torque = call(
         jnp.asarray(dims), idx.astype(jnp.int32), state.position, state.velocity,
         state.angular_velocity.reshape(n, a).astype(dtype), state.box.astype(dtype),
