@@ -9,9 +9,20 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
 
 1. per slot: minimum-image branch, overlap, and for contacts the normal force, the
    rotated and incremented tangential spring and its Coulomb limit (the law of
-   :mod:`jaxdem.physics.contact`, written out for one contact);
+   :mod:`jaxdem.physics.contact`, written out for one contact). It runs as vector loops
+   over blocks of :data:`BLOCK` slots: the law is written without branches (inactive
+   slots select zeros) and stores into a block on the stack, which the compiler knows
+   no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
+   x86); a second loop copies the block out. The feature switches are a compile-time
+   constant (``flags``), so every feature set is its own compiled loop (a few seconds of
+   Numba compiling the first time a feature set runs on a machine, cached afterwards);
 2. per particle: the force and moment sums over its slots (the slot map of
    :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle.
+   (Vectorising this loop as well, over 64 particles at a time, was slower: 0.47 against
+   0.31 ms on the bench lattice, since it gathers every entry of the slot map's rows.)
+
+The new tangential forces are written over the history operand (an input-output alias),
+so the step carries one history buffer and never copies it.
 
 It is called from the jitted step through ``jax.ffi.ffi_call`` (a typed XLA FFI
 handler, compiled by Numba to a C function), so it stays inside the ``lax.scan`` with
@@ -51,8 +62,8 @@ try:  # numba is a dependency; the reference path still works without it
 except ImportError:  # pragma: no cover - exercised only on installs without numba
     HAVE_NUMBA = False
 
-#: Bits of the ``flags`` operand: static features the loop branches on (the branches
-#: are uniform over a call, so they cost a predictable jump per slot).
+#: Bits of ``flags``: the static features the loops branch on. Loop 1 is compiled for
+#: each value (the branches fold away); loop 2 reads them at run time.
 FLAG_HERTZ, FLAG_DAMPED, FLAG_TANGENTIAL, FLAG_ROTATION, FLAG_DEFORMING, FLAG_PERIODIC, FLAG_3D = (
     1, 2, 4, 8, 16, 32, 64)
 
@@ -292,7 +303,7 @@ if HAVE_NUMBA:
         for k in prange(chunks):
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
-            particle_pass(lo, hi, idx.shape[1], flags, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi],
+            particle_pass(lo, hi, idx.shape[1], flags | 0, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi],
                           torque[lo:hi])
 
     # --- the typed XLA FFI calling convention, read with pointer arithmetic -------------
@@ -320,9 +331,9 @@ if HAVE_NUMBA:
         """Data pointer of buffer ``k`` of an args/rets pointer table."""
         return _pointer(_words(table[k], 4)[3])
 
-    def _make_handler(real, features):
+    def _make_handler(real, flags):
         f = real
-        FLAGS = features            # a constant of the compiled handler: selects the specialised loops
+        FLAGS = flags               # a constant of the compiled handler: selects the specialised loops
 
         @njit(inline="always")
         def _metadata(frame):
