@@ -536,12 +536,13 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     if any(np.isfinite(ref)):
         ax.plot(xs, ref, "k_", markersize=30, mew=1.5, label="issue's numbers (quiet machine)")
         ax.legend(loc="upper left", fontsize=8)
-    for x, r, v in zip(xs, rows, vals):
+    for x, r, v, top in zip(xs, rows, vals, ref):
         if np.isfinite(v):
+            y = max(v, top) if np.isfinite(top) else v   # the label sits above the bar and the reference mark
             label = f"{v:.2g}"
             if r.get("jaxdem_over_peer"):
                 label += f"\njaxdem/{r['code']}\n= {r['jaxdem_over_peer']:.2g}"
-            ax.text(x, v * 1.15, label, ha="center", va="bottom", fontsize=8)
+            ax.text(x, y * 1.15, label, ha="center", va="bottom", fontsize=8)
         else:
             ax.text(x, lo * 1.3, r["status"][:40], ha="center", va="bottom", fontsize=8, rotation=90)
     ticks = []
