@@ -300,7 +300,7 @@ if HAVE_NUMBA:
                 slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
                           friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
                           ft_out[lo:hi], over_out[lo:hi])
-        for k in prange(chunks):
+        for k in prange(chunks):   # flags | 0 is no longer a literal: loop 2 compiles once for all feature sets
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
             particle_pass(lo, hi, idx.shape[1], flags | 0, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi],

@@ -440,7 +440,7 @@ def _to_float(key: str, value: Any, rng: Range | None) -> float:
     except (OverflowError, ValueError):
         raise ConfigError(key, f"must be {what}", value) from None
     if not math.isfinite(x):
-        raise ConfigError(key, f"must be a finite number" + (f" {rng.describe()}" if rng else ""), value)
+        raise ConfigError(key, "must be a finite number" + (f" {rng.describe()}" if rng else ""), value)
     if rng is not None and x not in rng:
         raise ConfigError(key, f"must be {rng.describe()}", value)
     return x

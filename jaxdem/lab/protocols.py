@@ -33,7 +33,6 @@ is bitwise that of the uninterrupted protocol.
 from __future__ import annotations
 
 import dataclasses as std_dataclasses
-import math
 import time
 
 import jax
