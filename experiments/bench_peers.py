@@ -135,11 +135,16 @@ def random_scene(n: int, v0: float, seed: int, packing: Path) -> dict:
     """The dense random packing with the lattice scene's material, law, dt rule and skin."""
     import jaxdem
     from jaxdem.physics.timestep import rayleigh_time_step
+    from jaxdem.space.order import spatial_order
     cfg = jaxdem.load_config(CONFIG, [])
     data = random_packing(n, packing)
     position, radius = np.asarray(data["position"], float), np.asarray(data["radius"], float)
     lengths = [float(x) for x in np.diag(data["cell"])]
     position = np.mod(position, lengths)
+    # numbered along a Z-order curve of cells, as jaxdem numbers the samples it generates
+    # (the packing file keeps its compaction's numbering); every code gets this numbering
+    order = spatial_order(position, 2.0 * float(radius.max()), np.diag(lengths))
+    position, radius = position[order], radius[order]
     m = _material(cfg)
     dt = cfg["run"]["dt_factor"] * rayleigh_time_step(radius, m["density"], m["shear"], m["poisson"])
     contacts, pressure = _jaxdem_initial_state(position, radius, lengths, cfg)

@@ -8,6 +8,7 @@ with their share of the loop and the HLO kinds they contain.
     .venv/bin/python experiments/profile_step.py
     .venv/bin/python experiments/profile_step.py --config configs/bench/periodic_3d.toml \
         --set sample.n_particles=8000 --steps 300 --top 25
+    .venv/bin/python experiments/profile_step.py --packing experiments/results/peers_random_packing.npz
 """
 from __future__ import annotations
 
@@ -61,6 +62,11 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--top", type=int, default=20)
+    ap.add_argument("--packing", default=None, metavar="NPZ",
+                    help="run the config's material and law on a saved packing instead (an .npz with position, "
+                         "radius and cell, e.g. experiments/results/peers_random_packing.npz), numbered along a "
+                         "Z-order curve (jaxdem.space.order) as bench_peers.py does")
+    ap.add_argument("--file-order", action="store_true", help="with --packing: keep the file's numbering")
     a = ap.parse_args()
 
     import jax
@@ -69,7 +75,21 @@ def main() -> None:
     import jaxdem
     from jaxdem.api import build_scene
     cfg = jaxdem.load_config(a.config, a.set)
-    scene = build_scene(cfg)
+    if a.packing:
+        import numpy as np
+        from jaxdem.api import scene_kwargs
+        from jaxdem.engine import make_scene
+        from jaxdem.space.order import spatial_order
+        data = np.load(a.packing)
+        cell = np.asarray(data["cell"], float)
+        position, radius = np.mod(np.asarray(data["position"], float), np.diag(cell)), np.asarray(data["radius"], float)
+        if not a.file_order:   # as bench_peers.py numbers it
+            order = spatial_order(position, 2.0 * radius.max(), cell)
+            position, radius = position[order], radius[order]
+        scene = make_scene(position=position, radius=radius, species=np.zeros(len(radius), np.int32),
+                           box_rows=cell, **scene_kwargs(cfg))
+    else:
+        scene = build_scene(cfg)
     step = scene.step_fn()
 
     @jax.jit

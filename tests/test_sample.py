@@ -76,3 +76,43 @@ def test_invalid_arguments():
         generate_sample(10, [1.0, 2.0], [1.0], 2, 0.2, seed=0)
     with pytest.raises(ValueError):
         generate_sample(10, [1.0], [1.0], 2, 1.2, seed=0)
+
+
+def _near_pair_id_gaps(position, box, reach):
+    """|i − j| of the pairs closer than ``reach`` (minimum image)."""
+    side = box[0, 0]
+    delta = position[:, None, :] - position[None, :, :]
+    delta -= side * np.round(delta / side)
+    i, j = np.nonzero(np.triu(np.sum(delta**2, axis=-1) < reach**2, 1))
+    return np.abs(i - j)
+
+
+def test_sample_numbered_along_space(paper_sample):
+    """Generated ids follow space (Z-order of cells): near neighbours have nearby ids,
+    far closer than in a random numbering of the same sample."""
+    dim, (box, position, radius) = paper_sample
+    reach = 2.2 * radius.max()
+    gaps = _near_pair_id_gaps(position, box, reach)
+    shuffled = np.random.default_rng(0).permutation(len(radius))
+    random_gaps = _near_pair_id_gaps(position[shuffled], box, reach)
+    assert len(gaps) == len(random_gaps) > 0
+    assert np.median(gaps) < 0.25 * np.median(random_gaps)
+
+
+@pytest.mark.parametrize("periodic", [True, False])
+def test_spatial_order_depends_only_on_the_positions(periodic):
+    """A permutation, the same whatever the input numbering, and monotone along the curve."""
+    from jaxdem.space.order import morton_key, spatial_order
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0.0, 1.0, (500, 3)) * [2.0, 1.0, 1.5]
+    box = np.diag([2.0, 1.0, 1.5]) if periodic else None
+    order = spatial_order(x, 0.1, box)
+    np.testing.assert_array_equal(np.sort(order), np.arange(500))
+    shuffle = rng.permutation(500)
+    np.testing.assert_array_equal(x[shuffle][spatial_order(x[shuffle], 0.1, box)], x[order])
+    # interleaved bits: the 2 x 2 x 2 block of cells at the origin comes first
+    assert morton_key(np.array([[1, 1, 1]]))[0] == 7 and morton_key(np.array([[2, 0, 0]]))[0] == 8
+    with pytest.raises(ValueError, match="cell_size"):
+        spatial_order(x, 0.0, box)
+    with pytest.raises(ValueError, match="position"):
+        spatial_order(x[:, :1], 0.1, box)

@@ -66,6 +66,8 @@ except ImportError:  # pragma: no cover - exercised only on installs without num
 #: each value (the branches fold away); loop 2 reads them at run time.
 FLAG_HERTZ, FLAG_DAMPED, FLAG_TANGENTIAL, FLAG_ROTATION, FLAG_DEFORMING, FLAG_PERIODIC, FLAG_3D = (
     1, 2, 4, 8, 16, 32, 64)
+#: One species: the pair parameters are scalars (no per-slot species lookups).
+FLAG_ONE_SPECIES = 128
 
 #: Slots per vector block of loop 1, and the rows of its stack block (one per output column).
 BLOCK = 64
@@ -110,6 +112,7 @@ if HAVE_NUMBA:
         deforming = (flags & FLAG_DEFORMING) != 0
         periodic = (flags & FLAG_PERIODIC) != 0
         three = (flags & FLAG_3D) != 0
+        one_species = (flags & FLAG_ONE_SPECIES) != 0
         n = pos.shape[0]
         n_species = int(math.sqrt(e_star.shape[0]) + 0.5)
         out = carray(_stack(_SCRATCH), (_SCRATCH,))
@@ -146,7 +149,7 @@ if HAVE_NUMBA:
                 overlap = ri + rj - dist
                 on = valid and overlap > 0
                 depth = overlap if on else 0.0
-                q = species[i] * n_species + species[j]
+                q = 0 if one_species else species[i] * n_species + species[j]
                 r_star = ri * rj / (ri + rj)
                 vx = vel[i, 0] - vel[j, 0]
                 vy = vel[i, 1] - vel[j, 1]
@@ -292,14 +295,14 @@ if HAVE_NUMBA:
         literally(flags)
         n = pos.shape[0]
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
-        for k in prange(chunks + 1):
-            if k == chunks:
-                zero_slots(branch[n_pairs:], normal[n_pairs:], fn_out[n_pairs:], ft_out[n_pairs:], over_out[n_pairs:])
-            else:
-                lo, hi = (k * n_pairs) // chunks, ((k + 1) * n_pairs) // chunks
-                slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                          friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
-                          ft_out[lo:hi], over_out[lo:hi])
+        n_pad = idx.shape[1] - n_pairs
+        for k in prange(chunks):   # chunk k: a k-th of the pairs and of the padding
+            lo, hi = (k * n_pairs) // chunks, ((k + 1) * n_pairs) // chunks
+            slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
+                      friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
+                      ft_out[lo:hi], over_out[lo:hi])
+            lo, hi = n_pairs + (k * n_pad) // chunks, n_pairs + ((k + 1) * n_pad) // chunks
+            zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], ft_out[lo:hi], over_out[lo:hi])
         for k in prange(chunks):   # flags | 0 is no longer a literal: loop 2 compiles once for all feature sets
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
@@ -422,7 +425,8 @@ def fused_pair_sums(features, params, state):
     a = 1 if dim == 2 else 3
     pt = params.pairs
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
-    dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags_of(features), chunks], np.int32)
+    flags = flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
+    dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags, chunks], np.int32)
     flat = lambda t: jnp.asarray(t, dtype).reshape(-1)
     scalars = jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)])
     sd = jax.ShapeDtypeStruct
@@ -431,7 +435,7 @@ def fused_pair_sums(features, params, state):
     # the new tangential forces overwrite the history operand (15 → output 3): each slot reads its
     # own history before writing it, and the step consumes only the new one, so XLA neither
     # allocates a fresh buffer nor copies it back into the loop carry (≈ 85 µs a step at 8,000)
-    call = jax.ffi.ffi_call(_target(dtype, flags_of(features)), out_types, vmap_method="sequential", input_output_aliases={15: 3})
+    call = jax.ffi.ffi_call(_target(dtype, flags), out_types, vmap_method="sequential", input_output_aliases={15: 3})
     branch, normal, fn, ft, overlap, force, torque = call(
         jnp.asarray(dims), idx.astype(jnp.int32), state.position, state.velocity,
         state.angular_velocity.reshape(n, a).astype(dtype), state.box.astype(dtype),

@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from jaxdem.space.order import spatial_order
+
 __all__ = ["generate_sample", "cubic_lattice"]
 
 
@@ -63,8 +65,10 @@ def generate_sample(
     ``V_s / L^dim = solid_fraction`` with ``V_s = sum pi r^2`` (2D, discs through
     the centres) or ``sum 4/3 pi r^3`` (3D). Particles are then placed in
     decreasing size order at uniform random positions, rejecting any candidate
-    that overlaps an already placed particle (minimum image). The same seed
-    gives the same sample.
+    that overlaps an already placed particle (minimum image). The particles are
+    then numbered along a Z-order curve of cells of one largest diameter
+    (:func:`jaxdem.space.order.spatial_order`), so that neighbours have nearby ids,
+    which the contact pass runs faster on. The same seed gives the same sample.
 
     Args:
       n_particles: number of particles ``n``.
@@ -119,7 +123,8 @@ def generate_sample(
 
     position = _place(radius, side, dim, rng, max_tries_per_particle, solid_fraction)
     box = np.eye(dim) * side
-    return box, position, radius
+    order = spatial_order(position, d_max, box)   # ids follow space (jaxdem.space.order)
+    return box, position[order], radius[order]
 
 
 def _place(radius, side, dim, rng, max_tries, solid_fraction):
