@@ -41,6 +41,27 @@ def _active_pairs(scene, state=None):
     return {(int(a), int(b)): br for a, b, br in zip(i, j, branch)}
 
 
+def _assert_pairs_sorted_by_j(idx, n):
+    idx = np.asarray(idx)
+    count = int(np.sum(idx[0] < n))
+    assert count > 0 and np.all(idx[:, count:] == n)          # pairs first, then padding
+    i, j = idx[:, :count]
+    assert np.all(i < j) and np.all(np.diff(j) >= 0)
+
+
+@pytest.mark.parametrize("periodic", [True, False], ids=["sheared_cell", "free_space"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_pair_list_runs_over_its_second_ends_in_order(dim, periodic):
+    """The documented layout of the pair list: pairs i < j sorted by j (jax-md's sparse
+    order) in the first slots, padding after them (the contact passes stop at the first
+    padded slot), with a cell list and without (small scenes: all pairs)."""
+    for n in (N[dim], 20):
+        rows, x, r = relaxed_packing(n, dim, 0.5, seed=40 + dim, iters=0, box_rows=SHEARED[dim])
+        sc = make_scene(dim=dim, position=x, radius=r, species=[0] * len(r), materials=glass(),
+                        species_names=["glass"], box_rows=rows if periodic else None)
+        _assert_pairs_sorted_by_j(sc.state.neighbors.idx, n)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_contacts_match_brute_force_in_sheared_cell(dim):
     """Random (unrelaxed) centres at solid fraction 0.5: many overlaps, all images."""
@@ -93,8 +114,9 @@ def test_contacts_match_brute_force_during_compaction(dim):
     # an active pair is an overlap (by jaxdem's own distance): equal counts at every record mean no lost pair
     np.testing.assert_array_equal(h["contacts"], counts,
                                   err_msg="" if xla_dot_reduce_is_correct() else XLA_BUG)
-    # and explicitly, at the end
+    # and explicitly, at the end (after the rebuilds, the list keeps its layout)
     end = out.scene
+    _assert_pairs_sorted_by_j(end.state.neighbors.idx, len(r))
     frac = np.asarray(end.state.position)
     assert set(_active_pairs(end)) == set(brute_force_contacts(frac, final_box, r))
 

@@ -94,8 +94,10 @@ class PairList:
     """Candidate contact pairs: those closer than R_i + R_j + skin at the last build.
 
     Attributes:
-        idx: ``(2, capacity)`` int32 pairs (i < j, sorted by i) in the first slots;
-            padding slots after them hold n, and the last slot is always padding.
+        idx: ``(2, capacity)`` int32 pairs (i < j, sorted by j: jax-md's sparse list runs
+            over its receivers j in order) in the first slots; padding slots after them hold
+            n, and the last slot is always padding (``tests/test_physics_neighbors.py``
+            checks this layout).
         slots: ``(n, width)`` int32, for each particle the slots it takes part in
             (:func:`slot_map`): per-slot results are summed onto particles by a gather
             and a row sum instead of a scatter-add.
