@@ -923,8 +923,10 @@ def figure(a: dict | None, b: dict | None, path: Path):
                     y = [max(abs(v[err]), floor) for v in sel]
                     ax.plot(x, y, markers[rate] + "-", color=colours[prec], ms=6, lw=0.8)
                     for xi, yi, v in zip(x, y, sel):
-                        ax.annotate(f"{v['dt_factor']:g}", (xi, yi), textcoords="offset points", xytext=(4, 4),
-                                    fontsize=7, color=colours[prec])
+                        # a value below the log axis' floor is drawn at the floor, labelled "<"
+                        below = abs(v[err]) < floor
+                        ax.annotate(f"{v['dt_factor']:g}" + (f" (<{floor:.2g}°)" if below else ""), (xi, yi),
+                                    textcoords="offset points", xytext=(4, 4), fontsize=7, color=colours[prec])
                         if (v["dt_factor"] == b["default_dt_factor"] and v["strain_rate"] == b["default_strain_rate"]
                                 and prec == "float64"):
                             ax.plot([xi], [yi], "o", ms=14, mfc="none", mec="k", mew=1.2)

@@ -3,8 +3,9 @@ r"""Numbering particles so that neighbours get nearby ids (memory locality).
 The contact pass gathers the data of both ends of every pair. When particle ids follow
 space, the two ends of a pair sit close in memory and, on a CPU, the pairs a thread takes
 touch mostly the particles it sums onto: on the dense random packing of the peer benchmark
-(8,000 spheres), numbering along a Z-order curve took the fused contact pass from about
-0.83 to 0.59 ms (``experiments/bench_peers.py --scene random`` reports the whole step).
+(8,000 spheres, 2 threads), the fused contact pass timed alone took 0.83–0.90 ms in the
+numbering its compaction left and 0.57–0.62 ms numbered along a Z-order curve (README,
+"Spatial numbering").
 LAMMPS and LIGGGHTS sort their atoms in memory the same way (``atom_modify sort``); here
 the numbering is the particles' ids, so it is chosen once where ids are arbitrary anyway:
 a generated sample (:func:`jaxdem.lab.sample.generate_sample`) is numbered this way, and
