@@ -7,6 +7,8 @@ writes experiments/results/throughput.json and throughput.png.
 
     .venv/bin/python experiments/bench_throughput.py                 # default sizes
     .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 --precisions float32 float64
+    .venv/bin/python experiments/bench_throughput.py --from-json experiments/results/throughput_fused.json \
+        experiments/results/throughput_fused_1e6.json --out experiments/results/throughput_fused_all
 """
 from __future__ import annotations
 
@@ -66,10 +68,20 @@ def main() -> None:
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"])
     ap.add_argument("--particle-steps", type=float, default=2e7, help="work per case (sets the step count)")
     ap.add_argument("--out", default=str(HERE / "results" / "throughput"))
+    ap.add_argument("--from-json", nargs="+", metavar="JSON",
+                    help="no runs: draw the rows of these result files in one figure (--out: its name)")
     ap.add_argument("--case", nargs=4, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
         print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]))))
+        return
+    if a.from_json:
+        parts = [json.loads(Path(f).read_text()) for f in a.from_json]
+        rows = sorted((r for part in parts for r in part["rows"]), key=lambda r: (r["dim"], r["precision"], r["n"]))
+        _plot(rows, parts[0]["meta"], Path(a.out).with_suffix(".png"),
+              note="runs: " + ", ".join(f"{Path(f).stem} ({part['meta']['date'][:16]})"
+                                         for f, part in zip(a.from_json, parts)))
+        print(f"wrote {Path(a.out).with_suffix('.png')}")
         return
     import jax
     rows = []
@@ -101,24 +113,31 @@ def main() -> None:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    _plot(rows, meta, out.with_suffix(".png"))
+    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+
+
+def _plot(rows, meta, path: Path, note: str = "") -> None:
+    """particle-steps/s against N, one line per dimension and precision."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
-    for dim in a.dims:
-        for prec in a.precisions:
-            sel = [r for r in rows if r["dim"] == dim and r["precision"] == prec]
+    for dim in sorted({r["dim"] for r in rows}):
+        for prec in sorted({r["precision"] for r in rows}, reverse=True):
+            sel = sorted((r for r in rows if r["dim"] == dim and r["precision"] == prec), key=lambda r: r["n"])
             if sel:
                 ax.loglog([r["n"] for r in sel], [r["particle_steps_per_s"] for r in sel], "o-",
                           label=f"{dim}D {prec}")
     ax.set_xlabel("particles N")
     ax.set_ylabel("particle-steps per second")
     ax.set_title(f"jaxdem throughput, {meta['cpus']} CPU cores, jax {meta['jax']}")
+    if note:
+        ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=6, color="dimgrey", va="bottom")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=120)
-    print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":
