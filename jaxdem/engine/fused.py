@@ -13,7 +13,7 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    over blocks of :data:`BLOCK` slots: the law is written without branches (inactive
    slots select zeros) and stores into a block on the stack, which the compiler knows
    no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
-   x86); a second loop copies the block out. The feature switches are a compile-time
+   x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block out. The feature switches are a compile-time
    constant (``flags``), so every feature set is its own compiled loop (a few seconds of
    Numba compiling the first time a feature set runs on a machine, cached afterwards);
 2. per particle: the force and moment sums over its slots (the slot map of
@@ -96,6 +96,17 @@ if HAVE_NUMBA:
             return cgutils.alloca_once(builder, ir.DoubleType(), size=count.literal_value)
         return types.CPointer(types.float64)(count), codegen
 
+    @intrinsic
+    def _wide_vectors(typingctx):
+        """Let the compiler vectorise the calling function at the CPU's full width: LLVM's
+        tuning for recent x86 CPUs with AVX-512 otherwise keeps to 256-bit vectors. Called in
+        every function loop 1 ends up compiled into (the loop is inlined before it is
+        vectorised). (llvmlite does not list string attributes, hence the set.add.)"""
+        def codegen(context, builder, signature, args):
+            set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+            return context.get_dummy_value()
+        return types.none(), codegen
+
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
                   kratio, lin_k, dt, history, branch, normal, fn_out, ft_out, over_out):
@@ -113,6 +124,7 @@ if HAVE_NUMBA:
         periodic = (flags & FLAG_PERIODIC) != 0
         three = (flags & FLAG_3D) != 0
         one_species = (flags & FLAG_ONE_SPECIES) != 0
+        _wide_vectors()
         n = pos.shape[0]
         n_species = int(math.sqrt(e_star.shape[0]) + 0.5)
         out = carray(_stack(_SCRATCH), (_SCRATCH,))
@@ -297,6 +309,7 @@ if HAVE_NUMBA:
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
         n_pad = idx.shape[1] - n_pairs
         for k in prange(chunks):   # chunk k: a k-th of the pairs and of the padding
+            _wide_vectors()
             lo, hi = (k * n_pairs) // chunks, ((k + 1) * n_pairs) // chunks
             slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
                       friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
