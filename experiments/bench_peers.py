@@ -21,6 +21,7 @@ Checks printed beside the speed: contacts per particle as each code counts them 
 
     .venv/bin/python experiments/bench_peers.py                      # N = 8000, ~3 min on a quiet machine
     .venv/bin/python experiments/bench_peers.py --n 1000 --steps 200 --only jaxdem lammps
+    .venv/bin/python experiments/bench_peers.py --scene random --rounds 3 --only jaxdem liggghts lammps
 
 Writes experiments/results/peers.json and peers.png (with --only: peers_<codes>.*); generated
 input files go to a temporary folder (--keep prints and keeps it).
@@ -588,6 +589,9 @@ def main() -> int:
     ap.add_argument("--polite", action="store_true",
                     help="idle waits yield the CPU (YADE: OMP_WAIT_POLICY=PASSIVE; Open MPI: mpi_yield_when_idle 1): "
                          "fairer on a loaded machine; default: each code's own defaults (busy waiting)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="run every code this many times in rotation and report the median rate of each "
+                         "(and each round's ratio): on a machine whose speed drifts, a fairer comparison")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per code")
     ap.add_argument("--out", help="output stem (default experiments/results/peers[_CODES])")
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs and logs")
@@ -605,6 +609,7 @@ def main() -> int:
     meta = {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "machine": machine_info(),
             "jaxdem_git": git_state(),
             "threads": a.threads, "steps_per_block": a.steps, "mpi_blocks": a.mpi_blocks, "polite": a.polite,
+            "rounds": a.rounds,
             "scene": {k: v for k, v in s.items() if k not in ("position", "radius", "velocity")},
             "description": s["description"] + ", Hertz + Mindlin tangential history, "
                            "mu 0.5, no damping, no gravity, dt = 0.25 Rayleigh; random initial velocities "
@@ -614,57 +619,99 @@ def main() -> int:
           f"v0 = {a.v0} m/s, machine: {meta['machine'].get('model_name', '?')} ({os.cpu_count()} CPUs)",
           flush=True)
 
-    rows = []
-    for code in codes:
-        row = {"code": code, "load_before": loadavg()}
-        t0 = time.perf_counter()
-        try:
-            if code in JAXDEM_KERNELS:
-                r = run_jaxdem(s, a.steps, a.threads, work, a.timeout, JAXDEM_KERNELS[code])
-            else:
-                exe = next((shutil.which(b) for b in BINARIES[code] if shutil.which(b)), None)
-                if exe is None:
-                    row.update(status="not installed", load_after=loadavg())
-                    rows.append(row)
-                    print(f"{code:>9}: not installed (apt-get install {DEBIAN_PACKAGE[code]})", flush=True)
-                    continue
-                row["binary"] = exe
-                row["debian_package"] = _debian_version(code)
-                if code == "yade":
-                    r = run_yade(exe, s, a.steps, 1, a.threads, work, a.timeout, a.polite)
-                else:
-                    r = run_mpi_code(code, exe, s, a.steps, a.mpi_blocks, a.threads, work, a.timeout, a.polite)
-            row.update(r)
-            t = statistics.median(r["blocks_s"])
-            row.update(status="ok", timed_s=t, particle_steps_per_s=s["n"] * r["steps"] / t,
-                       contacts_per_particle=(r["contacts"] / s["n"]) if r.get("contacts") is not None else None,
-                       pressure_over_reference=(r["pressure"] / s["reference_pressure"]) if r.get("pressure") else None)
-        except TimedOut as exc:
-            if exc.partial:  # the timed blocks that finished still measure the rate
-                r = exc.partial
-                row.update(r)
-                t = statistics.median(r["blocks_s"])
-                row.update(status="ok", timed_s=t, particle_steps_per_s=s["n"] * r["steps"] / t,
-                           note=f"{exc}: {len(r['blocks_s'])} of {a.mpi_blocks} timed blocks finished; "
-                                f"no contact count")
-            else:
-                row.update(status=str(exc))
-        except Exception as exc:  # noqa: BLE001 - a failed peer must not stop the others
-            row.update(status=f"failed: {exc}"[:400])
-        row["wall_s"] = time.perf_counter() - t0
-        row["load_after"] = loadavg()
-        rows.append(row)
-        if row["status"] == "ok":
-            print(f"{code:>9}: {row['particle_steps_per_s']:.3g} particle-steps/s "
-                  f"({row['timed_s']:.1f} s timed, {row['wall_s']:.0f} s wall)", flush=True)
-        else:
-            print(f"{code:>9}: {row['status']}", flush=True)
+    rounds = []
+    for rnd in range(a.rounds):
+        if a.rounds > 1:
+            print(f"round {rnd + 1} of {a.rounds}", flush=True)
+        wk = work if a.rounds == 1 else work / f"round_{rnd + 1}"   # each round's own inputs and logs
+        wk.mkdir(exist_ok=True)
+        rounds.append([_measure(code, s, a, wk) for code in codes])
+    rows = rounds[0] if a.rounds == 1 else _combine_rounds(rounds)
 
     jax_rate = next((r["particle_steps_per_s"] for r in rows if r["code"] == "jaxdem" and r["status"] == "ok"), None)
     for r in rows:
         if r["code"] != "jaxdem" and r["status"] == "ok" and jax_rate:
             r["jaxdem_over_peer"] = jax_rate / r["particle_steps_per_s"]
+    if a.rounds > 1:   # the ratio of each round, the codes measured minutes apart at most
+        for r in rows:
+            if r["code"] != "jaxdem" and r["status"] == "ok":
+                per = [rj["particle_steps_per_s"] / rp["particle_steps_per_s"]
+                       for rj, rp in ((next(x for x in rd if x["code"] == "jaxdem"),
+                                       next(x for x in rd if x["code"] == r["code"])) for rd in rounds)
+                       if rj.get("status") == "ok" and rp.get("status") == "ok"]
+                r["jaxdem_over_peer_rounds"] = per
 
+    return _report(rows, s, a, meta, out, work)
+
+
+def _measure(code: str, s: dict, a, work: Path) -> dict:
+    """One timed run of one code on the scene: its row of the table."""
+    row = {"code": code, "load_before": loadavg()}
+    t0 = time.perf_counter()
+    try:
+        if code in JAXDEM_KERNELS:
+            r = run_jaxdem(s, a.steps, a.threads, work, a.timeout, JAXDEM_KERNELS[code])
+        else:
+            exe = next((shutil.which(b) for b in BINARIES[code] if shutil.which(b)), None)
+            if exe is None:
+                row.update(status="not installed", load_after=loadavg())
+                print(f"{code:>9}: not installed (apt-get install {DEBIAN_PACKAGE[code]})", flush=True)
+                return row
+            row["binary"] = exe
+            row["debian_package"] = _debian_version(code)
+            if code == "yade":
+                r = run_yade(exe, s, a.steps, 1, a.threads, work, a.timeout, a.polite)
+            else:
+                r = run_mpi_code(code, exe, s, a.steps, a.mpi_blocks, a.threads, work, a.timeout, a.polite)
+        row.update(r)
+        t = statistics.median(r["blocks_s"])
+        row.update(status="ok", timed_s=t, particle_steps_per_s=s["n"] * r["steps"] / t,
+                   contacts_per_particle=(r["contacts"] / s["n"]) if r.get("contacts") is not None else None,
+                   pressure_over_reference=(r["pressure"] / s["reference_pressure"]) if r.get("pressure") else None)
+    except TimedOut as exc:
+        if exc.partial:  # the timed blocks that finished still measure the rate
+            r = exc.partial
+            row.update(r)
+            t = statistics.median(r["blocks_s"])
+            row.update(status="ok", timed_s=t, particle_steps_per_s=s["n"] * r["steps"] / t,
+                       note=f"{exc}: {len(r['blocks_s'])} of {a.mpi_blocks} timed blocks finished; "
+                            f"no contact count")
+        else:
+            row.update(status=str(exc))
+    except Exception as exc:  # noqa: BLE001 - a failed peer must not stop the others
+        row.update(status=f"failed: {exc}"[:400])
+    row["wall_s"] = time.perf_counter() - t0
+    row["load_after"] = loadavg()
+    if row["status"] == "ok":
+        print(f"{code:>9}: {row['particle_steps_per_s']:.3g} particle-steps/s "
+              f"({row['timed_s']:.1f} s timed, {row['wall_s']:.0f} s wall)", flush=True)
+    else:
+        print(f"{code:>9}: {row['status']}", flush=True)
+    return row
+
+
+def _combine_rounds(rounds: list) -> list:
+    """Per code, the round with the median rate (its counts and versions), with every round's rate."""
+    rows = []
+    for k, first in enumerate(rounds[0]):
+        runs = [rd[k] for rd in rounds]
+        ok = [r for r in runs if r.get("status") == "ok"]
+        if not ok:
+            rows.append(first)
+            continue
+        ok.sort(key=lambda r: r["particle_steps_per_s"])
+        row = dict(ok[(len(ok) - 1) // 2])
+        row["particle_steps_per_s"] = statistics.median(r["particle_steps_per_s"] for r in ok)
+        row["rounds_particle_steps_per_s"] = [r["particle_steps_per_s"] if r.get("status") == "ok" else None
+                                              for r in runs]
+        row["load_before"] = runs[0].get("load_before")
+        row["load_after"] = runs[-1].get("load_after")
+        rows.append(row)
+    return rows
+
+
+def _report(rows: list, s: dict, a, meta: dict, out: Path, work: Path) -> int:
+    """The table on stdout, the JSON and the figure."""
     print()
     hdr = (f"{'code':>9} {'procs':>5} {'thr':>3} {'steps':>11} {'timed s':>8} {'part-steps/s':>12} {'jaxdem/peer':>11} "
            f"{'contacts/p':>10} {'p/p_ref':>9} {'load before -> after':>22}  version")
@@ -685,6 +732,14 @@ def main() -> int:
             ver += f" (deb {r['debian_package']})"
         print(f"{r['code']:>9} {r.get('processes') or '?':>5} {r.get('threads') or '?':>3} {steps:>11} {r['timed_s']:>8.2f} "
               f"{r['particle_steps_per_s']:>12.3g} {ratio:>11} {cpp:>10} {ph:>9} {load:>22}  {ver}")
+    if a.rounds > 1:
+        print(f"rates: median of {a.rounds} rounds (each round runs every code once, in order); jaxdem/peer "
+              f"of each round:")
+        for r in rows:
+            if r.get("jaxdem_over_peer_rounds"):
+                per = r["jaxdem_over_peer_rounds"]
+                print(f"  {r['code']:>9}: " + ", ".join(f"{x:.3g}" for x in per)
+                      + f"  (median {statistics.median(per):.3g}, range {min(per):.3g}-{max(per):.3g})")
     print(f"(contacts/p: contact pairs per particle at the end, {s['reference_contacts_per_particle']:.3f} at the "
           f"start; p/p_ref: mean pressure at the end over the reference {s['reference_pressure']:.6g} Pa "
           f"({s['reference']}); procs: MPI ranks, thr: threads per rank)")
