@@ -13,8 +13,9 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    over blocks of :data:`BLOCK` slots: the law is written without branches (inactive
    slots select zeros) and stores into a block on the stack, which the compiler knows
    no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
-   x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block out. The feature switches are a compile-time
-   constant (``flags``), so every feature set is its own compiled loop (a few seconds of
+   x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block
+   out. The feature switches are a compile-time constant (``flags``; one species is a
+   flag too), so every feature set is its own compiled loop (a few seconds of
    Numba compiling the first time a feature set runs on a machine, cached afterwards);
 2. per particle: the force and moment sums over its slots (the slot map of
    :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle.
