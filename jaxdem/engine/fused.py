@@ -101,8 +101,9 @@ if HAVE_NUMBA:
     def _wide_vectors(typingctx):
         """Let the compiler vectorise the calling function at the CPU's full width: LLVM's
         tuning for recent x86 CPUs with AVX-512 otherwise keeps to 256-bit vectors. Called in
-        every function loop 1 ends up compiled into (the loop is inlined before it is
-        vectorised). (llvmlite does not list string attributes, hence the set.add.)"""
+        loop 1 and in the parallel body it is inlined into (with the attribute on loop 1 alone
+        the parallel pass showed no gain). Harmless where the CPU has no 512-bit vectors.
+        (llvmlite does not list string attributes, hence the set.add.)"""
         def codegen(context, builder, signature, args):
             set.add(builder.function.attributes, '"prefer-vector-width"="512"')
             return context.get_dummy_value()
