@@ -20,6 +20,7 @@ from jaxdem.engine import Material, Wall, fused, make_scene
 from jaxdem.engine.forces import evaluate
 from jaxdem.engine.scene import use_fused_pairs
 from jaxdem.io.config import ConfigError, validate_config
+from jaxdem.measure.contacts import contact_virial
 
 from test_physics_common import GLASS, relaxed_packing
 
@@ -67,9 +68,12 @@ def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=T
     dt = float(sc.params.dt)
     scale = 1e-3 * float(r.mean())   # tangential history ~ the normal forces' scale
     fn_scale = float(jnp.max(evaluate(sc.features, sc.space, sc.params, st).pairs.normal_force))
+    # random histories on the pairs; padded slots hold zeros, as every rebuild leaves them
+    history = 0.3 * fn_scale * rng.standard_normal(st.pair_history.shape)
+    history[np.asarray(st.neighbors.idx[0]) >= n] = 0.0
     st = st.set(velocity=jnp.asarray(0.05 * rng.standard_normal(st.velocity.shape), sc.dtype),
                 angular_velocity=jnp.asarray(50.0 * rng.standard_normal(a), sc.dtype),
-                pair_history=jnp.asarray(0.3 * fn_scale * rng.standard_normal(st.pair_history.shape), sc.dtype))
+                pair_history=jnp.asarray(history, sc.dtype))
     if deforming:
         st = st.set(strain_rate=jnp.asarray(0.02 / dt * scale / float(r.mean())
                                             * rng.standard_normal((dim, dim)), sc.dtype))
@@ -108,6 +112,31 @@ def test_fused_pass_matches_reference(case):
             assert np.max(np.abs(a - b)) <= tol * max(np.max(np.abs(a)), 1e-300), name
     if not sc.features.tangential or not sc.features.rotation:
         assert np.all(np.asarray(got.torque) == 0.0)
+
+
+@pytest.mark.parametrize("case,virial", [("3d_deforming", True), ("2d_deforming", True), ("3d_float32", True),
+                                          ("3d_hertz", False)])
+def test_fused_step_sums_match_reference(case, virial):
+    """What a time step asks for (no contact set; the virial where the cell is servo-controlled):
+    the fused pass's sums and virial equal the reference pass's, and the virial is Love's
+    contact sum of the full contact set (``contact_virial``)."""
+    sc, st = _scene(**CASES[case])
+    f = sc.with_features(fused_pairs=True).features
+    ref = jax.jit(functools.partial(evaluate, sc.features, sc.space, contact_set=False, virial=virial))(sc.params, st)
+    got = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=False, virial=virial))(sc.params, st)
+    assert got.pairs is None and ref.pairs is None
+    tol = 2e-5 if sc.dtype == jnp.float32 else 1e-11
+    names = ("force", "torque", "pair_history") + (("virial",) if virial else ())
+    for name in names:
+        a, b = np.asarray(getattr(ref, name)), np.asarray(getattr(got, name))
+        assert np.max(np.abs(a - b)) <= tol * max(np.max(np.abs(a)), 1e-300), name
+    if virial:
+        full = jax.jit(functools.partial(evaluate, sc.features, sc.space))(sc.params, st)
+        love = np.asarray(contact_virial(full.pairs))
+        assert np.max(np.abs(love)) > 0
+        np.testing.assert_allclose(np.asarray(got.virial), love, rtol=0, atol=tol * np.max(np.abs(love)))
+    else:
+        assert got.virial is None
 
 
 def test_fused_gradients_match_reference():
@@ -170,8 +199,9 @@ def test_fused_pass_never_reads_what_a_disabled_feature_needs(off):
     if off == "rotation":
         poison = dict(state=st.set(angular_velocity=jnp.full_like(st.angular_velocity, jnp.nan)),
                       clean=st.set(angular_velocity=jnp.zeros_like(st.angular_velocity)))
-    elif off == "tangential":
-        poison = dict(state=st.set(pair_history=jnp.full_like(st.pair_history, jnp.nan)),
+    elif off == "tangential":   # NaN histories on the pairs (padded slots hold zeros, the list's invariant)
+        pairs = (st.neighbors.idx[0] < sc.n)[:, None]
+        poison = dict(state=st.set(pair_history=jnp.where(pairs, jnp.nan, st.pair_history)),
                       clean=st.set(pair_history=jnp.zeros_like(st.pair_history)))
     elif off == "deforming":
         poison = dict(state=st.set(strain_rate=jnp.full_like(st.strain_rate, jnp.nan)),

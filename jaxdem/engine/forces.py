@@ -22,16 +22,17 @@ from jax import lax
 
 from jaxdem.engine import fused
 from jaxdem.engine.state import Features, Params, State
-from jaxdem.measure.contacts import ContactSet
+from jaxdem.measure.contacts import ContactSet, contact_virial
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness,
                                     tangential_force)
 from jaxdem.physics.vector import matvec, moment, omega_cross, safe_norm, zeros_angular
 
 
 class Contacts(NamedTuple):
-    """Everything one force evaluation produces."""
+    """Everything one force evaluation produces (``pairs`` and ``virial`` only when asked for)."""
 
-    pairs: ContactSet        # sphere–sphere contacts, one per neighbor slot
+    pairs: ContactSet | None  # sphere–sphere contacts, one per neighbor slot
+    virial: jnp.ndarray | None  # (dim, dim) Σ f ⊗ l over the sphere–sphere contacts (N m)
     force: jnp.ndarray       # (n, dim) net contact force on each particle
     torque: jnp.ndarray      # (n,) or (n, 3) net contact moment
     pair_history: jnp.ndarray  # (capacity, dim) new tangential forces
@@ -204,23 +205,38 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
     return pairs, force, torque, ft
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _fused_sums(features: Features, space, params: Params, state: State):
-    """:func:`_pair_sums` over the whole list, computed by the compiled CPU loops of
-    :mod:`jaxdem.engine.fused`; its derivatives are those of :func:`_pair_sums` (forward
-    mode, hence also reverse)."""
-    return fused.fused_pair_sums(features, params, state)
+def _reference_sums(features: Features, space, contact_set: bool, virial: bool, params: Params, state: State,
+                    size: int | None = None):
+    """:func:`_pair_sums` (of the first ``size`` slots, default all) as ``(contact set or
+    None, virial or None, force, torque, new history)``."""
+    size = state.neighbors.idx.shape[1] if size is None else size
+    pairs, force, torque, ft = _pair_sums(features, space, params, state, size)
+    return (pairs if contact_set else None), (contact_virial(pairs) if virial else None), force, torque, ft
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def _fused_sums(features: Features, space, contact_set: bool, virial: bool, params: Params, state: State):
+    """:func:`_reference_sums` over the whole list, computed by the compiled CPU loops of
+    :mod:`jaxdem.engine.fused`; its derivatives are those of :func:`_reference_sums`
+    (forward mode, hence also reverse)."""
+    return fused.fused_pair_sums(features, params, state, contact_set, virial)
 
 
 @_fused_sums.defjvp
-def _fused_sums_jvp(features, space, primals, tangents):
-    reference = functools.partial(_pair_sums, features, space, size=primals[1].neighbors.idx.shape[1])
+def _fused_sums_jvp(features, space, contact_set, virial, primals, tangents):
+    reference = functools.partial(_reference_sums, features, space, contact_set, virial)
     _, tangent_out = jax.jvp(reference, primals, tangents)
-    return _fused_sums(features, space, *primals), tangent_out
+    return _fused_sums(features, space, contact_set, virial, *primals), tangent_out
 
 
-def evaluate(features: Features, space, params: Params, state: State) -> Contacts:
+def evaluate(features: Features, space, params: Params, state: State, contact_set: bool = True,
+             virial: bool = False) -> Contacts:
     """All contact forces and moments at the current positions (velocities at t − ½).
+
+    ``contact_set``: also return the per-slot contact set (``Contacts.pairs``), which
+    records and fabric measures read; a time step asks only for the sums, and for the
+    ``virial`` when the cell is stress-controlled. (The ``jax.numpy`` pass computes the
+    set either way and XLA drops what is not used; the fused pass then skips writing it.)
 
     The pairs of the list fill its first slots and the rest is padding (up to a third
     of the list, from its head-room). A large list (:data:`PREFIX_MIN_SLOTS`) runs the
@@ -232,19 +248,19 @@ def evaluate(features: Features, space, params: Params, state: State) -> Contact
     n = state.position.shape[0]
     sizes = prefix_sizes(state.neighbors.idx.shape[1])
     if features.fused_pairs:   # its loops skip the padded slots themselves
-        pairs, force, torque, ft = _fused_sums(features, space, params, state)
+        pairs, w, force, torque, ft = _fused_sums(features, space, contact_set, virial, params, state)
     elif len(sizes) == 1:
-        pairs, force, torque, ft = _pair_sums(features, space, params, state, sizes[0])
+        pairs, w, force, torque, ft = _reference_sums(features, space, contact_set, virial, params, state)
     else:
         first = state.neighbors.idx[0]
         fits = jnp.stack([first[s - 1] >= n for s in sizes[:-1]] + [jnp.asarray(True)])
-        pairs, force, torque, ft = lax.switch(
-            jnp.argmax(fits), [functools.partial(_pair_sums, features, space, params, size=s) for s in sizes],
-            state)
+        pairs, w, force, torque, ft = lax.switch(
+            jnp.argmax(fits), [functools.partial(_reference_sums, features, space, contact_set, virial, size=s)
+                               for s in sizes], params, state)
     wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
         fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)
         force = force + fw
         if features.rotation:
             torque = torque + tw
-    return Contacts(pairs, force, torque, ft, wall_history, wall_fn)
+    return Contacts(pairs, w, force, torque, ft, wall_history, wall_fn)

@@ -14,16 +14,25 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    slots select zeros) and stores into a block on the stack, which the compiler knows
    no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
    x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block
-   out. The feature switches are a compile-time constant (``flags``; one species is a
-   flag too), so every feature set is its own compiled loop (a few seconds of
-   Numba compiling the first time a feature set runs on a machine, cached afterwards);
+   out: the new tangential force, and a packed row per slot of what loop 2 sums (the
+   force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`).
+   The per-slot contact set (branch, normal, normal force, overlap), which records and
+   fabric measures read, is written only when asked for (:data:`FLAG_CONTACTS`); a time
+   step asks for the sums, and for the contact virial Σ f ⊗ l when a servo needs the
+   stress (:data:`FLAG_VIRIAL`, summed per block of slots so that the result does not
+   depend on the number of threads). The feature switches are a compile-time constant
+   (``flags``; one species is a flag too), so every feature set is its own compiled loop
+   (a few seconds of Numba compiling the first time a feature set runs on a machine,
+   cached afterwards);
 2. per particle: the force and moment sums over its slots (the slot map of
-   :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle.
-   (Vectorising this loop as well, over 64 particles at a time, was slower: 0.47 against
-   0.31 ms on the bench lattice, since it gathers every entry of the slot map's rows.)
+   :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle,
+   reading one packed row per slot. (Vectorising this loop as well, over 64 particles at
+   a time, was slower: 0.47 against 0.31 ms on the bench lattice, since it gathers every
+   entry of the slot map's rows.)
 
 The new tangential forces are written over the history operand (an input-output alias),
-so the step carries one history buffer and never copies it.
+so the step carries one history buffer and never copies it. Padded slots are not
+written: their history is zero (every rebuild leaves it so, and every pass keeps it).
 
 It is called from the jitted step through ``jax.ffi.ffi_call`` (a typed XLA FFI
 handler, compiled by Numba to a C function), so it stays inside the ``lax.scan`` with
@@ -69,11 +78,24 @@ FLAG_HERTZ, FLAG_DAMPED, FLAG_TANGENTIAL, FLAG_ROTATION, FLAG_DEFORMING, FLAG_PE
     1, 2, 4, 8, 16, 32, 64)
 #: One species: the pair parameters are scalars (no per-slot species lookups).
 FLAG_ONE_SPECIES = 128
+#: Write the per-slot contact set (branch, normal, normal force, overlap): what records and
+#: fabric measures read. A time step needs only the sums, and the virial when the cell deforms.
+FLAG_CONTACTS = 256
+#: Sum the contact virial Σ f ⊗ l (for the servo's Love stress).
+FLAG_VIRIAL = 512
 
 #: Slots per vector block of loop 1, and the rows of its stack block (one per output column).
 BLOCK = 64
-_BX, _BY, _BZ, _NX, _NY, _NZ, _OVERLAP, _FN, _TX, _TY, _TZ = range(11)
-_SCRATCH = 11 * BLOCK
+(_BX, _BY, _BZ, _NX, _NY, _NZ, _OVERLAP, _FN, _TX, _TY, _TZ,
+ _FX, _FY, _FZ, _MX, _MY, _MZ, _HALF) = range(18)
+_SCRATCH = 18 * BLOCK
+
+
+def packed_width(dim: int) -> int:
+    """Columns of a slot's row of the packed sums buffer, which loop 1 writes and loop 2
+    reads: f (dim), n × F_t (1 or 3), δ/2, padded to 4 doubles in 2D and 8 (a cache
+    line in float64) in 3D, so each particle's gather of a slot touches one line."""
+    return 4 if dim == 2 else 8
 
 _TARGET = "jaxdem_fused_pairs_{}_{}"
 
@@ -111,11 +133,13 @@ if HAVE_NUMBA:
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
-                  kratio, lin_k, dt, history, branch, normal, fn_out, ft_out, over_out):
-        """Loop 1 over the slots ``lo ≤ s < hi``; outputs are indexed by s − lo. Arrays are
-        C-ordered; angular arrays are ``(n, a)`` with a = 1 in 2D. ``flags`` is a compile-time
-        constant (one specialisation per feature set), so the branches below fold away and
-        each block of :data:`BLOCK` slots runs as one vector loop: gathers, the contact law
+                  kratio, lin_k, dt, history, ft_out, packed, virial, branch, normal, fn_out, over_out):
+        """Loop 1 over the slots ``lo ≤ s < hi`` (``lo`` a multiple of :data:`BLOCK`); the
+        outputs ``ft_out``, ``packed`` and the contact set are indexed by s − lo, ``virial``
+        by the global block number (a block's Σ f ⊗ l, row-major). Arrays are C-ordered;
+        angular arrays are ``(n, a)`` with a = 1 in 2D. ``flags`` is a compile-time constant
+        (one specialisation per feature set), so the branches below fold away and each
+        block of :data:`BLOCK` slots runs as one vector loop: gathers, the contact law
         written branch-free (inactive and padded slots select zeros), stores into a stack
         block; a second loop copies the block out."""
         hertz = (flags & FLAG_HERTZ) != 0
@@ -126,8 +150,14 @@ if HAVE_NUMBA:
         periodic = (flags & FLAG_PERIODIC) != 0
         three = (flags & FLAG_3D) != 0
         one_species = (flags & FLAG_ONE_SPECIES) != 0
+        contacts = (flags & FLAG_CONTACTS) != 0
+        want_virial = (flags & FLAG_VIRIAL) != 0
+        moments = tangential and rotation
         _wide_vectors()
         n = pos.shape[0]
+        d = 3 if three else 2
+        mcol = d                      # columns of packed: f, then n × F_t, then δ/2
+        hcol = d + (3 if three else 1)
         n_species = int(math.sqrt(e_star.shape[0]) + 0.5)
         out = carray(_stack(_SCRATCH), (_SCRATCH,))
         b00, b01, b10, b11 = box[0, 0], box[0, 1], box[1, 0], box[1, 1]
@@ -223,46 +253,90 @@ if HAVE_NUMBA:
                     tx = tx * scale if on else 0.0
                     ty = ty * scale if on else 0.0
                     tz = tz * scale if on else 0.0
-                out[_BX * BLOCK + b] = bx if valid else 0.0
-                out[_BY * BLOCK + b] = by if valid else 0.0
-                out[_BZ * BLOCK + b] = bz if valid else 0.0
-                out[_NX * BLOCK + b] = nx if valid else 0.0
-                out[_NY * BLOCK + b] = ny if valid else 0.0
-                out[_NZ * BLOCK + b] = nz if valid else 0.0
-                out[_OVERLAP * BLOCK + b] = overlap if valid else 0.0
-                out[_FN * BLOCK + b] = fn
+                if contacts or want_virial:
+                    out[_BX * BLOCK + b] = bx if valid else 0.0
+                    out[_BY * BLOCK + b] = by if valid else 0.0
+                    out[_BZ * BLOCK + b] = bz if valid else 0.0
+                if contacts:
+                    out[_NX * BLOCK + b] = nx if valid else 0.0
+                    out[_NY * BLOCK + b] = ny if valid else 0.0
+                    out[_NZ * BLOCK + b] = nz if valid else 0.0
+                    out[_OVERLAP * BLOCK + b] = overlap if valid else 0.0
+                    out[_FN * BLOCK + b] = fn
                 out[_TX * BLOCK + b] = tx
                 out[_TY * BLOCK + b] = ty
                 out[_TZ * BLOCK + b] = tz
+                # what loop 2 sums: the force on i, and for the moments n × F_t and δ/2
+                # (the moment on either end is (R_p − δ/2) n × F_t)
+                out[_FX * BLOCK + b] = tx - fn * nx
+                out[_FY * BLOCK + b] = ty - fn * ny
+                out[_FZ * BLOCK + b] = tz - fn * nz
+                if moments:
+                    out[_MX * BLOCK + b] = ny * tz - nz * ty
+                    out[_MY * BLOCK + b] = nz * tx - nx * tz
+                    out[_MZ * BLOCK + b] = nx * ty - ny * tx
+                    out[_HALF * BLOCK + b] = 0.5 * depth
+            w00 = w01 = w02 = w10 = w11 = w12 = w20 = w21 = w22 = 0.0
             for b in range(m):
                 s = first - lo + b
-                branch[s, 0], branch[s, 1] = out[_BX * BLOCK + b], out[_BY * BLOCK + b]
-                normal[s, 0], normal[s, 1] = out[_NX * BLOCK + b], out[_NY * BLOCK + b]
+                fx, fy, fz = out[_FX * BLOCK + b], out[_FY * BLOCK + b], out[_FZ * BLOCK + b]
+                packed[s, 0], packed[s, 1] = fx, fy
                 ft_out[s, 0], ft_out[s, 1] = out[_TX * BLOCK + b], out[_TY * BLOCK + b]
                 if three:
-                    branch[s, 2], normal[s, 2], ft_out[s, 2] = (out[_BZ * BLOCK + b], out[_NZ * BLOCK + b],
-                                                                out[_TZ * BLOCK + b])
-                over_out[s] = out[_OVERLAP * BLOCK + b]
-                fn_out[s] = out[_FN * BLOCK + b]
+                    packed[s, 2] = fz
+                    ft_out[s, 2] = out[_TZ * BLOCK + b]
+                if moments:
+                    if three:
+                        packed[s, mcol], packed[s, mcol + 1] = out[_MX * BLOCK + b], out[_MY * BLOCK + b]
+                        packed[s, mcol + 2] = out[_MZ * BLOCK + b]
+                    else:
+                        packed[s, mcol] = out[_MZ * BLOCK + b]
+                    packed[s, hcol] = out[_HALF * BLOCK + b]
+                if contacts:
+                    branch[s, 0], branch[s, 1] = out[_BX * BLOCK + b], out[_BY * BLOCK + b]
+                    normal[s, 0], normal[s, 1] = out[_NX * BLOCK + b], out[_NY * BLOCK + b]
+                    if three:
+                        branch[s, 2], normal[s, 2] = out[_BZ * BLOCK + b], out[_NZ * BLOCK + b]
+                    over_out[s] = out[_OVERLAP * BLOCK + b]
+                    fn_out[s] = out[_FN * BLOCK + b]
+                if want_virial:
+                    bx, by, bz = out[_BX * BLOCK + b], out[_BY * BLOCK + b], out[_BZ * BLOCK + b]
+                    w00 += fx * bx
+                    w01 += fx * by
+                    w10 += fy * bx
+                    w11 += fy * by
+                    if three:
+                        w02 += fx * bz
+                        w12 += fy * bz
+                        w20 += fz * bx
+                        w21 += fz * by
+                        w22 += fz * bz
+            if want_virial:
+                v = virial[first // BLOCK]
+                if three:
+                    v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8] = w00, w01, w02, w10, w11, w12, w20, w21, w22
+                else:
+                    v[0], v[1], v[2], v[3] = w00, w01, w10, w11
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def zero_slots(branch, normal, fn_out, ft_out, over_out):
-        """Padded slots: zero contacts (an overlap of 0 where the reference pass has 2 R_0:
-        both inactive)."""
+    def zero_slots(branch, normal, fn_out, over_out):
+        """Padded slots of the contact set: zero contacts (an overlap of 0 where the reference
+        pass has 2 R_0: both inactive). Their tangential forces need no writing: they are
+        the history's, zero in padding (every rebuild and every pass keeps them zero), and
+        no particle's row of the slot map names a padded slot before its end."""
         branch[:] = 0.0
         normal[:] = 0.0
         fn_out[:] = 0.0
-        ft_out[:] = 0.0
         over_out[:] = 0.0
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def particle_pass(lo, hi, n_slots, flags, slots, radius, fn_out, normal, ft_out, over_out, force, torque):
+    def particle_pass(lo, hi, n_slots, moments, slots, radius, packed, force, torque):
         """Loop 2 over the particles ``lo ≤ p < hi`` (outputs indexed by p − lo): the sums over
-        each particle's slots, in slot-map order (the same order whatever the split)."""
-        tangential = (flags & FLAG_TANGENTIAL) != 0
-        rotation = (flags & FLAG_ROTATION) != 0
-        d = normal.shape[1]
+        each particle's slots, in slot-map order (the same order whatever the split), of the
+        packed rows of loop 1: one gathered row (a cache line in 3D float64) per slot."""
+        d = force.shape[1]
         a = torque.shape[1]
+        mcol, hcol = d, d + a
         width = slots.shape[1]
         last = n_slots - 1            # always padding (see jaxdem.space.neighbors.slot_map)
         for p in range(lo, hi):
@@ -276,21 +350,19 @@ if HAVE_NUMBA:
                     break
                 on_j = code < 0
                 s = ~code if on_j else code
-                fn = fn_out[s]
-                nx, ny = normal[s, 0], normal[s, 1]
-                nz = normal[s, 2] if d == 3 else 0.0
-                tx, ty = ft_out[s, 0], ft_out[s, 1]
-                tz = ft_out[s, 2] if d == 3 else 0.0
                 sign = -1.0 if on_j else 1.0          # the force on j is the opposite
-                fx += sign * (tx - fn * nx)
-                fy += sign * (ty - fn * ny)
-                fz += sign * (tz - fn * nz)
-                if rotation and tangential:          # (R_p − δ/2) n × F_t at both ends
-                    lever = rp - 0.5 * max(over_out[s], 0.0)
-                    mz += lever * (nx * ty - ny * tx)
+                fx += sign * packed[s, 0]
+                fy += sign * packed[s, 1]
+                if d == 3:
+                    fz += sign * packed[s, 2]
+                if moments:                           # (R_p − δ/2) n × F_t at both ends
+                    lever = rp - packed[s, hcol]
                     if a == 3:
-                        mx += lever * (ny * tz - nz * ty)
-                        my += lever * (nz * tx - nx * tz)
+                        mx += lever * packed[s, mcol]
+                        my += lever * packed[s, mcol + 1]
+                        mz += lever * packed[s, mcol + 2]
+                    else:
+                        mz += lever * packed[s, mcol]
             force[q, 0], force[q, 1] = fx, fy
             if d == 3:
                 force[q, 2] = fz
@@ -301,28 +373,42 @@ if HAVE_NUMBA:
 
     @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def both_passes(flags, chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                    friction, kratio, lin_k, dt, history, slots, branch, normal, fn_out, ft_out, over_out,
-                    force, torque):
+                    friction, kratio, lin_k, dt, history, slots, ft_out, packed, virial, force, torque,
+                    branch, normal, fn_out, over_out):
         """Both loops over ``chunks`` pieces each, run on Numba's threads. The pieces of loop 1
-        share out the real pairs (the head of the list), the padding after them is zeroed apart.
-        ``flags`` must be a compile-time constant: each feature set is its own compiled loop."""
+        share out the real pairs (the head of the list) in whole blocks, so the virial's
+        block sums, added up in block order at the end, do not depend on ``chunks``; with the
+        contact set, piece k also zeroes a k-th of its padding. ``flags`` must be a
+        compile-time constant: each feature set is its own compiled loop."""
         literally(flags)
+        want_virial = (flags & FLAG_VIRIAL) != 0
         n = pos.shape[0]
+        d = pos.shape[1]
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
         n_pad = idx.shape[1] - n_pairs
-        for k in prange(chunks):   # chunk k: a k-th of the pairs and of the padding
+        n_blocks = (n_pairs + BLOCK - 1) // BLOCK
+        blocks = np.zeros((n_blocks if want_virial else 1, d * d), pos.dtype)
+        for k in prange(chunks):   # chunk k: a k-th of the pairs (whole blocks) and of the padding
             _wide_vectors()
-            lo, hi = (k * n_pairs) // chunks, ((k + 1) * n_pairs) // chunks
+            lo = ((k * n_blocks) // chunks) * BLOCK
+            hi = min(((k + 1) * n_blocks) // chunks * BLOCK, n_pairs)
             slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                      friction, kratio, lin_k, dt, history, branch[lo:hi], normal[lo:hi], fn_out[lo:hi],
-                      ft_out[lo:hi], over_out[lo:hi])
-            lo, hi = n_pairs + (k * n_pad) // chunks, n_pairs + ((k + 1) * n_pad) // chunks
-            zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], ft_out[lo:hi], over_out[lo:hi])
-        for k in prange(chunks):   # flags | 0 is no longer a literal: loop 2 compiles once for all feature sets
+                      friction, kratio, lin_k, dt, history, ft_out[lo:hi], packed[lo:hi], blocks,
+                      branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+            if (flags & FLAG_CONTACTS) != 0:
+                lo, hi = n_pairs + (k * n_pad) // chunks, n_pairs + ((k + 1) * n_pad) // chunks
+                zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+        moments = (flags & FLAG_TANGENTIAL) != 0 and (flags & FLAG_ROTATION) != 0
+        for k in prange(chunks):   # loop 2 compiles once for all feature sets
             lo = (k * n) // chunks
             hi = ((k + 1) * n) // chunks
-            particle_pass(lo, hi, idx.shape[1], flags | 0, slots, radius, fn_out, normal, ft_out, over_out, force[lo:hi],
-                          torque[lo:hi])
+            particle_pass(lo, hi, idx.shape[1], moments, slots, radius, packed, force[lo:hi], torque[lo:hi])
+        for c in range(d * d):
+            virial[c] = 0.0
+        if want_virial:
+            for b in range(n_blocks):
+                for c in range(d * d):
+                    virial[c] += blocks[b, c]
 
     # --- the typed XLA FFI calling convention, read with pointer arithmetic -------------
     # (xla/ffi/api/c_api.h; every field used here is 8 bytes wide on 64-bit platforms)
@@ -352,6 +438,7 @@ if HAVE_NUMBA:
     def _make_handler(real, flags):
         f = real
         FLAGS = flags               # a constant of the compiled handler: selects the specialised loops
+        CONTACTS = (flags & FLAG_CONTACTS) != 0
 
         @njit(inline="always")
         def _metadata(frame):
@@ -371,10 +458,18 @@ if HAVE_NUMBA:
             if _metadata(frame):
                 return _pointer(0)
             a = _words(frame[_ARGS], 17)
-            r = _words(frame[_RETS], 7)
+            r = _words(frame[_RETS], 9 if CONTACTS else 5)
             dims = carray(_data(a, 0), (8,), dtype=np.int32)
             n, d, na, ns, w, n_sp2, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[7]   # dims[6]: FLAGS
             scalars = carray(_data(a, 14), (2,), dtype=f)
+            pw = 4 if d == 2 else 8
+            packed = carray(_data(r, 3), (ns, pw), dtype=f)
+            if CONTACTS:   # the contact set: outputs 5-8; without it, empty views (never touched)
+                branch, normal = carray(_data(r, 5), (ns, d), dtype=f), carray(_data(r, 6), (ns, d), dtype=f)
+                fn, overlap = carray(_data(r, 7), (ns,), dtype=f), carray(_data(r, 8), (ns,), dtype=f)
+            else:
+                branch, normal = carray(_data(r, 3), (0, d), dtype=f), carray(_data(r, 3), (0, d), dtype=f)
+                fn, overlap = carray(_data(r, 3), (0,), dtype=f), carray(_data(r, 3), (0,), dtype=f)
             both_passes(FLAGS, chunks, carray(_data(a, 1), (2, ns), dtype=np.int32), carray(_data(a, 2), (n, d), dtype=f),
                         carray(_data(a, 3), (n, d), dtype=f), carray(_data(a, 4), (n, na), dtype=f),
                         carray(_data(a, 5), (d, d), dtype=f), carray(_data(a, 6), (d, d), dtype=f),
@@ -383,10 +478,9 @@ if HAVE_NUMBA:
                         carray(_data(a, 11), (n_sp2,), dtype=f), carray(_data(a, 12), (n_sp2,), dtype=f),
                         carray(_data(a, 13), (n_sp2,), dtype=f), scalars[0], scalars[1],
                         carray(_data(a, 15), (ns, d), dtype=f), carray(_data(a, 16), (n, w), dtype=np.int32),
-                        carray(_data(r, 0), (ns, d), dtype=f), carray(_data(r, 1), (ns, d), dtype=f),
-                        carray(_data(r, 2), (ns,), dtype=f), carray(_data(r, 3), (ns, d), dtype=f),
-                        carray(_data(r, 4), (ns,), dtype=f), carray(_data(r, 5), (n, d), dtype=f),
-                        carray(_data(r, 6), (n, na), dtype=f))
+                        carray(_data(r, 0), (ns, d), dtype=f), packed, carray(_data(r, 4), (d * d,), dtype=f),
+                        carray(_data(r, 1), (n, d), dtype=f), carray(_data(r, 2), (n, na), dtype=f),
+                        branch, normal, fn, overlap)
             return _pointer(0)
 
         return handler
@@ -426,11 +520,13 @@ def flags_of(features) -> int:
 CHUNKS_PER_THREAD = 4
 
 
-def fused_pair_sums(features, params, state):
+def fused_pair_sums(features, params, state, contact_set: bool = True, virial: bool = False):
     """Contacts of every slot of the list and their sums onto particles, in one FFI call.
 
-    Returns what :func:`jaxdem.engine.forces._pair_sums` returns for the whole list:
-    ``(ContactSet, force (n, dim), torque, new history (capacity, dim))``.
+    Returns what :func:`jaxdem.engine.forces._reference_sums` returns for the whole list:
+    ``(ContactSet or None, virial (dim, dim) or None, force (n, dim), torque, new history
+    (capacity, dim))``. Without ``contact_set`` the per-slot contact set is not written
+    (what a time step runs); ``virial`` adds Σ f ⊗ l over the contacts.
     """
     n, dim = state.position.shape
     dtype = state.position.dtype
@@ -440,26 +536,34 @@ def fused_pair_sums(features, params, state):
     a = 1 if dim == 2 else 3
     pt = params.pairs
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
-    flags = flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
+    flags = (flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
+             | (FLAG_CONTACTS if contact_set else 0) | (FLAG_VIRIAL if virial else 0))
     dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags, chunks], np.int32)
     flat = lambda t: jnp.asarray(t, dtype).reshape(-1)
     scalars = jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)])
     sd = jax.ShapeDtypeStruct
-    out_types = (sd((capacity, dim), dtype), sd((capacity, dim), dtype), sd((capacity,), dtype),
-                 sd((capacity, dim), dtype), sd((capacity,), dtype), sd((n, dim), dtype), sd((n, a), dtype))
-    # the new tangential forces overwrite the history operand (15 → output 3): each slot reads its
+    out_types = [sd((capacity, dim), dtype), sd((n, dim), dtype), sd((n, a), dtype),
+                 sd((capacity, packed_width(dim)), dtype), sd((dim * dim,), dtype)]
+    if contact_set:
+        out_types += [sd((capacity, dim), dtype), sd((capacity, dim), dtype), sd((capacity,), dtype),
+                      sd((capacity,), dtype)]
+    # the new tangential forces overwrite the history operand (15 → output 0): each slot reads its
     # own history before writing it, and the step consumes only the new one, so XLA neither
     # allocates a fresh buffer nor copies it back into the loop carry (≈ 85 µs a step at 8,000)
-    call = jax.ffi.ffi_call(_target(dtype, flags), out_types, vmap_method="sequential", input_output_aliases={15: 3})
-    branch, normal, fn, ft, overlap, force, torque = call(
+    call = jax.ffi.ffi_call(_target(dtype, flags), tuple(out_types), vmap_method="sequential",
+                            input_output_aliases={15: 0})
+    ft, force, torque, _, w, *contact = call(
         jnp.asarray(dims), idx.astype(jnp.int32), state.position, state.velocity,
         state.angular_velocity.reshape(n, a).astype(dtype), state.box.astype(dtype),
         state.strain_rate.astype(dtype), params.radius.astype(dtype), params.mass.astype(dtype),
         params.species.astype(jnp.int32), flat(pt.effective_young), flat(pt.damping), flat(pt.friction),
         flat(pt.stiffness_ratio), scalars, state.pair_history.astype(dtype), slots.astype(jnp.int32))
-    valid = idx[0] < n
-    i, j = jnp.where(valid, idx[0], n), jnp.where(valid, idx[1], n)
-    mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
-    pairs = ContactSet(i=i, j=j, active=valid & (overlap > 0), branch=branch, normal=normal,
-                       normal_force=fn, tangential_force=ft, friction=mu)
-    return pairs, force, torque.reshape(state.angular_velocity.shape), ft
+    pairs = None
+    if contact_set:
+        branch, normal, fn, overlap = contact
+        valid = idx[0] < n
+        i, j = jnp.where(valid, idx[0], n), jnp.where(valid, idx[1], n)
+        mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
+        pairs = ContactSet(i=i, j=j, active=valid & (overlap > 0), branch=branch, normal=normal,
+                           normal_force=fn, tangential_force=ft, friction=mu)
+    return pairs, (w.reshape(dim, dim) if virial else None), force, torque.reshape(state.angular_velocity.shape), ft

@@ -24,7 +24,7 @@ def kinetic_energy(params: Params, state: State):
 
 def measure(features: Features, space, params: Params, state: State) -> dict:
     """One row of ``/history``."""
-    c = evaluate(features, space, params, state)
+    c = evaluate(features, space, params, state, virial=features.periodic)
     pairs = c.pairs
     n = params.radius.shape[0]
     force = c.force + (params.mass[:, None] * params.gravity if features.gravity else 0.0)

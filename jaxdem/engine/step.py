@@ -16,7 +16,6 @@ from jax import lax
 from jaxdem.engine.forces import evaluate
 from jaxdem.engine.servo import servo_strain_rate
 from jaxdem.engine.state import Features, Params, State
-from jaxdem.measure.contacts import love_stress
 from jaxdem.measure.conventions import to_compression_positive
 from jaxdem.physics.integrate import centred_difference_velocity, local_damping_force
 from jaxdem.space.cell import small_det
@@ -30,8 +29,11 @@ def stress_volume(features: Features, params: Params, box):
 
 
 def cell_stress(features: Features, params: Params, state: State, contacts):
-    """Compression-positive Love stress of the sphere–sphere contacts (Pa)."""
-    return to_compression_positive(love_stress(contacts.pairs, stress_volume(features, params, state.box)))
+    """Compression-positive Love stress of the sphere–sphere contacts (Pa), from the virial
+    of an evaluation made with ``virial=True``."""
+    if contacts.virial is None:
+        raise ValueError("cell_stress needs the contact virial: evaluate(..., virial=True)")
+    return to_compression_positive(contacts.virial / stress_volume(features, params, state.box))
 
 
 def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: float):
@@ -45,7 +47,8 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
     """
 
     def step(params: Params, state: State) -> State:
-        c = evaluate(features, space, params, state)
+        # the sums only (no per-slot contact set), and the virial where the servo needs the stress
+        c = evaluate(features, space, params, state, contact_set=False, virial=features.deforming)
         force, torque = c.force, c.torque
         if features.gravity:
             force = force + params.mass[:, None] * params.gravity

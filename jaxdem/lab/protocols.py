@@ -161,7 +161,7 @@ class Protocol:
         self.iso_stress = None
         self.steps = 0
         features, space = self.scene.features, self.scene.space
-        self._evaluate = jax.jit(lambda p, st: evaluate(features, space, p, st))
+        self._evaluate = jax.jit(lambda p, st: evaluate(features, space, p, st, virial=True))
 
     @property
     def wall_time_s(self) -> float:

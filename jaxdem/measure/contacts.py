@@ -57,6 +57,7 @@ from jaxdem.physics.vector import outer_sum
 __all__ = [
     "ContactSet",
     "love_stress",
+    "contact_virial",
     "symmetric_part",
     "contact_counts",
     "coordination_number",
@@ -176,10 +177,15 @@ def love_stress(c: ContactSet, volume):
     Returns:
       ``(d, d)`` stress [Pa], tension positive, ``sigma[a, b] = sum f_a l_b / V``.
     """
-    w = _mask(c)
+    return contact_virial(c) / volume
+
+
+def contact_virial(c: ContactSet):
+    r"""The contact sum of Love's formula, :math:`\sum_c f^c \otimes l^c` (N m), ``(d, d)``:
+    :func:`love_stress` times the volume (the same signs)."""
     force_on_i = -c.normal_force[:, None] * c.normal + c.tangential_force
-    force_on_i = force_on_i * w[:, None]
-    return outer_sum(force_on_i, c.branch) / volume
+    force_on_i = force_on_i * _mask(c)[:, None]
+    return outer_sum(force_on_i, c.branch)
 
 
 # --------------------------------------------------------------------------

@@ -24,11 +24,15 @@ def safe_norm(v, axis: int = -1, keepdims: bool = False):
 def matvec(m, v):
     """m v for every row of ``v`` (``(..., d)``) and a small ``(d, d)`` matrix ``m``.
 
-    Written as a broadcast multiply and a sum over d, which XLA fuses into the
-    surrounding elementwise work; a ``dot`` with an inner dimension of 2 or 3 is a
-    separate, slow library call on the CPU (measured: 10× the cost of the fusion).
+    Written out as d column terms, v_0 m_{:,0} + v_1 m_{:,1} + …: elementwise work that
+    XLA fuses with its neighbours. A ``dot`` with an inner dimension of 2 or 3 is a
+    separate, slow library call on the CPU (10× the cost of the fusion), and a broadcast
+    multiply summed over d becomes a reduction, which XLA:CPU runs as a scalar loop.
     """
-    return jnp.sum(v[..., None, :] * m, axis=-1)
+    out = v[..., 0:1] * m[:, 0]
+    for k in range(1, v.shape[-1]):
+        out = out + v[..., k:k + 1] * m[:, k]
+    return out
 
 
 def outer_sum(a, b):
