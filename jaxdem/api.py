@@ -270,10 +270,8 @@ def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict,
         data = read_checkpoint(resume)
         check_resume_config(data["config"], cfg, resume)
         snap = load_checkpoint(resume, scene, data)
-    on_checkpoint = None
-    if checkpoint_path is not None:
-        def on_checkpoint(s):
-            save_checkpoint(checkpoint_path, s, config_text)
+    on_checkpoint = None if checkpoint_path is None else (
+        lambda s: save_checkpoint(checkpoint_path, s, config_text))
 
     base = {"experiment": "explicit", "dim": cfg["dim"], "n_particles": scene.n, "precision": cfg["precision"],
             "dt_s": dt, "critical_dt_s": crit, "ke_limit_j": ke_limit, "energy_budget_j": budget["total"],

@@ -191,7 +191,7 @@ def sliding(request):
 
 @pytest.mark.parametrize("k", [0, 1], ids=["mu0.2", "mu0.5"])
 def test_sliding_block_stops_after_v0_squared_over_2_mu_g(sliding, k):
-    mu, v0, t_hat, w_hat = sliding["mus"][k], sliding["v0"], sliding["t_hat"], sliding["w_hat"]
+    mu, v0, t_hat = sliding["mus"][k], sliding["v0"], sliding["t_hat"]
     x = sliding["rec"]["position"][k, :, 0]
     v = sliding["rec"]["velocity"][k, :, 0]
     distance = (x[-1] - sliding["x0"]) @ t_hat

@@ -238,7 +238,7 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
     small at 250), and every record's active contacts (history 'contacts') equal the
     all-pairs count."""
     sc, r = cell_scene
-    dim, n, phi0, phi1, schedule, steps, every = 2, sc.n, CELL_SCENE["phi0"], 0.85, 1000, 450, 50
+    dim, phi0, phi1, schedule, steps, every = 2, CELL_SCENE["phi0"], 0.85, 1000, 450, 50
     rate = np.log((phi0 / phi1) ** (1 / dim)) / (schedule * float(sc.params.dt))
     sc = replace(sc, params=sc.params.set(control=strain_rate_control(dim, rate, sc.dtype)))
     calls = []

@@ -435,12 +435,9 @@ def run_lab(cfg: dict, *, checkpoint_path=None, resume=None):
     # no energy source but the quasi-static deformation of the cell: the budget of the sample at the start
     budget = energy_budget(cfg, scene, 0)
     ke_limit = default_ke_limit(cfg, budget)
-    on_checkpoint = None
-    if checkpoint_path is not None:
-        config_text = dump_toml(cfg)
-
-        def on_checkpoint(snap):
-            save_checkpoint(checkpoint_path, snap, config_text)
+    config_text = dump_toml(cfg) if checkpoint_path is not None else None
+    on_checkpoint = None if checkpoint_path is None else (
+        lambda snap: save_checkpoint(checkpoint_path, snap, config_text))
 
     proto = Protocol(cfg, scene, ke_limit=ke_limit, checkpoint_every=cfg["run"]["checkpoint_every"],
                      on_checkpoint=on_checkpoint)
