@@ -139,6 +139,31 @@ def test_fused_step_sums_match_reference(case, virial):
         assert got.virial is None
 
 
+def test_fused_results_do_not_depend_on_the_thread_count():
+    """The loops are cut into pieces per thread, but every sum is taken in one fixed order
+    (particle sums in slot-map order, the virial over whole blocks of slots in block order):
+    one thread and two give the same bits."""
+    import numba
+    sc, st = _scene(dim=3, deforming=True, n=1500)
+    f = sc.with_features(fused_pairs=True).features
+    capacity = st.neighbors.idx.shape[1]
+    cuts = [max(1, min(k * fused.CHUNKS_PER_THREAD, capacity // 512)) for k in (1, 2)]
+    assert cuts[0] != cuts[1], cuts            # the two runs cut the loops into different pieces
+    threads = numba.get_num_threads()
+    out = []
+    try:
+        for k in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(k)
+            ev = jax.jit(lambda p, s: evaluate(f, sc.space, p, s, contact_set=False, virial=True))  # traced anew
+            out.append(ev(sc.params, st))
+    finally:
+        numba.set_num_threads(threads)
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one Numba thread only")
+    for name in ("force", "torque", "pair_history", "virial"):
+        np.testing.assert_array_equal(np.asarray(getattr(out[0], name)), np.asarray(getattr(out[1], name)), name)
+
+
 def test_fused_gradients_match_reference():
     """d(kinetic energy after 30 steps)/d(friction, dt) through the fused and the reference pass."""
     sc, st = _scene(dim=3, restitution=0.8, n=80)
