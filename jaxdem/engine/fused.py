@@ -91,11 +91,15 @@ BLOCK = 64
 _SCRATCH = 18 * BLOCK
 
 
+#: Columns of a slot's row of the packed sums buffer by dimension (index 2 or 3), which loop 1
+#: writes and loop 2 reads: f (dim), n × F_t (1 or 3), δ/2, padded to 4 doubles in 2D and 8
+#: (a cache line in float64) in 3D, so each particle's gather of a slot touches one line.
+_PACKED_WIDTH = (0, 0, 4, 8)
+
+
 def packed_width(dim: int) -> int:
-    """Columns of a slot's row of the packed sums buffer, which loop 1 writes and loop 2
-    reads: f (dim), n × F_t (1 or 3), δ/2, padded to 4 doubles in 2D and 8 (a cache
-    line in float64) in 3D, so each particle's gather of a slot touches one line."""
-    return 4 if dim == 2 else 8
+    """Columns of a slot's row of the packed sums buffer (see :data:`_PACKED_WIDTH`)."""
+    return _PACKED_WIDTH[dim]
 
 _TARGET = "jaxdem_fused_pairs_{}_{}"
 
@@ -462,8 +466,7 @@ if HAVE_NUMBA:
             dims = carray(_data(a, 0), (8,), dtype=np.int32)
             n, d, na, ns, w, n_sp2, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[7]   # dims[6]: FLAGS
             scalars = carray(_data(a, 14), (2,), dtype=f)
-            pw = 4 if d == 2 else 8
-            packed = carray(_data(r, 3), (ns, pw), dtype=f)
+            packed = carray(_data(r, 3), (ns, _PACKED_WIDTH[d]), dtype=f)
             if CONTACTS:   # the contact set: outputs 5-8; without it, empty views (never touched)
                 branch, normal = carray(_data(r, 5), (ns, d), dtype=f), carray(_data(r, 6), (ns, d), dtype=f)
                 fn, overlap = carray(_data(r, 7), (ns,), dtype=f), carray(_data(r, 8), (ns,), dtype=f)
