@@ -1,0 +1,697 @@
+"""The tables of README.md and docs/*.md, printed from the committed result files.
+
+Every table of measured numbers in the README and in docs/ is a block printed by this
+script from ``experiments/results/`` (HDF5 summaries, JSON, JSONL, the pair-time lines),
+never typed by hand:
+
+    .venv/bin/python experiments/docs_tables.py             # every block, with the file it belongs to
+    .venv/bin/python experiments/docs_tables.py lab_table_2d perf_peers   # some blocks
+    .venv/bin/python experiments/docs_tables.py --list      # block names and files
+
+After a rerun of an experiment, paste the printed block (its first line is an HTML comment
+naming the block) over the old one. ``tests/test_docs.py`` checks that each block appears
+unchanged in its file and, independently of the formatting, that every number of the
+Table I/II rows equals the HDF5 summary's value rounded as printed.
+
+No simulation runs here and nothing imports JAX: only h5py, json and the standard library.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import tomllib
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+RES = "experiments/results"  # as cited from the repository root
+
+# Table I (2D) and Table II (3D) of the reference paper (the same numbers as reproduce_tables.PAPER).
+PAPER = {
+    "biaxial_2d_dense": {"isotropic_stress_pa": 550e3, "initial_void_ratio": 0.197, "initial_coordination_number": 3.774},
+    "biaxial_2d_loose": {"isotropic_stress_pa": 535e3, "initial_void_ratio": 0.25, "initial_coordination_number": 3.162},
+    "triaxial_3d_dense": {"isotropic_stress_pa": 76e3, "initial_void_ratio": 0.64, "initial_coordination_number": 5.05},
+    "triaxial_3d_loose": {"isotropic_stress_pa": 70e3, "initial_void_ratio": 0.73, "initial_coordination_number": 4.25},
+}
+LAB = list(PAPER)
+LABEL = {
+    "biaxial_2d_dense": ("Table I, dense", "2D biaxial test, 1000 discs (paper §3)"),
+    "biaxial_2d_loose": ("Table I, loose", "2D biaxial test, 1000 discs (paper §3)"),
+    "triaxial_3d_dense": ("Table II, dense", "3D triaxial test, 1000 spheres (paper §4)"),
+    "triaxial_3d_loose": ("Table II, loose", "3D triaxial test, 1000 spheres (paper §4)"),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# reading the result files
+
+def summary(name: str) -> dict:
+    """The ``summary`` attribute (JSON) of experiments/results/<name>.h5."""
+    with h5py.File(RESULTS / f"{name}.h5", "r") as f:
+        s = f.attrs["summary"]
+    return json.loads(s.decode() if isinstance(s, bytes) else s)
+
+
+def config(name: str) -> dict:
+    """The resolved TOML config stored with experiments/results/<name>.h5."""
+    with h5py.File(RESULTS / f"{name}.h5", "r") as f:
+        c = f.attrs["config"]
+    return tomllib.loads(c.decode() if isinstance(c, bytes) else c)
+
+
+def history(name: str, *keys: str) -> dict:
+    with h5py.File(RESULTS / f"{name}.h5", "r") as f:
+        return {k: f["history"][k][()] for k in keys}
+
+
+def load_json(name: str) -> dict:
+    return json.loads((RESULTS / name).read_text())
+
+
+def pair_times() -> dict:
+    """{'biaxial_2d_dense + biaxial_2d_loose': (date, seconds), ...} from pair_times.md."""
+    out = {}
+    pat = re.compile(r"Wall time of the pair (\S+ \+ \S+) \(.*?, (\d{4}-\d\d-\d\d \d\d:\d\d)\): (\d+) s\.")
+    for line in (RESULTS / "pair_times.md").read_text().splitlines():
+        m = pat.match(line.strip())
+        if m:
+            out[m.group(1)] = (m.group(2), int(m.group(3)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# formatting
+
+def fmt(value: float, decimals: int) -> str:
+    return f"{value:.{decimals}f}"
+
+
+_SUP = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def sci(x: float, digits: int = 2) -> str:
+    """1.23 × 10⁷"""
+    if x == 0:
+        return "0"
+    e = int(math.floor(math.log10(abs(x))))
+    m = x / 10 ** e
+    if round(m, digits) >= 10:
+        m, e = m / 10, e + 1
+    return f"{m:.{digits}f} × 10{str(e).translate(_SUP)}"
+
+
+def date_of(text: str) -> str:
+    """'2026-12-15T03:35:29+00:00' -> '2026-12-15 03:35'"""
+    return text.replace("T", " ")[:16]
+
+
+def marker(name: str) -> str:
+    return f"<!-- experiments/docs_tables.py {name} -->"
+
+
+def table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def span(values, decimals: int) -> str:
+    """'a–b', or 'a' when both ends print the same."""
+    lo, hi = fmt(min(values), decimals), fmt(max(values), decimals)
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def ms(x: float) -> str:
+    return f"{x:,.0f}" if x >= 100 else f"{x:.3g}"
+
+
+def versions_line(v: dict) -> str:
+    return (f"jaxdem {v['jaxdem']}, jax {v['jax']}, jax-md {v['jax_md']}, Python {v['python']}, "
+            f"{v['machine']} {v['device']}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables I and II. The numbers of a row, as (what, value, decimals): the formatting below and
+# tests/test_docs.py both use these lists; the values come from the HDF5 summary (and PAPER).
+
+def lab_row_values(name: str, s: dict) -> list[tuple[str, float, int]]:
+    """The numbers of a full Table I/II row (docs/laboratory.md), in the order printed."""
+    p = PAPER[name]
+    return [
+        ("isotropic stress (kPa)", s["isotropic_stress_pa"] / 1e3, 1),
+        ("paper isotropic stress (kPa)", p["isotropic_stress_pa"] / 1e3, 0),
+        ("e0", s["initial_void_ratio"], 3),
+        ("paper e0", p["initial_void_ratio"], 3),
+        ("Z", s["initial_coordination_number"], 3),
+        ("paper Z", p["initial_coordination_number"], 3),
+        ("Z without rattlers", s["initial_coordination_number_no_rattlers"], 3),
+        ("peak friction angle (deg)", s["peak_friction_angle_deg"], 1),
+        ("residual friction angle (deg)", s["residual_friction_angle_deg"], 1),
+        ("axial strain at peak", s["axial_strain_at_peak"], 3),
+        ("final void ratio", s["final_void_ratio"], 3),
+        ("max unbalanced-force index in shear", s["max_unbalanced_force_index"], 3),
+        ("wall time (s)", s["wall_time_s"], 0),
+    ]
+
+
+LAB_HEADER = ["test", "isotropic stress (kPa) ours / paper", "e0 ours / paper", "Z ours / paper (no rattlers)",
+              "peak φ (°)", "residual φ (°)", "ε1 at peak", "final e", "max UFI (shear)", "wall time (s)"]
+
+
+def lab_row(name: str, s: dict) -> str:
+    v = [fmt(x, d) for _, x, d in lab_row_values(name, s)]
+    cells = [name, f"{v[0]} / {v[1]}", f"{v[2]} / {v[3]}", f"{v[4]} / {v[5]} ({v[6]})", *v[7:]]
+    return "| " + " | ".join(cells) + " |"
+
+
+def overview_values(name: str, s: dict) -> tuple[list[tuple[str, float, int]], list[tuple[str, float, int]]]:
+    """The numbers of a README results row: (ours, paper), in the order printed."""
+    p = PAPER[name]
+    ours = [("e0", s["initial_void_ratio"], 3), ("Z", s["initial_coordination_number"], 3),
+            ("isotropic stress (kPa)", s["isotropic_stress_pa"] / 1e3, 1),
+            ("peak friction angle (deg)", s["peak_friction_angle_deg"], 1),
+            ("residual friction angle (deg)", s["residual_friction_angle_deg"], 1)]
+    paper = [("paper e0", p["initial_void_ratio"], 3), ("paper Z", p["initial_coordination_number"], 3),
+             ("paper isotropic stress (kPa)", p["isotropic_stress_pa"] / 1e3, 0)]
+    return ours, paper
+
+
+def overview_lab_row(name: str, s: dict) -> list[str]:
+    ours, paper = overview_values(name, s)
+    o = [fmt(x, d) for _, x, d in ours]
+    q = [fmt(x, d) for _, x, d in paper]
+    label, what = LABEL[name]
+    return [label, f"{what}: prepared state, then shear",
+            f"e₀ {o[0]}, Z {o[1]}, σ₀ {o[2]} kPa; peak φ {o[3]}°, residual φ {o[4]}°",
+            f"e₀ {q[0]}, Z {q[1]}, σ₀ {q[2]} kPa", f"`jaxdem run configs/{name}.toml`",
+            f"[curves]({RES}/{name}_curves.png)"]
+
+
+# ---------------------------------------------------------------------------------------------
+# README
+
+def readme_results() -> str:
+    acc = load_json("accuracy.json")
+    pts = {(p["precision"], p["dt_factor"]): p for p in acc["part_a"]["points"]}
+    worst = {f: max(abs(pts[("float64", f)][k]) for k in ("err_contact_time", "err_peak_overlap", "err_peak_force",
+                                                            "err_restitution_e1", "err_restitution_e05", "err_dv_t"))
+             for f in (0.1, 0.2)}
+    lat = load_json("peers_jaxdem_liggghts_lammps_yade.json")
+    ran = load_json("peers_random_jaxdem_liggghts_lammps_yade.json")
+    rate = lambda d, code: next(r for r in d["rows"] if r["code"] == code)["particle_steps_per_s"]
+    rows = [["quickstart", "a 300-disc version of the Table I dense test",
+             "its summary JSON, printed on stdout (not a committed result)", "—",
+             "`jaxdem run configs/quickstart.toml`", "—"]]
+    rows += [overview_lab_row(n, summary(n)) for n in LAB]
+    rows.append(["analytic impacts", "Hertz normal impact, restitution, Mindlin/Coulomb oblique impact against "
+                 "their closed forms",
+                 f"worst relative error {100 * worst[0.1]:.2f} % at `dt_factor` 0.1, {100 * worst[0.2]:.1f} % at "
+                 "the explicit-scene default 0.2", "analytic solution",
+                 "`.venv/bin/python experiments/bench_accuracy.py`", f"[error vs cost]({RES}/accuracy.png)"])
+    rows.append(["speed against peers", f"8,000 Hertz–Mindlin spheres, 2 cores, float64; particle-steps/s, "
+                 f"median of {lat['meta']['rounds']} rounds (lattice / random packing)",
+                 f"{sci(rate(lat, 'jaxdem'))} / {sci(rate(ran, 'jaxdem'))}",
+                 f"LIGGGHTS {sci(rate(lat, 'liggghts'))} / {sci(rate(ran, 'liggghts'))}, "
+                 f"LAMMPS {sci(rate(lat, 'lammps'))} / {sci(rate(ran, 'lammps'))}, "
+                 f"YADE {sci(rate(lat, 'yade'))} / {sci(rate(ran, 'yade'))}",
+                 "`.venv/bin/python experiments/bench_peers.py --rounds 2 --only jaxdem liggghts lammps yade` "
+                 "(and `--scene random`)", f"[peers]({RES}/peers_jaxdem_liggghts_lammps_yade.png)"])
+    return table(["experiment", "what it reproduces", "ours", "paper / analytic / peers", "command", "figure"], rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# docs/laboratory.md
+
+def _lab_table(names) -> str:
+    return "\n".join(["| " + " | ".join(LAB_HEADER) + " |", "|" + "---|" * len(LAB_HEADER)]
+                     + [lab_row(n, summary(n)) for n in names])
+
+
+def lab_table_2d() -> str:
+    return _lab_table(LAB[:2])
+
+
+def lab_table_3d() -> str:
+    return _lab_table(LAB[2:])
+
+
+def _shear_index(s: dict) -> int:
+    return next(st["index"] for st in s["stages"] if st["kind"] == "shear")
+
+
+def lab_after_shear() -> str:
+    rows = []
+    for n in LAB:
+        s = summary(n)
+        h = history(n, "stage", "sliding_ratio")
+        sr = h["sliding_ratio"][h["stage"] == _shear_index(s)]
+        tail = sr[int(0.8 * len(sr)):]
+        rows.append([n, fmt(s["final_axial_strain"], 3), f"{100 * s['final_volumetric_strain']:+.1f}",
+                     fmt(s["final_void_ratio"], 3), fmt(s["final_coordination_number"], 2),
+                     f"{sr[0]:.3f}", f"{sr.mean():.3f}", f"{tail.mean():.3f}"])
+    return table(["test", "final ε1", "final ε_v (%)", "final e", "final Z",
+                  "sliding ratio: first shear record", "mean over shear", "mean over the last 20 %"], rows)
+
+
+def _target(st: dict) -> str:
+    if st["kind"] == "compaction":
+        if "target_stress" in st:
+            return f"servo to σ = {st['target_stress'] / 1e3:g} kPa"
+        return f"shrink to e = {st['target_void_ratio']:g}"
+    if st["kind"] == "equilibrate":
+        return f"until UFI < {st.get('unbalanced_force_tol', 0):g}"
+    if st["kind"] == "shear":
+        return f"to ε1 = {st['axial_strain']:g} along axis {st.get('axis', 0)}, lateral stress held"
+    if st["kind"] == "unload":
+        return "back to the isotropic state"
+    return ""
+
+
+def lab_protocol(name: str) -> str:
+    c, s = config(name), summary(name)
+    rows = []
+    friction = c["materials"][c["sample"]["material"]]["friction"]
+    for st, done in zip(c["stages"], s["stages"]):
+        friction = st.get("friction", friction)
+        rate = st.get("strain_rate")
+        rows.append([str(done["index"] + 1), st["kind"], f"{friction:g}", "—" if rate is None else f"{rate:g}",
+                     _target(st), f"{done['steps']:,}", f"{done['wall_time_s']:.1f}",
+                     f"{done['final_void_ratio']:.4f}", "yes" if done["reached"] else "**no**"])
+    return table(["stage", "kind", "friction", "strain rate (1/s)", "goal", "steps", "wall (s)", "e at the end",
+                  "reached"], rows)
+
+
+def lab_protocol_biaxial_2d_dense() -> str:
+    return lab_protocol("biaxial_2d_dense")
+
+
+def lab_protocol_biaxial_2d_loose() -> str:
+    return lab_protocol("biaxial_2d_loose")
+
+
+def lab_protocol_triaxial_3d_dense() -> str:
+    return lab_protocol("triaxial_3d_dense")
+
+
+def lab_protocol_triaxial_3d_loose() -> str:
+    return lab_protocol("triaxial_3d_loose")
+
+
+def _inertial_number(c: dict, s: dict) -> tuple[float, float]:
+    """Shear rate and I = rate d sqrt(rho / p), d the number-mean diameter, p the isotropic stress."""
+    shear = next(st for st in c["stages"] if st["kind"] == "shear")
+    d = float(np.dot(c["sample"]["diameters"], c["sample"]["number_fractions"]))
+    rho = c["materials"][c["sample"]["material"]]["density"]
+    return shear["strain_rate"], shear["strain_rate"] * d * math.sqrt(rho / s["isotropic_stress_pa"])
+
+
+def lab_quasi_static() -> str:
+    rows = []
+    for n in [LAB[0], LAB[0] + "_half_rate", LAB[1], LAB[2], LAB[2] + "_half_rate", LAB[3]]:
+        s, c = summary(n), config(n)
+        rate, inertial = _inertial_number(c, s)
+        rows.append([n, f"{rate:g}", sci(inertial, 1), f"{100 * s['mean_unbalanced_force_index']:.2f}",
+                     f"{100 * s['max_unbalanced_force_index']:.2f}", f"{100 * s['lateral_stress_mean_deviation']:.2f}",
+                     f"{s['peak_friction_angle_deg']:.2f}", f"{s['residual_friction_angle_deg']:.2f}"])
+    return table(["test", "shear rate (1/s)", "inertial number I", "mean UFI in shear (%)", "max UFI in shear (%)",
+                  "lateral stress off target, mean (%)", "peak φ (°)", "residual φ (°)"], rows)
+
+
+def lab_half_rate() -> str:
+    lines = []
+    for n in (LAB[0], LAB[2]):
+        full, half = summary(n), summary(n + "_half_rate")
+        d = half["peak_friction_angle_deg"] - full["peak_friction_angle_deg"]
+        r = half["residual_friction_angle_deg"] - full["residual_friction_angle_deg"]
+        lines.append(f"- `{n}` at half the shear rate: peak φ {half['peak_friction_angle_deg']:.2f}° against "
+                     f"{full['peak_friction_angle_deg']:.2f}° ({d:+.2f}°), residual φ "
+                     f"{half['residual_friction_angle_deg']:.2f}° against {full['residual_friction_angle_deg']:.2f}° "
+                     f"({r:+.2f}°).")
+    return "\n".join(lines)
+
+
+def lab_seeds() -> str:
+    d = load_json("prep_seeds.json")
+    rows = []
+    for n in LAB:
+        rs = sorted((r for r in d["rows"] if r["config"] == n), key=lambda r: r["seed"])
+        e = np.array([r["void_ratio"] for r in rs])
+        z = np.array([r["coordination_number"] for r in rs])
+        rows.append([n, ", ".join(str(r["seed"]) for r in rs), ", ".join(f"{x:.4f}" for x in e),
+                     f"{e.mean():.4f} ± {e.std(ddof=1):.4f}", f"{PAPER[n]['initial_void_ratio']:.3f}",
+                     f"{z.min():.2f}–{z.max():.2f}", f"{PAPER[n]['initial_coordination_number']:.3f}"])
+    m = d["meta"]
+    return (table(["config", "seeds", "e0 per seed", "e0 mean ± sd", "paper e0", "Z range", "paper Z"], rows)
+            + f"\n\nSource: `{RES}/prep_seeds.json` (run {date_of(m['date'])}, {m['machine']}, {m['cpus']} CPUs, "
+              f"Python {m['python']}).")
+
+
+def _probe_rows(path: str) -> list[dict]:
+    return [json.loads(line) for line in (RESULTS / path).read_text().splitlines() if line.strip()]
+
+
+def lab_probes() -> str:
+    out = []
+    for dim, path in ((2, "compaction_friction_probe_2d.jsonl"), (3, "compaction_friction_probe_3d.jsonl")):
+        rows = []
+        for r in sorted(_probe_rows(path), key=lambda r: r["mu"]):
+            stress = r.get("target_stress") or float(np.mean(r["stress"]))
+            rows.append([f"{dim}D", f"{r['mu']:g}", f"{r['e']:.3f}", f"{r['Z']:.2f}", f"{r['Znr']:.2f}",
+                         f"{stress / 1e3:.0f}"])
+        out.append((path, rows))
+    body = table(["cell", "compaction friction μ", "e at the target stress", "Z", "Z without rattlers",
+                  "stress (kPa)"], out[0][1] + out[1][1])
+    return body + f"\n\nSources: `{RES}/{out[0][0]}`, `{RES}/{out[1][0]}` (preparation stages only)."
+
+
+# ---------------------------------------------------------------------------------------------
+# docs/performance.md
+
+def perf_lab() -> str:
+    rows = []
+    for n in [LAB[0], LAB[1], LAB[0] + "_half_rate", LAB[2], LAB[3], LAB[2] + "_half_rate"]:
+        s = summary(n)
+        shear = next(st for st in s["stages"] if st["kind"] == "shear")
+        rows.append([n, f"{s['steps']:,}", f"{s['wall_time_s']:.0f}", f"{s['total_wall_time_s']:.0f}",
+                     f"{shear['wall_time_s']:.1f}", f"{1e3 * shear['wall_time_s'] / shear['steps']:.3f}",
+                     sci(s["particle_steps_per_s"])])
+    v = summary(LAB[0])["versions"]
+    pt = pair_times()
+    lines = [f"- pair {k}: **{sec} s** ({date})" for k, (date, sec) in pt.items()]
+    return (table(["test", "steps", "stages (s)", "run with set-up (s)", "shear stage (s)", "shear ms/step",
+                   "particle-steps/s"], rows)
+            + "\n\nWhole processes, two at a time (one per core), start-up, compiling and figures included "
+              f"(`{RES}/pair_times.md`):\n\n" + "\n".join(lines)
+            + f"\n\nVersions (from the HDF5 summaries): {versions_line(v)}.")
+
+
+def perf_rebuilds() -> str:
+    rows = []
+    for n in LAB:
+        s = summary(n)
+        h = history(n, "stage", "neighbor_rebuilds", "step")
+        cells = [n]
+        for st in s["stages"]:
+            if st["kind"] != "shear":
+                continue
+            m = h["stage"] == st["index"]
+            rebuilds = int(h["neighbor_rebuilds"][m][-1] - h["neighbor_rebuilds"][m][0])
+            steps = int(h["step"][m][-1] - h["step"][m][0])
+            cells += [f"{rebuilds}", f"{steps:,}", f"{steps / max(rebuilds, 1):,.0f}"]
+        total = int(h["neighbor_rebuilds"][-1])
+        cells += [f"{total}", f"{s['steps'] / max(total, 1):,.0f}"]
+        rows.append(cells)
+    return table(["test", "rebuilds in shear", "shear steps recorded", "steps per rebuild in shear",
+                  "rebuilds in the whole test", "steps per rebuild, whole test"], rows)
+
+
+def _throughput_rows(d: dict) -> list[list[str]]:
+    rows = []
+    for r in d["rows"]:
+        rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], f"{r['compile_s']:.1f}", f"{r['ms_per_step']:.3g}",
+                     f"{r['particle_steps_per_s'] / 1e6:.2f}", f"{r['contact_steps_per_s'] / 1e6:.2f}",
+                     f"{ms(r['rebuild_ms'])} ({r['rebuild_ms'] / r['ms_per_step']:.0f})", f"{r['peak_rss_mb']:,.0f}"])
+    return rows
+
+
+THROUGHPUT_HEADER = ["dim", "N", "precision", "compile (s)", "ms/step", "M particle-steps/s", "M contact-steps/s",
+                     "one rebuild, ms (steps)", "peak RSS (MB)"]
+
+
+def _throughput_source(path: str, d: dict) -> str:
+    m = d["meta"]
+    return (f"`{RES}/{path}` ({date_of(m['date'])}, {m['machine']}, {m['cpus']} CPUs, Python {m['python']}, "
+            f"jax {m['jax']}, {m['device']})")
+
+
+def perf_throughput() -> str:
+    a, b = load_json("throughput_fused.json"), load_json("throughput_fused_1e6.json")
+    rows = _throughput_rows(a) + _throughput_rows(b)
+    rows.sort(key=lambda r: (r[0], int(r[1].replace(",", "")), r[2] != "float64"))
+    return (table(THROUGHPUT_HEADER, rows) + "\n\nSources: " + _throughput_source("throughput_fused.json", a)
+            + "; N = 10⁶: " + _throughput_source("throughput_fused_1e6.json", b) + ".")
+
+
+def perf_throughput_xla() -> str:
+    d = load_json("throughput.json")
+    return table(THROUGHPUT_HEADER, _throughput_rows(d)) + "\n\nSource: " + _throughput_source("throughput.json", d) + "."
+
+
+def perf_features() -> str:
+    d = load_json("features.json")
+    by = {(r["dim"], r["case"]): r for r in d["rows"]}
+    cases = [r["case"] for r in d["rows"] if r["dim"] == 3]
+    rows = []
+    for c in cases:
+        cells = [c]
+        for dim in (3, 2):
+            r = by[(dim, c)]
+            if not r.get("implemented", True):
+                cells += ["not implemented", "—"]
+                continue
+            rel = r["relative_to_baseline"] - 1
+            cells += [f"{r['ms_per_step']:.3f}", "—" if c == "baseline" else f"{100 * rel:+.0f} %"]
+        rows.append(cells)
+    m = d["meta"]
+    n3 = next(r["n"] for r in d["rows"] if r["dim"] == 3)
+    n2 = next(r["n"] for r in d["rows"] if r["dim"] == 2)
+    git = m["git"]["commit"][:7] + (" with uncommitted changes" if m["git"]["dirty"] else "")
+    return (table(["case", f"3D, {n3:,} spheres: ms/step", "vs baseline", f"2D, {n2:,} discs: ms/step",
+                   "vs baseline"], rows)
+            + f"\n\nSource: `{RES}/features.json` ({date_of(m['date'])}, commit {git}, {m['machine']}, "
+              f"{m['cpus']} CPUs, {versions_line(m['versions'])}; median of {m['repeats']} interleaved repeats of "
+              f"{m['steps_per_call']} steps, load average {m['load_average_start'][0]:.2f} → "
+              f"{m['load_average_end'][0]:.2f}).")
+
+
+PEER_FILES = [("lattice", "peers_jaxdem_liggghts_lammps_yade.json"),
+              ("random", "peers_random_jaxdem_liggghts_lammps_yade.json"),
+              ("lattice", "peers_jaxdem_liggghts_lammps.json"),
+              ("random", "peers_random_jaxdem_liggghts_lammps.json")]
+PEERS = [("liggghts", "LIGGGHTS"), ("lammps", "LAMMPS"), ("yade", "YADE")]
+
+
+def perf_peers() -> str:
+    rows = []
+    versions = {}
+    for scene, path in PEER_FILES:
+        d = load_json(path)
+        by = {r["code"]: r for r in d["rows"]}
+        cells = [scene, f"{date_of(d['meta']['date'])} (`{RES}/{path}`)", str(d["meta"]["rounds"]),
+                 sci(by["jaxdem"]["particle_steps_per_s"])]
+        cells += [sci(by[c]["particle_steps_per_s"]) if c in by else "—" for c, _ in PEERS]
+        cells += [", ".join(f"{x:.2f}" for x in by[c]["jaxdem_over_peer_rounds"]) if c in by else "—"
+                  for c, _ in PEERS]
+        cpp = [r["contacts_per_particle"] for r in d["rows"]]
+        pr = [r["pressure_over_reference"] for r in d["rows"]]
+        cells.append(f"{span(cpp, 3)}, {span(pr, 4)}")
+        rows.append(cells)
+        for r in d["rows"]:
+            versions[r["code"]] = r.get("debian_package", r.get("version"))
+            if "mpi" in r:
+                versions["mpi"] = r["mpi"]
+        machine = d["meta"]["machine"]
+        git = d["meta"]["jaxdem_git"]
+        rows[-1][1] += f", jaxdem {git[:7]}{' with local changes' if git.endswith('+dirty') else ''}"
+    header = ["scene", "run", "rounds", "jaxdem", "LIGGGHTS", "LAMMPS", "YADE", "× LIGGGHTS per round",
+              "× LAMMPS per round", "× YADE per round", "contacts/particle, p/p_ref (all codes)"]
+    return (table(header, rows)
+            + f"\n\nMachine: {machine['model_name']}, {machine['cpus']} cores, {machine['memory_gib']} GiB, "
+              f"{machine['platform']}. Versions: {versions['jaxdem']}; LIGGGHTS {versions['liggghts']} (Debian); "
+              f"LAMMPS {versions['lammps']} (Debian); YADE {versions['yade']} (Debian); {versions['mpi']}.")
+
+
+# ---------------------------------------------------------------------------------------------
+# docs/validation.md
+
+def val_impacts() -> str:
+    a = load_json("accuracy.json")
+    obl = {(r["precision"], r["dt_factor"], r["restitution"]): r for r in a["part_a"]["rows"]
+           if r["target"] == "oblique_wall"}
+    rows = []
+    for p in sorted(a["part_a"]["points"], key=lambda p: (p["precision"] != "float64", p["dt_factor"])):
+        o1, o5 = obl[(p["precision"], p["dt_factor"], 1.0)], obl[(p["precision"], p["dt_factor"], 0.5)]
+        ob = lambda r: f"{max(r['err_dv_t'], r['err_dw'], key=abs):+.1e}"
+        rows.append([f"{p['dt_factor']:g}", p["precision"],
+                     f"{p['steps_per_contact_min']:.1f}–{p['steps_per_contact_max']:.1f}",
+                     f"{p['err_contact_time']:+.1e}", f"{p['err_peak_overlap']:+.1e}", f"{p['err_peak_force']:+.1e}",
+                     f"{p['err_restitution_e1']:+.1e}", f"{p['err_restitution_e05']:+.1e}", ob(o1), ob(o5)])
+    env = a["environment"]
+    return (table(["dt_factor", "precision", "steps per contact", "contact time", "peak overlap", "peak force",
+                   "restitution e = 1", "restitution e = 0.5", "oblique Δv_t, Δω (e = 1)",
+                   "oblique Δv_t, Δω (e = 0.5)"], rows)
+            + f"\n\nSource: `{RES}/accuracy.json` (also `{RES}/accuracy.md`; {env['date']}, {env['machine']}, "
+              f"{env['cpus']} CPUs, {versions_line(env['versions'])}).")
+
+
+def val_triaxial() -> str:
+    a = load_json("accuracy.json")
+    b = a["part_b"]
+    ref = next(v for v in b["variants"] if v["dt_factor"] == b["reference"]["dt_factor"]
+               and v["strain_rate"] == b["reference"]["strain_rate"] and v["precision"] == b["reference"]["precision"]
+               and v.get("replica") is None)
+    best = b["best_ms_per_step"]
+    rows = []
+    for v in b["variants"]:
+        tag = f"{v['dt_factor']:g}" + (f" (replica {v['replica']})" if v.get("replica") else "")
+        tag += " (reference)" if v is ref else ""
+        cost = v["steps"] * best[v["precision"]] / 1e3
+        rows.append([tag, f"{v['strain_rate']:g}", v["precision"], f"{v['steps']:,}", f"{cost:.1f}",
+                     f"{v['peak_friction_angle_deg'] - ref['peak_friction_angle_deg']:+.2f}",
+                     f"{v['smoothed_peak_friction_angle_deg'] - ref['smoothed_peak_friction_angle_deg']:+.2f}",
+                     f"{v['early_friction_angle_deg'] - ref['early_friction_angle_deg']:+.2f}",
+                     f"{v['mean_unbalanced_force_index']:.3f}"])
+    p = b["preparation"]
+    sens = b["replicas"]["sensitivity"]
+    return (table(["dt_factor", "strain rate (1/s)", "precision", "steps", "cost (s)", "Δ peak φ (°)",
+                   "Δ smoothed peak φ (°)", "Δ pre-peak φ (°)", "mean UFI"], rows)
+            + f"\n\nOne {b['n_particles']}-sphere sample of `{b['config']}` prepared once (e = {p['void_ratio']:.3f}, "
+              f"Z = {p['coordination_number']:.2f}), sheared to {100 * b['axial_strain']:g} % axial strain; Δ against "
+              f"the reference (dt_factor {b['reference']['dt_factor']:g}, {b['reference']['strain_rate']:g} s⁻¹, "
+              f"{b['reference']['precision']}); cost = steps × the best ms/step of the precision. Replicas of the "
+              f"default nudged by {b['replicas']['perturbation_fractional']:g} of the cell spread by "
+              f"{sens['peak_friction_angle_deg']['range']:.2f}° (peak), "
+              f"{sens['smoothed_peak_friction_angle_deg']['range']:.2f}° (smoothed peak) and "
+              f"{sens['early_friction_angle_deg']['range']:.2f}° (pre-peak). Source: `{RES}/accuracy.json`.")
+
+
+def _stability_source(d: dict, part: str) -> str:
+    r = d["meta"]["runs"][part]
+    git = r["git_commit"][:7] + (" with local changes" if r["git_dirty"] else "")
+    return f"`{RES}/stability.json` (part `{part}`, {date_of(r['date'])}, commit {git})"
+
+
+def val_stability_dt() -> str:
+    d = load_json("stability.json")
+    groups = {}
+    for r in d["results"]["dt"]["rows"]:
+        groups.setdefault((r["packing"], r["model"]), []).append(r)
+    rows = []
+    for (packing, model), rs in groups.items():
+        rs.sort(key=lambda r: r["factor"])
+        stable = [r["factor"] for r in rs if r["outcome"].startswith("stable")]
+        grew = [r for r in rs if r["outcome"].startswith("completed")]
+        stopped = [r for r in rs if r["outcome"] == "SimulationError"]
+        warns = [r["factor"] for r in rs if r["api_warns"]]
+        rows.append([packing, model, f"{rs[0]['median_overlap_d'] * 100:.1f}",
+                     f"{min(stable):g}–{max(stable):g}",
+                     ", ".join(f"{r['factor']:g} (energy up to {r['e_max_over_e0']:.2f} E₀)" for r in grew) or "—",
+                     f"{min(r['factor'] for r in stopped):g}–{max(r['factor'] for r in stopped):g}, at step "
+                     + "/".join(sorted({str(r['error_step']) for r in stopped})) if stopped else "—",
+                     f"from {min(warns):g}" if warns else "—"])
+    return (table(["packing", "contact law", "median overlap (% d)", "Δt / critical: stable, energy bounded",
+                   "completed, energy grew (no guard)", "stopped by a guard", "`jaxdem.run` warns"], rows)
+            + f"\n\nSource: {_stability_source(d, 'dt')}.")
+
+
+def val_stability_impact() -> str:
+    d = load_json("stability.json")
+    imp = d["results"]["impact"]
+    rows = []
+    for r in imp["pair_rows"]:
+        what = (f"pair, {r['relative_speed_m_s']:g} m/s" if r["kind"] == "speed"
+                else f"pair at rest, initial overlap {100 * r['initial_overlap_d']:.0f} % d")
+        if r["outcome"] == "SimulationError":
+            res = "refused: " + r["message"].split(":")[0]
+        else:
+            res = f"{r['outcome']}, KE after / energy in = {r['ke_end_over_e_in']:.3f}, max overlap {100 * r['max_overlap_ratio']:.1f} % d"
+        rows.append([what, res])
+    for r in imp["wall_rows"]:
+        what = f"sphere on a wall, {r['relative_speed_m_s']:g} m/s"
+        res = ("refused: " + r["message"].split(":")[0] if r["outcome"] == "SimulationError"
+               else f"{r['outcome']}, v_out/v_in = {r['v_out_over_v_in']:.4f}")
+        rows.append([what, res])
+    return table(["case", "outcome"], rows) + f"\n\nSource: {_stability_source(d, 'impact')}."
+
+
+def val_stability_compaction() -> str:
+    d = load_json("stability.json")
+    c = d["results"]["compaction"]
+    rows = []
+    for r in c["rows"]:
+        codes = ", ".join(str(x["code"]) for x in r["reallocations"])
+        rows.append([f"{r['dim']}D", str(r["n"]), f"{r['phi0']:g} → {r['phi1']:g}", f"{r['steps']:,}",
+                     f"{r['n_reallocations']} (codes {codes})", f"{r['contacts_first_last'][0]} → {r['contacts_first_last'][1]}",
+                     "yes" if r["equal_at_every_record"] else "**no**", str(r["records_with_lost_contacts"])])
+    return (table(["cell", "particles", "solid fraction", "steps", "reallocations (error codes)", "contacts",
+                   "equals the all-pairs count at every record", "records with lost contacts"], rows)
+            + f"\n\nError codes: {c['codes']}. Source: {_stability_source(d, 'compaction')}.")
+
+
+def val_stability_drift() -> str:
+    d = load_json("stability.json")
+    dr = d["results"]["drift"]
+    prec = {p["dt_factor"]: p for p in dr["precision"]}
+    rows = []
+    for r in dr["drift"]:
+        p = prec[r["dt_factor"]]
+        rows.append([f"{r['dt_factor']:g}", r["precision"], f"{r['n']}", f"{r['steps']:,}",
+                     sci(r["max_abs_rel_energy_error"], 1), sci(abs(r["trend_per_1e4_steps"]), 1),
+                     sci(p["max_rel_energy_difference"], 1), f"{p['first_step_rms_above_1pct_d']:,}"])
+    return (table(["Δt / Rayleigh", "precision", "spheres", "steps", "largest relative energy error",
+                   "energy trend per 10⁴ steps (abs.)",
+                   "float32 vs float64: max energy difference", "float32 vs float64: first step with RMS position "
+                   "difference > 1 % d"], rows)
+            + f"\n\nFrictionless elastic periodic packing, no damping; energy = {dr['energy']}. "
+              f"Source: {_stability_source(d, 'drift')}.")
+
+
+# ---------------------------------------------------------------------------------------------
+
+BLOCKS = {
+    "readme_results": ("README.md", readme_results),
+    "lab_table_2d": ("docs/laboratory.md", lab_table_2d),
+    "lab_table_3d": ("docs/laboratory.md", lab_table_3d),
+    "lab_after_shear": ("docs/laboratory.md", lab_after_shear),
+    "lab_protocol_biaxial_2d_dense": ("docs/laboratory.md", lab_protocol_biaxial_2d_dense),
+    "lab_protocol_biaxial_2d_loose": ("docs/laboratory.md", lab_protocol_biaxial_2d_loose),
+    "lab_protocol_triaxial_3d_dense": ("docs/laboratory.md", lab_protocol_triaxial_3d_dense),
+    "lab_protocol_triaxial_3d_loose": ("docs/laboratory.md", lab_protocol_triaxial_3d_loose),
+    "lab_quasi_static": ("docs/laboratory.md", lab_quasi_static),
+    "lab_half_rate": ("docs/laboratory.md", lab_half_rate),
+    "lab_seeds": ("docs/laboratory.md", lab_seeds),
+    "lab_probes": ("docs/laboratory.md", lab_probes),
+    "perf_lab": ("docs/performance.md", perf_lab),
+    "perf_rebuilds": ("docs/performance.md", perf_rebuilds),
+    "perf_throughput": ("docs/performance.md", perf_throughput),
+    "perf_throughput_xla": ("docs/performance.md", perf_throughput_xla),
+    "perf_features": ("docs/performance.md", perf_features),
+    "perf_peers": ("docs/performance.md", perf_peers),
+    "val_impacts": ("docs/validation.md", val_impacts),
+    "val_triaxial": ("docs/validation.md", val_triaxial),
+    "val_stability_dt": ("docs/validation.md", val_stability_dt),
+    "val_stability_impact": ("docs/validation.md", val_stability_impact),
+    "val_stability_compaction": ("docs/validation.md", val_stability_compaction),
+    "val_stability_drift": ("docs/validation.md", val_stability_drift),
+}
+
+
+def block(name: str) -> str:
+    """A block as it is pasted: the marker line, then the table (and its source line)."""
+    return marker(name) + "\n" + BLOCKS[name][1]()
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", help="blocks to print (default: all)")
+    ap.add_argument("--list", action="store_true", help="list the blocks and their files")
+    a = ap.parse_args(argv)
+    if a.list:
+        for n, (path, _) in BLOCKS.items():
+            print(f"{n:34s} {path}")
+        return
+    for n in a.names or BLOCKS:
+        if n not in BLOCKS:
+            raise SystemExit(f"unknown block {n!r}; --list shows them")
+        print(f"## {n} -> {BLOCKS[n][0]}\n\n{block(n)}\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
