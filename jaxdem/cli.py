@@ -1,4 +1,7 @@
-"""The ``jaxdem`` command: ``run``, ``plot`` (and ``calibrate``).
+"""The ``jaxdem`` command: ``run``, ``plot``, ``config`` (and ``calibrate``).
+
+``jaxdem config [KEY]`` prints the configuration reference of one key (``run.dt``), one
+table (``run``) or one stage kind (``stages.shear``); without KEY, the list of tables.
 
 Exit codes: 0 success, 2 invalid input (nothing written), 1 runtime failure (a guard
 fired: the last good state is in the checkpoint, the result file says ``"complete": false``),
@@ -27,6 +30,9 @@ def _parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw the figures of a result file")
     pl.add_argument("result")
     pl.add_argument("--outdir", default=None)
+    c = sub.add_parser("config", help="print the reference of a config key, table or stage kind")
+    c.add_argument("key", nargs="?", default=None,
+                   help="a dotted key (run.dt), a table (run) or a stage kind (stages.shear); none: list the tables")
     return p
 
 
@@ -86,6 +92,15 @@ def main(argv=None) -> int:
             for f in plot_result(out):
                 print(f"figure: {f}", file=sys.stderr)
         print(summary_line(summary))
+        return 0
+    if args.command == "config":
+        from jaxdem.io.config import describe
+        try:
+            text = describe(args.key)
+        except ConfigError as err:
+            print(str(err), file=sys.stderr)
+            return 2
+        sys.stdout.write(text)
         return 0
     if args.command == "plot":
         from jaxdem.plot import plot_result

@@ -98,7 +98,7 @@ def sample_3d() -> dict:
         "materials": {"sand": {"young_modulus": 7e10, "poisson_ratio": 0.25, "density": 2650.0}},
         "sample": {},
         "neighbors": {"skin": 0.5},
-        "stages": [{"kind": "equilibrate", "unbalanced_force_tol": 1e-3, "damping": 0.7}],
+        "stages": [{"kind": "equilibrate", "target_stress": 5e4, "unbalanced_force_tol": 1e-3, "damping": 0.7}],
     }
 
 
@@ -124,7 +124,7 @@ def test_spec_scene_loads_and_fills_defaults(tmp_path):
     assert glass["young_modulus"] == 4.8e10
     assert glass["shear_modulus"] == pytest.approx(4.8e10 / (2 * 1.2))
     assert glass["friction"] == 0.35 and glass["restitution"] == 1.0
-    assert cfg["contact"] == {"model": "hertz_mindlin", "rotation": True, "tangential": True}
+    assert cfg["contact"] == {"model": "hertz_mindlin", "rotation": True, "tangential": True, "dashpot": True}
     p = cfg["particles"]
     assert p["radius"] == [0.01, 0.01] and p["position"][1] == [0.0201, 0.0, 0.0]
     assert cfg["cell"]["box"][2] == [0.0, 0.0, 0.1]
@@ -621,16 +621,18 @@ def test_load_errors(tmp_path):
 
 
 def test_config_module_is_import_light():
-    path = Path(__file__).resolve().parents[1] / "jaxdem" / "io" / "config.py"
+    """Importing the config package and validating every shipped config imports neither JAX nor
+    h5py nor tomli_w."""
+    root = Path(__file__).resolve().parents[1]
     code = (
-        "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('cfgmod', {str(path)!r})\n"
-        "mod = importlib.util.module_from_spec(spec); sys.modules['cfgmod'] = mod\n"
-        "spec.loader.exec_module(mod)\n"
-        "bad = [m for m in ('jax', 'h5py', 'tomli_w') if m in sys.modules]\n"
+        "import sys, pathlib\n"
+        "import jaxdem.io.config as c\n"
+        "for p in sorted(pathlib.Path('configs').rglob('*.toml')): c.load_config(p)\n"
+        "c.reference_markdown()\n"
+        "bad = [m for m in ('jax', 'jaxlib', 'h5py', 'tomli_w') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
 
 
 # --------------------------------------------------------------------------- property test
@@ -756,3 +758,200 @@ def test_void_ratio_targets_must_be_geometrically_possible(dim, e, ok):
     else:
         with pytest.raises(ConfigError, match=r"stages\[0\]\.target_void_ratio"):
             validate_config(raw)
+
+
+# --------------------------------------------------------------------------- stage kinds
+
+
+def _lab(stages, dim=2, **top) -> dict:
+    raw = sample_2d() if dim == 2 else sample_3d()
+    raw["stages"] = stages
+    raw.update(top)
+    return raw
+
+
+#: The keys of each stage kind's resolved dict (the consumer reads them with st[key]).
+RUNNING = {"kind", "strain_rate", "max_steps", "record_every"}
+RESOLVED_KEYS = {
+    "compaction (target_stress)": RUNNING | {"target_stress", "unbalanced_force_tol"},
+    "compaction (target_void_ratio)": RUNNING | {"target_void_ratio"},
+    "equilibrate": RUNNING | {"unbalanced_force_tol"},
+    "shear": RUNNING | {"axis", "axial_strain"},
+    "unload": RUNNING | {"axis"},
+    "set_friction": {"kind", "friction"},
+}
+
+
+def test_resolved_stages_carry_every_key_their_kind_reads():
+    raw = _lab([{"kind": "compaction", "target_void_ratio": 1.0}, {"kind": "compaction", "target_stress": 1e5},
+                {"kind": "equilibrate"}, {"kind": "shear"}, {"kind": "unload"},
+                {"kind": "set_friction", "friction": 0.2}])
+    raw["servo"] = {"max_strain_rate": 3.5}
+    raw["run"] = {"record_every": 40}
+    stages = validate_config(raw)["stages"]
+    got = [set(s) for s in stages]
+    assert got == [RESOLVED_KEYS[k] for k in ("compaction (target_void_ratio)", "compaction (target_stress)",
+                                               "equilibrate", "shear", "unload", "set_friction")]
+    for s in stages[:5]:  # defaults from other tables, and the schema's own
+        assert s["strain_rate"] == 3.5 and s["record_every"] == 40 and s["max_steps"] == 2_000_000
+    assert stages[1]["unbalanced_force_tol"] == 0.01 and stages[2]["unbalanced_force_tol"] == 0.01
+    assert stages[3]["axis"] == 0 and stages[3]["axial_strain"] == 0.2 and stages[4]["axis"] == 0
+    # given values win over the defaults
+    raw["stages"][3].update(strain_rate=0.5, record_every=7, max_steps=9, axis=1, axial_strain=0.1)
+    s = validate_config(raw)["stages"][3]
+    assert (s["strain_rate"], s["record_every"], s["max_steps"], s["axis"], s["axial_strain"]) == (0.5, 7, 9, 1, 0.1)
+
+
+def test_compaction_needs_exactly_one_target():
+    e = err(_lab([{"kind": "set_friction", "friction": 0.0}, {"kind": "compaction", "strain_rate": 1.0}]))
+    assert str(e) == ("config error: stages[1].target_stress: required key is missing: a compaction needs "
+                      "stages[1].target_stress or stages[1].target_void_ratio (exactly one)")
+    e = err(_lab([{"kind": "compaction", "target_stress": 1e5, "target_void_ratio": 1.0}]))
+    assert str(e) == ("config error: stages[0].target_void_ratio = 1.0: give only one of stages[0].target_stress "
+                      "and stages[0].target_void_ratio (a compaction ends at one target)")
+    e = err(_lab([{"kind": "compaction", "target_void_ratio": 1.0, "unbalanced_force_tol": 0.01}]))
+    assert e.key == "stages[0].unbalanced_force_tol" and "only allowed with target_stress" in str(e)
+
+
+@pytest.mark.parametrize("kind", ["equilibrate", "shear", "unload"])
+def test_holding_stages_need_a_stress(kind):
+    e = err(_lab([{"kind": kind}]))
+    assert e.key == "stages[0].target_stress" and "no earlier compaction has a target_stress" in str(e)
+    # a compaction to a void ratio holds no stress, nor does one that comes later
+    e = err(_lab([{"kind": "compaction", "target_void_ratio": 1.0}, {"kind": kind},
+                  {"kind": "compaction", "target_stress": 1e5}]))
+    assert e.key == "stages[1].target_stress"
+    assert validate_config(_lab([{"kind": kind, "target_stress": 2e5}]))["stages"][0]["target_stress"] == 2e5
+    assert "target_stress" not in validate_config(_lab([{"kind": "compaction", "target_stress": 1e5},
+                                                        {"kind": kind}]))["stages"][1]
+
+
+def test_set_friction_needs_friction_and_stage_keys_belong_to_their_kind():
+    e = err(_lab([{"kind": "set_friction"}]))
+    assert str(e) == "config error: stages[0].friction: required key is missing"
+    e = err(_lab([{"kind": "compaction", "target_stress": 1e5, "axis": 1}]))
+    assert e.key == "stages[0].axis" and "shear, unload stages do" in str(e)
+    e = err(_lab([{"kind": "set_friction", "friction": 0.1, "strain_rate": 1.0}]))
+    assert e.key == "stages[0].strain_rate" and "set_friction" in str(e)
+    e = err(_lab([{"kind": "shear", "target_stress": 1e5, "axis": 2}]))  # 2D: axis in [0, 1]
+    assert str(e) == "config error: stages[0].axis = 2: must be in [0, 1]"
+    validate_config(_lab([{"kind": "shear", "target_stress": 1e5, "axis": 2}], dim=3))
+    e = err(_lab(["compaction"]))
+    assert str(e) == 'config error: stages[0] = "compaction": must be a table'
+    e = err(_lab([{"kind": "crush"}]))
+    assert str(e).startswith('config error: stages[0].kind = "crush": must be one of \'compaction\'')
+
+
+# --------------------------------------------------------------------------- restitution and dashpot
+
+
+def test_min_restitution_constants_are_the_dashpot_tables():
+    from jaxdem.io.config.schema import CONTACT_EXPONENT, MIN_RESTITUTION
+    from jaxdem.physics.contact import NormalLaw
+    from jaxdem.physics.restitution import min_restitution
+
+    assert set(MIN_RESTITUTION) == set(CONTACT_EXPONENT) == {law.value for law in NormalLaw}
+    for model, exponent in CONTACT_EXPONENT.items():
+        assert NormalLaw(model).exponent == exponent
+        assert MIN_RESTITUTION[model] == min_restitution(exponent)
+
+
+@pytest.mark.parametrize("model", ["linear", "hertz_mindlin"])
+def test_restitution_below_the_dashpot_minimum(model):
+    from jaxdem.io.config.schema import MIN_RESTITUTION
+
+    bound = MIN_RESTITUTION[model]
+    raw = spec_raw()
+    raw["contact"]["model"] = model
+    raw["materials"]["glass"]["restitution"] = bound
+    assert validate_config(raw)["materials"]["glass"]["restitution"] == bound
+    raw["materials"]["glass"]["restitution"] = float(np.nextafter(bound, 0.0))
+    e = err(raw)
+    assert e.key == "materials.glass.restitution" and model in str(e) and "must be in [0.02" in str(e)
+    # the bound printed is safe: every value at or above it is accepted
+    printed = float(str(e).split("must be in [")[1].split(",")[0])
+    assert printed >= bound
+    raw["materials"]["glass"]["restitution"] = printed
+    validate_config(raw)
+
+
+def test_dashpot_key():
+    raw = scene_2d()  # steel has restitution 0.8
+    assert validate_config(raw)["contact"]["dashpot"] is True
+    raw["contact"]["dashpot"] = False
+    e = err(raw)
+    assert e.key == "materials.steel.restitution" and "contact.dashpot = false" in str(e)
+    raw["materials"]["steel"]["restitution"] = 1.0
+    assert validate_config(raw)["contact"]["dashpot"] is False
+    raw["contact"]["dashpot"] = 0
+    assert str(err(raw)) == "config error: contact.dashpot = 0: must be true or false"
+
+
+# --------------------------------------------------------------------------- reference page and `jaxdem config`
+
+DOC_PAGE = Path(__file__).resolve().parents[1] / "docs" / "configuration.md"
+
+
+def test_reference_page_is_generated_from_the_schema():
+    from jaxdem.io.config import reference_markdown
+    from jaxdem.io.config.reference import REGENERATE
+
+    assert DOC_PAGE.read_text(encoding="utf-8") == reference_markdown(), (
+        f"docs/configuration.md differs from the schema; regenerate it with `.venv/bin/{REGENERATE}`")
+
+
+def test_reference_page_lists_every_key_of_every_table():
+    from jaxdem.io.config import TABLES, reference_markdown
+    from jaxdem.io.config.reference import _heading, _prefix
+
+    page = reference_markdown()
+    for table, model in TABLES.items():
+        assert f"## {_heading(table)}\n" in page
+        section = page.split(f"## {_heading(table)}\n", 1)[1].split("\n## ", 1)[0]
+        for name in model.model_fields:
+            if table == "" and name not in ("dim", "precision", "seed", "title", "experiment"):
+                assert f"- `{name}`: " in section  # the tables, listed under the top level
+                continue
+            dotted = f"{_prefix(table)}.{name}" if table else name
+            rows = [r for r in section.splitlines() if r.startswith(f"| `{dotted}` |")]
+            assert len(rows) == 1, (table, name)
+            assert len(cells(rows[0])) == 5 and cells(rows[0])[4], (table, name)  # a meaning for every key
+    assert "| `stages[].axis` | integer | 0 | in [0, 1] (2D), in [0, 2] (3D) |" in page
+    assert "| `sample.solid_fraction` | number | 0.4 (2D), 0.3 (3D) | in (0, 0.6] (2D), in (0, 0.5] (3D) |" in page
+    assert "| `contact.dashpot` | boolean | true |" in page
+
+
+def cells(row: str) -> list[str]:
+    return [c.strip() for c in row.strip().strip("|").split("|")]
+
+
+def _cli(*argv) -> tuple[int, str, str]:
+    import contextlib
+    import io
+
+    from jaxdem.cli import main
+    out, errs = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errs):
+        rc = main(list(argv))
+    return rc, out.getvalue(), errs.getvalue()
+
+
+def test_cli_config_subcommand():
+    from jaxdem.io.config import reference_markdown
+
+    rc, out, _ = _cli("config", "run.dt")
+    assert rc == 0 and out.startswith("run.dt ") and "> 0" in out and "Time step" in out
+    rc, out, _ = _cli("config", "run")
+    assert rc == 0 and out.startswith("## `[run]`") and out in reference_markdown()
+    rc, out, _ = _cli("config", "stages.shear")
+    assert rc == 0 and '`kind = "shear"`' in out and "`stages[].axial_strain`" in out and out in reference_markdown()
+    rc, out, _ = _cli("config", "stages[3].axis")
+    assert rc == 0 and '"shear"' in out and '"unload"' in out and '"compaction"' not in out
+    rc, out, _ = _cli("config", "materials.glass.restitution")
+    assert rc == 0 and out.startswith("materials.<name>.restitution ") and "contact.dashpot" in out
+    rc, out, _ = _cli("config")
+    assert rc == 0 and "[run]" in out and "[stages]" in out and "set_friction" in out
+    rc, out, errs = _cli("config", "run.dtt")
+    assert rc == 2 and out == "" and errs.strip() == "config error: run.dtt: unknown key (did you mean 'run.dt'?)"
+    rc, _, errs = _cli("config", "stages.shaer")
+    assert rc == 2 and "did you mean 'stages.shear'?" in errs

@@ -1,7 +1,7 @@
 """Input and output: TOML configurations (:mod:`.config`) and HDF5 results (:mod:`.output`).
 
-:mod:`.config` needs only the standard library and numpy; :mod:`.output` (h5py) is
-imported on first use of :func:`write_result` / :func:`read_result`.
+:mod:`.config` needs only the standard library, numpy and pydantic (no JAX); :mod:`.output`
+(h5py) is imported on first use of :func:`write_result` / :func:`read_result`.
 """
 
 from typing import TYPE_CHECKING

@@ -1,0 +1,1078 @@
+"""The typed schema of a run configuration: one pydantic model per table and per stage kind.
+
+Every TOML table is a :class:`Table` (a pydantic ``BaseModel`` with ``extra="forbid"``), every
+stage kind a model of its own, told apart by ``kind`` (a discriminated union, :data:`Stage`).
+A key is declared once, with its type, its default, its allowed range and what it means; the
+error messages (:mod:`.core`), the reference page ``docs/configuration.md`` and
+``jaxdem config KEY`` (:mod:`.reference`) are all read off these declarations. Ranges that
+depend on the dimension (``stages[].axis`` in [0, dim - 1], ``sample.solid_fraction`` up to
+0.5 in 3D / 0.6 in 2D, vectors of ``dim`` numbers) get ``dim`` from the validation context.
+
+Why pydantic carries it, and what stayed ours. The hand-written schema this replaces (a
+``Field``/``Section`` DSL and a walker over it) handled nested tables, arrays of tables,
+unknown/required keys and defaults well, but every stage was one flat table taking every stage
+key, so a compaction without a target passed and failed only when the protocol reached it.
+Growing the walker per-kind tables, a tag dispatch, rules across keys and a way to thread
+``dim`` through would have re-implemented what pydantic v2 already has, tested: models with
+exact error locations (``stages[2].axis``), required keys and defaults, a discriminated union
+on ``kind`` (each kind takes exactly its keys), model validators for the rules across keys,
+tables and stages, and a validation context; the models are also plain classes that the
+reference page and the tests iterate over (the mutation tests read their bounds from here).
+What stayed ours: the value rules, kept to TOML's types exactly (a boolean is not a number,
+``2.0`` is an integer, no NaN, ranges that depend on ``dim``) in the leaf types :class:`Real`,
+:class:`Int`, ...; the unknown-key check with its did-you-mean (:class:`Table`, before
+pydantic's own ``extra="forbid"``); every message (pydantic's are never shown:
+``run.dt = -1.0: must be > 0``); the dotted keys; ``--set`` overrides; particle files; and
+:func:`.core.validate_config`, which turns the first pydantic error into a
+:class:`.errors.ConfigError` and returns the plain resolved ``dict`` the rest of the package
+reads. It is not less code: the package is longer than the module it replaces, mostly the
+per-kind models, their documentation and the reference generator. It costs a dependency, about
+0.2 s more import time and 0.5 ms instead of 0.3 ms to validate a configuration; loading a
+configuration still needs neither JAX nor h5py (unless a particle file is ``.h5``).
+"""
+
+import copy
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import core_schema
+
+from .errors import count, did_you_mean, join
+
+__all__ = [
+    "CONTACT_EXPONENT",
+    "MIN_RESTITUTION",
+    "STAGE_KINDS",
+    "STAGE_MODELS",
+    "TABLES",
+    "Config",
+    "Invalid",
+    "Range",
+    "Stage",
+    "Table",
+    "Unknown",
+    "spec_of",
+]
+
+
+# --------------------------------------------------------------------------- rule violations
+
+
+class Invalid(ValueError):
+    """A broken rule, raised inside the schema's validators.
+
+    Args:
+        sub: The offending key relative to the table being validated (``"box[0][1]"``,
+            ``"target_stress"``, ``""`` for the table itself); at the top level it is the whole
+            dotted key.
+        message: The reason, e.g. ``"must be > 0"``; ``{table}`` in it stands for the dotted key
+            of the table (``stages[2]``).
+        value: The offending value, if one belongs in the message.
+    """
+
+    def __init__(self, sub: str, message: str, *value: Any) -> None:
+        super().__init__(message)
+        self.sub, self.message = sub, message
+        self.has_value = bool(value)
+        self.value = value[0] if value else None
+
+
+class Unknown(ValueError):
+    """An unknown key ``key`` in a table that allows ``allowed``."""
+
+    def __init__(self, key: Any, allowed: tuple[str, ...], note: str = "") -> None:
+        super().__init__(f"unknown key {key!r}")
+        self.key, self.allowed, self.note = key, allowed, note
+
+    def message(self, prefix: str) -> str:
+        hint = did_you_mean(prefix, self.key, self.allowed)
+        if self.note and not hint.startswith("did you mean"):
+            return f"unknown key ({self.note}; {hint})"
+        return f"unknown key ({hint})"
+
+
+# --------------------------------------------------------------------------- ranges
+
+
+@dataclass(frozen=True)
+class Range:
+    """An allowed numeric range, written the way error messages show it.
+
+    Args:
+        text: ``"> 0"``, ``">= 1"``, ``"< 1"``, ``"<= 1"`` or an interval such as
+            ``"[0, 0.5)"`` or ``"(0, 1]"``.
+    """
+
+    text: str
+    lo: float = field(init=False, default=-math.inf)
+    hi: float = field(init=False, default=math.inf)
+    lo_open: bool = field(init=False, default=False)
+    hi_open: bool = field(init=False, default=False)
+
+    def __post_init__(self) -> None:
+        t = self.text.strip()
+        lo, hi, lo_open, hi_open = -math.inf, math.inf, False, False
+        if t[:1] in ("[", "("):
+            lo, hi = (float(x) for x in t[1:-1].split(","))
+            lo_open, hi_open = t[0] == "(", t[-1] == ")"
+        else:
+            m = re.match(r"^(>=|<=|>|<)\s*(\S+)$", t)
+            if m is None:
+                raise ValueError(f"bad range {self.text!r}")
+            op, num = m.group(1), float(m.group(2))
+            if op[0] == ">":
+                lo, lo_open = num, op == ">"
+            else:
+                hi, hi_open = num, op == "<"
+        for name, value in (("lo", lo), ("hi", hi), ("lo_open", lo_open), ("hi_open", hi_open)):
+            object.__setattr__(self, name, value)  # frozen dataclass
+
+    def __contains__(self, x: float) -> bool:
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return above and below
+
+    def describe(self) -> str:
+        """Returns e.g. ``"> 0"`` or ``"in [0, 0.5)"``."""
+        return f"in {self.text}" if self.text.strip()[0] in "[(" else self.text
+
+
+RangeSpec = Union[str, Callable[[int], str], None]
+
+
+def _range_for(spec: RangeSpec, dim: int | None) -> Range | None:
+    if spec is None:
+        return None
+    if callable(spec):
+        return None if dim is None else Range(spec(dim))
+    return Range(spec)
+
+
+# --------------------------------------------------------------------------- leaf types
+
+
+def _context(info) -> dict:
+    return info.context if isinstance(getattr(info, "context", None), dict) else {}
+
+
+class Leaf:
+    """A leaf value type: checks a TOML value exactly (our rules, our messages).
+
+    Used as ``Annotated[<python type>, Leaf(...)]``; pydantic calls :meth:`check` with the
+    dimension from the validation context. Subclasses set :attr:`type_text` (shown in the
+    reference) and implement :meth:`check`.
+    """
+
+    type_text = "value"
+
+    def __init__(self, range: RangeSpec = None, choices: tuple = (), why: str = "") -> None:
+        self.range, self.choices, self.why = range, tuple(choices), why
+
+    def range_for(self, dim: int | None) -> Range | None:
+        """The allowed :class:`Range` in ``dim`` dimensions, or ``None``."""
+        return _range_for(self.range, dim)
+
+    def allowed_text(self) -> str:
+        """The allowed values as the reference shows them (both dimensions where they differ)."""
+        if self.choices:
+            return ", ".join(_toml(c) for c in self.choices)
+        if self.range is None:
+            return ""
+        if callable(self.range):
+            texts = {d: Range(self.range(d)).describe() for d in (2, 3)}
+            if texts[2] == texts[3]:
+                return texts[2]
+            return f"{texts[2]} (2D), {texts[3]} (3D)"
+        return Range(self.range).describe()
+
+    def check(self, value: Any, dim: int | None) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __get_pydantic_core_schema__(self, source, handler):
+        return core_schema.with_info_plain_validator_function(
+            lambda v, info: self.check(v, _context(info).get("dim")))
+
+
+def _to_float(value: Any, rng: Range | None, sub: str = "", why: str = "") -> float:
+    what = "a number" + (f" {rng.describe()}" if rng else "")
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise Invalid(sub, f"must be {what}", value)
+    try:
+        x = float(value)
+    except (OverflowError, ValueError):
+        raise Invalid(sub, f"must be {what}", value) from None
+    if not math.isfinite(x):
+        raise Invalid(sub, "must be a finite number" + (f" {rng.describe()}" if rng else ""), value)
+    if rng is not None and x not in rng:
+        raise Invalid(sub, f"must be {rng.describe()}" + (f": {why}" if why else ""), value)
+    return x
+
+
+class Real(Leaf):
+    """A finite number (an integer is taken as a float; a boolean is not a number)."""
+
+    type_text = "number"
+
+    def check(self, value, dim):
+        return _to_float(value, self.range_for(dim), why=self.why.format(dim=dim))
+
+
+class Int(Leaf):
+    """An integer (``2.0`` counts, ``2.5`` and booleans do not)."""
+
+    type_text = "integer"
+
+    def check(self, value, dim):
+        rng = self.range_for(dim)
+        what = "an integer" + (f" {rng.describe()}" if rng else "")
+        if self.choices:
+            what = "one of " + ", ".join(map(str, self.choices))
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise Invalid("", f"must be {what}", value)
+        if isinstance(value, (float, np.floating)):
+            if not math.isfinite(value) or not float(value).is_integer():
+                raise Invalid("", f"must be {what}", value)
+        n = int(value)
+        if self.choices and n not in self.choices:
+            raise Invalid("", f"must be {what}", value)
+        if rng is not None and n not in rng:
+            raise Invalid("", f"must be {rng.describe()}", value)
+        return n
+
+
+class Bool(Leaf):
+    type_text = "boolean"
+
+    def check(self, value, dim):
+        if not isinstance(value, (bool, np.bool_)):
+            raise Invalid("", "must be true or false", value)
+        return bool(value)
+
+
+def _to_str(value: Any, choices: tuple = (), sub: str = "") -> str:
+    what = "one of " + ", ".join(f"'{c}'" for c in choices) if choices else "a string"
+    if not isinstance(value, str) or (choices and value not in choices):
+        raise Invalid(sub, f"must be {what}", value)
+    return value
+
+
+class Text(Leaf):
+    type_text = "string"
+
+    def check(self, value, dim):
+        return _to_str(value, self.choices)
+
+
+class FilePath(Leaf):
+    type_text = "path"
+
+    def check(self, value, dim):
+        if not isinstance(value, str) or not value.strip():
+            raise Invalid("", "must be a file path (a non-empty string)", value)
+        return value
+
+
+def _to_list(value: Any, what: str, sub: str = "") -> list:
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)):
+        raise Invalid(sub, f"must be {what}", value)
+    return list(value)
+
+
+class Names(Leaf):
+    """A material name, or a non-empty list of names (one per particle)."""
+
+    type_text = "name or list of names"
+
+    def check(self, value, dim):
+        if isinstance(value, str):
+            return value
+        items = _to_list(value, "a material name or a list of names")
+        if not items:
+            raise Invalid("", "must be a material name or a non-empty list of names", value)
+        return [_to_str(v, sub=f"[{i}]") for i, v in enumerate(items)]
+
+
+class Spins(Leaf):
+    """Angular velocities: a list of 3-vectors in 3D, a list of numbers in 2D."""
+
+    type_text = "list of 3-vectors (3D) or numbers (2D)"
+
+    def check(self, value, dim):
+        if dim == 2:
+            what = "a non-empty list of numbers (one per particle in 2D)"
+            items = _to_list(value, what)
+            if not items:
+                raise Invalid("", f"must be {what}", value)
+            out = []
+            for i, v in enumerate(items):
+                if isinstance(v, (list, tuple, np.ndarray)):
+                    raise Invalid(f"[{i}]", "must be a number: in 2D the angular velocity is a scalar", v)
+                out.append(_to_float(v, None, f"[{i}]"))
+            return out
+        items = _to_list(value, "a non-empty list of 3-vectors")
+        if not items:
+            raise Invalid("", "must be a non-empty list of 3-vectors", value)
+        out = []
+        for i, v in enumerate(items):
+            row = _to_list(v, "a list of 3 numbers", f"[{i}]")
+            if len(row) != 3:
+                raise Invalid(f"[{i}]", f"must be a list of 3 numbers (got {len(row)})", v)
+            out.append([_to_float(x, None, f"[{i}][{j}]") for j, x in enumerate(row)])
+        return out
+
+
+class Shape:
+    """A list value: its shape is checked here, then pydantic validates each item with ``item``.
+
+    ``kind`` is ``"floats"`` (a non-empty list of numbers), ``"vector"`` (``dim`` numbers),
+    ``"vectors"`` (a non-empty list of ``dim``-vectors) or ``"matrix"`` (``dim`` x ``dim``);
+    ``item`` is the type of the items (a :class:`Real`, whose range is that of each number, or
+    the :class:`Shape` of a vector). Used as ``Annotated[list[...], Shape(kind, item)]``.
+    """
+
+    _TYPE_TEXT = {"floats": "list of numbers", "vector": "dim-vector", "vectors": "list of dim-vectors",
+                  "matrix": "dim x dim matrix"}
+
+    def __init__(self, kind: str, item: "Leaf | Shape") -> None:
+        self.kind, self.item = kind, item
+        self.type_text = self._TYPE_TEXT[kind]
+        self.range, self.choices = item.range, ()
+
+    def range_for(self, dim):
+        return self.item.range_for(dim)
+
+    def allowed_text(self) -> str:
+        text = self.item.allowed_text()
+        return f"each {text}" if text else ""
+
+    def check(self, value: Any, dim: int | None) -> list:
+        n = "dim" if dim is None else dim
+        if self.kind == "floats":
+            what = "a non-empty list of numbers"
+        elif self.kind == "vector":
+            what = f"a list of {n} numbers"
+        elif self.kind == "vectors":
+            what = f"a non-empty list of {n}-vectors"
+        else:
+            what = f"a {n} x {n} list of lists"
+        items = _to_list(value, what)
+        if self.kind in ("floats", "vectors") and not items:
+            raise Invalid("", f"must be {what}", value)
+        if self.kind == "vector" and dim is not None and len(items) != dim:
+            raise Invalid("", f"must be {what} (got {len(items)})", value)
+        if self.kind == "matrix" and dim is not None and len(items) != dim:
+            raise Invalid("", f"must be {what} (got {len(items)} rows)", value)
+        return items
+
+    def __get_pydantic_core_schema__(self, source, handler):
+        item = Annotated[float if isinstance(self.item, Leaf) else list[float], self.item]
+        return core_schema.with_info_before_validator_function(
+            lambda v, info: self.check(v, _context(info).get("dim")),
+            core_schema.list_schema(handler.generate_schema(item)))
+
+
+BOOL = Annotated[bool, Bool()]
+PATH = Annotated[str, FilePath()]
+NAMES = Annotated[Any, Names()]
+SPINS = Annotated[Any, Spins()]
+VECTOR = Annotated[list[float], Shape("vector", Real())]
+VECTORS = Annotated[list[list[float]], Shape("vectors", Shape("vector", Real()))]
+MATRIX = Annotated[list[list[float]], Shape("matrix", Shape("vector", Real()))]
+
+
+def key(doc: str, default: Any = None, *, required: bool = False, default_text: str | None = None,
+        unit: str | None = None) -> Any:
+    """A key of a table: its meaning, its default (``None``: absent unless given) or ``required``.
+
+    ``default_text`` describes a default that is not a constant (filled in by a rule, e.g.
+    ``"servo.max_strain_rate"``); ``unit`` is shown in the reference.
+    """
+    extra = {k: v for k, v in (("default_text", default_text), ("unit", unit)) if v is not None}
+    kw: dict[str, Any] = {"description": doc, "json_schema_extra": extra or None}
+    if required:
+        return Field(..., **kw)
+    if isinstance(default, (list, dict)):
+        return Field(default_factory=lambda d=default: copy.deepcopy(d), **kw)
+    return Field(default, **kw)
+
+
+def spec_of(info) -> Leaf | Shape | None:
+    """The leaf type (:class:`Leaf` or :class:`Shape`) of a model field, or ``None``."""
+    for m in info.metadata:
+        if isinstance(m, (Leaf, Shape)):
+            return m
+    return None
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return str(value)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+class Table(BaseModel):
+    """A configuration table: unknown keys are errors, absent keys take their defaults.
+
+    Subclasses declare their keys as fields (with :func:`key`), may rewrite the raw table in
+    :meth:`prepare` and check rules across their keys in :meth:`rules`; both raise
+    :class:`Invalid`. :meth:`resolved` gives the plain dict, absent optional keys left out.
+    """
+
+    model_config = ConfigDict(extra="forbid", validate_default=False)
+
+    #: The table's name in the reference (``"run"``, ``"materials.<name>"``, ``"stages.shear"``).
+    table: ClassVar[str] = ""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _keys(cls, data: Any, info) -> Any:
+        if not isinstance(data, Mapping):
+            raise Invalid("", "must be a table", data)
+        allowed = tuple(cls.model_fields)
+        for k in data:
+            if not isinstance(k, str) or k not in allowed:
+                raise Unknown(k, allowed, cls.unknown_note(k))
+        return cls.prepare(dict(data), _context(info))
+
+    @classmethod
+    def prepare(cls, data: dict, ctx: dict) -> dict:
+        """The raw table, rewritten before its keys are validated (default: as given)."""
+        return data
+
+    @classmethod
+    def unknown_note(cls, key: Any) -> str:
+        return ""
+
+    @model_validator(mode="after")
+    def _rules(self, info) -> "Table":
+        self.rules(_context(info))
+        return self
+
+    def rules(self, ctx: dict) -> None:
+        """Checks across keys (and fills the defaults that depend on other keys)."""
+
+    def resolved(self) -> dict:
+        """The table as a plain nested dict, in declaration order; unset optional keys left out."""
+        return {name: _plain(getattr(self, name)) for name in type(self).model_fields
+                if getattr(self, name) is not None}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Table):
+        return value.resolved()
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
+IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+#: Static exponent p of the elastic normal force F = k δ^p of each contact model
+#: (:attr:`jaxdem.physics.contact.NormalLaw.exponent`).
+CONTACT_EXPONENT = {"linear": 1.0, "hertz_mindlin": 1.5}
+
+#: Smallest restitution the normal dashpot reaches, by contact model:
+#: :func:`jaxdem.physics.restitution.min_restitution` of the model's exponent, computed once
+#: here (tabulating it takes seconds and imports JAX); a test checks that both are equal.
+MIN_RESTITUTION = {"linear": 0.023769513442359672, "hertz_mindlin": 0.028952309996749512}
+
+
+def _ceil(x: float, digits: int = 6) -> float:
+    """``x`` rounded up to ``digits`` significant digits (a bound that is safe to print)."""
+    scale = 10.0 ** (digits - 1 - math.floor(math.log10(abs(x))))
+    return math.ceil(x * scale) / scale
+
+
+class Material(Table):
+    """A named material. E and G are related by E = 2 G (1 + nu); give one of them."""
+
+    table: ClassVar[str] = "materials.<name>"
+
+    young_modulus: Annotated[float, Real("> 0")] = key("Young's modulus E; give it or shear_modulus.", unit="Pa",
+                                     default_text="2 G (1 + nu)")
+    shear_modulus: Annotated[float, Real("> 0")] = key("Shear modulus G; give it or young_modulus.", unit="Pa",
+                                     default_text="E / (2 (1 + nu))")
+    poisson_ratio: Annotated[float, Real("[0, 0.5)")] = key("Poisson's ratio nu.", required=True)
+    density: Annotated[float, Real("> 0")] = key("Solid density.", required=True, unit="kg/m^3")
+    friction: Annotated[float, Real(">= 0")] = key("Interparticle (Coulomb) friction coefficient.", 0.0)
+    restitution: Annotated[float, Real("(0, 1]")] = key(
+        "Requested normal coefficient of restitution. At least the smallest value the normal dashpot "
+        f"reaches: {_ceil(MIN_RESTITUTION['linear'])} with contact.model = \"linear\", "
+        f"{_ceil(MIN_RESTITUTION['hertz_mindlin'])} with \"hertz_mindlin\"; exactly 1 with "
+        "contact.dashpot = false.", 1.0)
+
+    def rules(self, ctx):
+        nu, e, g = self.poisson_ratio, self.young_modulus, self.shear_modulus
+        if e is None and g is None:
+            raise Invalid("young_modulus", "required key is missing (give young_modulus or shear_modulus)")
+        if e is not None and g is not None:
+            if not math.isclose(e, 2.0 * g * (1.0 + nu), rel_tol=1e-6):
+                raise Invalid("shear_modulus", f"give only one of young_modulus and shear_modulus (both given "
+                              f"and E = {e!r} != 2 G (1 + nu) = {2.0 * g * (1.0 + nu)!r})", g)
+        elif e is None:
+            self.young_modulus = 2.0 * g * (1.0 + nu)
+        else:
+            self.shear_modulus = e / (2.0 * (1.0 + nu))
+
+
+class Contact(Table):
+    """Contact law options."""
+
+    table: ClassVar[str] = "contact"
+
+    model: Annotated[str, Text(choices=("hertz_mindlin", "linear"))] = key("Contact law.", "hertz_mindlin")
+    normal_stiffness: Annotated[float, Real("> 0")] = key(
+        "Normal spring stiffness k_n, linear model only.", unit="N/m",
+        default_text="2 E* r* of each pair")
+    tangential_stiffness_ratio: Annotated[float, Real("> 0")] = key("Tangential to normal stiffness, k_t / k_n.",
+                                                  default_text="Mindlin's 4 G* / E* of each pair")
+    rotation: BOOL = key("Integrate particle rotations.", True)
+    tangential: BOOL = key("Compile in the tangential spring and Coulomb slider.", True)
+    dashpot: BOOL = key("Compile in the normal dashpot (viscous damping of the normal force that gives the "
+                        "requested restitution). With false, every material's restitution must be 1.", True)
+
+    def rules(self, ctx):
+        if self.normal_stiffness is not None and self.model != "linear":
+            raise Invalid("normal_stiffness", f"only allowed with contact.model = \"linear\" "
+                          f"(model is \"{self.model}\")", self.normal_stiffness)
+
+
+PARTICLE_ARRAYS = ("radius", "position", "velocity", "angular_velocity")
+
+
+class Particles(Table):
+    """Explicit particles, inline or from a file."""
+
+    table: ClassVar[str] = "particles"
+
+    material: NAMES = key("Material name, or one name per particle.", required=True)
+    radius: Annotated[list[float], Shape("floats", Real("> 0"))] = key(
+        "Radii.", unit="m", default_text="from particles.file")
+    position: VECTORS = key("Centres, one dim-vector per particle.", unit="m", default_text="from particles.file")
+    velocity: VECTORS = key("Velocities.", unit="m/s", default_text="zeros")
+    angular_velocity: SPINS = key("Angular velocities: 3-vectors in 3D, numbers in 2D.", unit="rad/s",
+                                  default_text="zeros")
+    file: PATH = key(".npz or .h5 file with arrays position, radius (, velocity, angular_velocity); relative "
+                     "to the config file's folder. Replaces the inline arrays.")
+
+    @classmethod
+    def prepare(cls, data, ctx):
+        if "file" in data:
+            for name in PARTICLE_ARRAYS:
+                if name in data:
+                    if isinstance(data[name], np.ndarray):  # already resolved: reloaded from the file
+                        del data[name]
+                    else:
+                        raise Invalid(name, "cannot be combined with particles.file")
+        return data
+
+    def rules(self, ctx):
+        dim = ctx.get("dim", 3)
+        if self.file is not None:
+            from .core import load_particle_file  # numpy (h5py lazily)
+
+            path = Path(self.file).expanduser()
+            if not path.is_absolute():
+                base = ctx.get("base_dir")
+                path = (Path(base) if base is not None else Path.cwd()) / path
+            path = path.resolve()
+            if not path.is_file():
+                raise Invalid("file", f"file not found: {path}", self.file)
+            self.file = str(path)
+            arrays = load_particle_file(path, dim)
+            n = arrays["radius"].shape[0]
+            arrays.setdefault("velocity", np.zeros((n, dim)))
+            arrays.setdefault("angular_velocity", np.zeros((n, 3) if dim == 3 else (n,)))
+            for name, arr in arrays.items():
+                setattr(self, name, arr)
+        else:
+            for name in ("radius", "position"):
+                if getattr(self, name) is None:
+                    raise Invalid(name, "required key is missing (or give particles.file)")
+            n = len(self.radius)
+            for name in ("position", "velocity", "angular_velocity"):
+                value = getattr(self, name)
+                if value is not None and len(value) != n:
+                    raise Invalid(name, f"has {count(len(value), 'entry', 'entries')} but particles.radius "
+                                  f"has {n}", value)
+            if self.velocity is None:
+                self.velocity = [[0.0] * dim for _ in range(n)]
+            if self.angular_velocity is None:
+                self.angular_velocity = [[0.0] * 3 for _ in range(n)] if dim == 3 else [0.0] * n
+        if not isinstance(self.material, str) and len(self.material) != n:
+            raise Invalid("material", f"has {count(len(self.material), 'name', 'names')} but there "
+                          f"{'is 1 particle' if n == 1 else f'are {n} particles'}", self.material)
+
+
+class Sample(Table):
+    """Generated sample (lab experiments and benchmark scenes)."""
+
+    table: ClassVar[str] = "sample"
+
+    n_particles: Annotated[int, Int(">= 2")] = key("Number of particles.", 1000)
+    diameters: Annotated[list[float], Shape("floats", Real("> 0"))] = key(
+        "Diameters of the size classes.", [4e-4, 5e-4, 6e-4], unit="m")
+    number_fractions: Annotated[list[float], Shape("floats", Real("(0, 1]"))] = key(
+        "Number fraction of each size class (they sum to 1).",
+        default_text="[0.5, 0.3, 0.2] with 3 diameters, [1.0] with one (required otherwise)")
+    solid_fraction: Annotated[float, Real(lambda dim: "(0, 0.5]" if dim == 3 else "(0, 0.6]")] = key(
+        "Solid fraction of the initial gas of particles.", default_text="0.4 (2D), 0.3 (3D)")
+    material: Annotated[str, Text()] = key("Material of all particles.", default_text="the only material")
+    thickness: Annotated[float, Real("> 0")] = key("2D only: out-of-plane thickness for stresses.", unit="m",
+                                 default_text="the number-weighted mean diameter (2D)")
+    arrangement: Annotated[str, Text(choices=("random", "cubic"))] = key(
+        "'random' (RSA gas at solid_fraction) or 'cubic' (simple cubic/square lattice of diameters[0], n "
+        "rounded to k^dim, neighbours overlapping by lattice_overlap * d).", "random")
+    lattice_overlap: Annotated[float, Real("[0, 0.05)")] = key(
+        "Overlap of lattice neighbours as a fraction of the diameter.", 1e-3)
+
+    def rules(self, ctx):
+        dim = ctx.get("dim", 3)
+        d = self.diameters
+        if "number_fractions" not in self.model_fields_set:
+            if len(d) == 1:
+                self.number_fractions = [1.0]
+            elif len(d) == 3:
+                self.number_fractions = [0.5, 0.3, 0.2]
+            else:
+                raise Invalid("number_fractions", f"required key is missing (the default [0.5, 0.3, 0.2] fits 3 "
+                              f"diameters, sample.diameters has {len(d)})")
+        fr = self.number_fractions
+        if len(fr) != len(d):
+            raise Invalid("number_fractions", f"has {len(fr)} entries but sample.diameters has {len(d)}", fr)
+        if abs(math.fsum(fr) - 1.0) > 1e-9:
+            raise Invalid("number_fractions", f"must sum to 1 (sum is {math.fsum(fr)!r})", fr)
+        if self.solid_fraction is None:
+            self.solid_fraction = 0.3 if dim == 3 else 0.4
+        if self.thickness is not None and dim != 2:
+            raise Invalid("thickness", "only allowed when dim = 2", self.thickness)
+        if dim == 2 and self.thickness is None:
+            self.thickness = math.fsum(f * x for f, x in zip(fr, d))
+
+
+class Cell(Table):
+    """Periodic cell; absent means free space."""
+
+    table: ClassVar[str] = "cell"
+
+    box: MATRIX = key("Rows are the periodic cell vectors; box[i][j] == 0 for j > i (lower triangular), "
+                      "positive determinant.", required=True, unit="m")
+
+    def rules(self, ctx):
+        box, dim = self.box, len(self.box)
+        for i in range(dim):
+            for j in range(i + 1, dim):
+                if box[i][j] != 0.0:
+                    raise Invalid(f"box[{i}][{j}]", "must be 0: the box must be lower triangular in row form "
+                                  "(rows are the cell vectors, box[i][j] == 0 for j > i)", box[i][j])
+        det = math.prod(box[i][i] for i in range(dim))
+        if not det > 0:
+            raise Invalid("box", f"determinant must be > 0 (it is {det!r}); rows are the cell vectors", box)
+
+
+class Wall(Table):
+    """An infinite plane (a line in 2D), any number of them: ``[[walls]]``."""
+
+    table: ClassVar[str] = "walls[]"
+
+    point: VECTOR = key("A point of the plane.", required=True, unit="m")
+    normal: VECTOR = key("Normal pointing into the particle side (normalised on load).", required=True)
+    material: Annotated[str, Text()] = key("'rigid' or a material name.", "rigid")
+
+    def rules(self, ctx):
+        norm = math.sqrt(math.fsum(x * x for x in self.normal))
+        if not (norm > 0 and math.isfinite(norm)):
+            raise Invalid("normal", "must have a finite, non-zero length", self.normal)
+        self.normal = [x / norm for x in self.normal]
+
+
+class Run(Table):
+    """Time integration and recording."""
+
+    table: ClassVar[str] = "run"
+
+    dt: Annotated[float, Real("> 0")] = key("Time step; or give dt_factor.", unit="s")
+    dt_factor: Annotated[float, Real("(0, 1]")] = key(
+        "Time step as a fraction of the critical time step; or give dt.",
+        default_text="0.2 (without dt)")
+    duration: Annotated[float, Real("> 0")] = key(
+        "Simulated time; or give steps. An explicit run needs one of them.", unit="s")
+    steps: Annotated[int, Int(">= 1")] = key("Number of time steps; or give duration.")
+    record_every: Annotated[int, Int(">= 1")] = key("Steps between history records.", 100)
+    trajectory: BOOL = key("Write /trajectory frames.", False)
+    trajectory_every: Annotated[int, Int(">= 1")] = key(
+        "Steps between trajectory frames.", default_text="run.record_every")
+    damping: Annotated[float, Real(">= 0")] = key(
+        "Cundall global mass-proportional damping alpha.", 0.0, unit="1/s")
+    local_damping: Annotated[float, Real("[0, 1)")] = key("Cundall local non-viscous damping coefficient.", 0.0)
+    gravity: VECTOR = key("Gravitational acceleration; absent: none.", unit="m/s^2")
+    chunk_steps: Annotated[int, Int(">= 1")] = key("Steps per compiled chunk between host interactions.", 2000)
+    pair_kernel: Annotated[str, Text(choices=("auto", "fused", "xla"))] = key(
+        "Sphere-sphere pass: 'fused' (one compiled CPU loop, numba), 'xla' (jax.numpy, any device), or 'auto' "
+        "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients.", "auto")
+    progress: BOOL = key("Show a progress bar.", True)
+    checkpoint_every: Annotated[int, Int(">= 0")] = key("Steps between checkpoints (0 = off).", 0)
+    ke_limit: Annotated[float, Real(">= 0")] = key(
+        "Kinetic energy above which a run (explicit or lab) stops as unstable; 0 = no limit.", unit="J",
+        default_text="1000 x the energy the scene can hold (initial kinetic + elastic + gravity work + an "
+                     "elastic scale)")
+
+    def rules(self, ctx):
+        if self.dt is not None and self.dt_factor is not None:
+            raise Invalid("dt_factor", "give only one of run.dt and run.dt_factor", self.dt_factor)
+        if self.dt is None and self.dt_factor is None:
+            self.dt_factor = 0.2
+        if self.duration is not None and self.steps is not None:
+            raise Invalid("steps", "give only one of run.duration and run.steps", self.steps)
+        if self.trajectory_every is None:
+            self.trajectory_every = self.record_every
+
+
+class Neighbors(Table):
+    """Neighbor list options."""
+
+    table: ClassVar[str] = "neighbors"
+
+    skin: Annotated[float, Real("> 0")] = key("Verlet skin as a fraction of the largest particle diameter.", 0.1)
+    capacity_multiplier: Annotated[float, Real(">= 1")] = key("Neighbor buffer over-allocation factor.", 1.5)
+    format: Annotated[str, Text(choices=("ordered_sparse",))] = key("Neighbor list format.", "ordered_sparse")
+
+
+class Servo(Table):
+    """Stress servo controlling the periodic cell (lab experiments)."""
+
+    table: ClassVar[str] = "servo"
+
+    gain: Annotated[float, Real("> 0")] = key(
+        "Dimensionless gain: full max rate at 1/gain relative stress error.", 20.0)
+    max_strain_rate: Annotated[float, Real("> 0")] = key(
+        "Largest servo strain rate; also the default stages[].strain_rate.",
+        1.0, unit="1/s")
+
+
+class Output(Table):
+    """Output and post-processing options."""
+
+    table: ClassVar[str] = "output"
+
+    residual_fraction: Annotated[float, Real("(0, 1]")] = key(
+        "Last fraction of the axial strain averaged for residual values.", 0.2)
+
+
+# --------------------------------------------------------------------------- stages
+
+#: Densest packings of equal discs (hexagonal, π/√12) and spheres (fcc, π/√18): no
+#: compaction of a (near-)monodisperse sample gets below these void ratios, and random
+#: packings stop well above them. Polydispersity allows somewhat denser packings, so a
+#: target is rejected only below half the monodisperse limit.
+DENSEST_SOLID_FRACTION = {2: math.pi / math.sqrt(12.0), 3: math.pi / math.sqrt(18.0)}
+
+
+def min_void_ratio(dim: int) -> float:
+    """Smallest compaction target accepted: half the void ratio of the densest monodisperse packing."""
+    return 0.5 * (1.0 / DENSEST_SOLID_FRACTION[dim] - 1.0)
+
+
+class StageBase(Table):
+    """Keys every stage kind takes."""
+
+    kind: str
+    friction: Annotated[float, Real(">= 0")] = key(
+        "Friction coefficient of every material (and wall) from this stage on; "
+        "absent: unchanged.")
+    damping: Annotated[float, Real(">= 0")] = key(
+        "Global damping alpha from this stage on; absent: unchanged.", unit="1/s")
+
+    @classmethod
+    def unknown_note(cls, key):
+        kind = cls.model_fields["kind"].annotation.__args__[0]
+        users = [k for k, m in STAGE_MODELS.items() if k != kind and key in m.model_fields]
+        if users:
+            return f"a {kind} stage does not take it; {', '.join(users)} stages do"
+        return ""
+
+
+class RunningStage(StageBase):
+    """Keys of the stages that run time steps (every kind but set_friction)."""
+
+    strain_rate: Annotated[float, Real("> 0")] = key(
+        "Strain rate of the cell (the servo's largest rate under stress control).",
+        unit="1/s", default_text="servo.max_strain_rate")
+    max_steps: Annotated[int, Int(">= 1")] = key(
+        "Largest number of steps; the stage ends there even before its goal "
+        "(with a warning in the summary).", 2_000_000)
+    record_every: Annotated[int, Int(">= 1")] = key("Steps between history records in this stage.",
+                                        default_text="run.record_every")
+
+
+class Compaction(RunningStage):
+    """Isotropic compaction: to target_stress (every axis under the stress servo, until the stress is within 1 %
+    of the target and the unbalanced-force index is below unbalanced_force_tol) or to target_void_ratio (every
+    axis shortens at strain_rate until the void ratio is reached). Give exactly one of the two targets."""
+
+    table: ClassVar[str] = "stages.compaction"
+    #: Groups of keys of which exactly one must be given.
+    one_of: ClassVar[tuple[tuple[str, ...], ...]] = (("target_stress", "target_void_ratio"),)
+
+    kind: Literal["compaction"] = key("What the stage does.", required=True)
+    target_stress: Annotated[float, Real("> 0")] = key(
+        "Isotropic stress to reach; or give target_void_ratio.", unit="Pa")
+    target_void_ratio: Annotated[float, Real(lambda dim: f">= {_ceil(min_void_ratio(dim), 4)}",
+                                             why="no {dim}D sphere packing is that dense (half the void ratio of "
+                                                 "the densest monodisperse one)")] = key(
+        "Void ratio to reach; or give target_stress. At least half the void ratio of the densest monodisperse "
+        "packing (no denser packing is reachable); in the first stage, below the void ratio of the initial gas.")
+    unbalanced_force_tol: Annotated[float, Real("> 0")] = key(
+        "Unbalanced-force index under which the stage ends; only with "
+        "target_stress.", default_text="0.01 (with target_stress)")
+
+    def rules(self, ctx):
+        given = [k for k in self.one_of[0] if getattr(self, k) is not None]
+        if not given:
+            raise Invalid("target_stress", "required key is missing: a compaction needs {table}.target_stress or "
+                          "{table}.target_void_ratio (exactly one)")
+        if len(given) == 2:
+            raise Invalid("target_void_ratio", "give only one of {table}.target_stress and "
+                          "{table}.target_void_ratio (a compaction ends at one target)", self.target_void_ratio)
+        if self.target_stress is not None:
+            if self.unbalanced_force_tol is None:
+                self.unbalanced_force_tol = 0.01
+        elif self.unbalanced_force_tol is not None:
+            raise Invalid("unbalanced_force_tol", "only allowed with target_stress (a compaction to "
+                          "target_void_ratio ends at the void ratio)", self.unbalanced_force_tol)
+
+
+_HELD = ("Confining stress to hold; absent: the target_stress of the last earlier compaction (there must be one).")
+
+
+class Equilibrate(RunningStage):
+    """Hold the stress (every axis under the servo) until the unbalanced-force index is below
+    unbalanced_force_tol."""
+
+    table: ClassVar[str] = "stages.equilibrate"
+
+    kind: Literal["equilibrate"] = key("What the stage does.", required=True)
+    target_stress: Annotated[float, Real("> 0")] = key(_HELD, unit="Pa")
+    unbalanced_force_tol: Annotated[float, Real("> 0")] = key(
+        "Unbalanced-force index under which the stage ends.", 0.01)
+
+
+class Shear(RunningStage):
+    """Biaxial (2D) / axisymmetric triaxial (3D) compression: axis shortens at strain_rate, the other axes hold
+    the confining stress, until axial_strain."""
+
+    table: ClassVar[str] = "stages.shear"
+
+    kind: Literal["shear"] = key("What the stage does.", required=True)
+    target_stress: Annotated[float, Real("> 0")] = key(_HELD, unit="Pa")
+    axis: Annotated[int, Int(lambda dim: f"[0, {dim - 1}]")] = key("Loading axis.", 0)
+    axial_strain: Annotated[float, Real("(0, 1)")] = key("Axial (engineering) strain at which the stage ends.", 0.2)
+
+
+class Unload(RunningStage):
+    """The loading axis lengthens at strain_rate, the other axes hold the confining stress, until the axial
+    stress is back at the lateral one."""
+
+    table: ClassVar[str] = "stages.unload"
+
+    kind: Literal["unload"] = key("What the stage does.", required=True)
+    target_stress: Annotated[float, Real("> 0")] = key(_HELD, unit="Pa")
+    axis: Annotated[int, Int(lambda dim: f"[0, {dim - 1}]")] = key("Loading axis.", 0)
+
+
+class SetFriction(StageBase):
+    """Change the friction coefficient of every material (and optionally the damping); runs no steps."""
+
+    table: ClassVar[str] = "stages.set_friction"
+
+    kind: Literal["set_friction"] = key("What the stage does.", required=True)
+    friction: Annotated[float, Real(">= 0")] = key(
+        "Friction coefficient of every material (and wall) from this stage on.",
+        required=True)
+
+
+#: Each stage kind's model, by its ``kind``.
+STAGE_MODELS: dict[str, type[StageBase]] = {
+    "compaction": Compaction, "equilibrate": Equilibrate, "shear": Shear, "unload": Unload,
+    "set_friction": SetFriction,
+}
+STAGE_KINDS = tuple(STAGE_MODELS)
+
+#: One ``[[stages]]`` entry: the model is picked by ``kind``.
+Stage = Annotated[Union[Compaction, Equilibrate, Shear, Unload, SetFriction], Field(discriminator="kind")]
+
+#: Stage kinds that hold a confining stress (their own target_stress or an earlier compaction's).
+_HOLDING = ("equilibrate", "shear", "unload")
+
+
+
+# --------------------------------------------------------------------------- the whole configuration
+
+
+_TABLE_DEFAULTS = {"contact": {}, "run": {}, "neighbors": {}, "servo": {}, "output": {}, "walls": [], "stages": []}
+
+
+class Config(Table):
+    """Top level of a run configuration."""
+
+    table: ClassVar[str] = ""
+
+    dim: Annotated[int, Int(choices=(2, 3))] = key("Spatial dimension.", required=True)
+    precision: Annotated[str, Text(choices=("float32", "float64"))] = key("Floating point precision.", "float64")
+    seed: Annotated[int, Int(">= 0")] = key("Random seed (sample generation).", 0)
+    title: Annotated[str, Text()] = key("Free text describing the run.")
+    experiment: Annotated[str, Text(choices=("explicit", "biaxial", "triaxial"))] = key(
+        "Which protocol runs: explicit dynamics or a lab test; required with [sample].",
+        default_text='"explicit" (with [particles])')
+    materials: dict[str, Material] = key("Named materials, at least one: [materials.<name>].", required=True)
+    contact: Contact = key("Contact law options.")
+    particles: Particles = key("Explicit particles; give it or [sample].")
+    sample: Sample = key("Generated sample; give it or [particles].")
+    cell: Cell = key("Periodic cell; absent: free space.")
+    walls: list[Wall] = key("Planes: [[walls]], any number.", [])
+    run: Run = key("Time integration and recording.")
+    neighbors: Neighbors = key("Neighbor list options.")
+    servo: Servo = key("Stress servo of the periodic cell.")
+    stages: list[Stage] = key("Stages of a lab protocol, run in order: [[stages]].", [])
+    output: Output = key("Output and post-processing options.")
+
+    @classmethod
+    def prepare(cls, data, ctx):
+        has_p, has_s = "particles" in data, "sample" in data
+        if has_p == has_s:
+            raise Invalid("particles", "give exactly one of [particles] (explicit particles) and [sample] "
+                          "(generated sample)" + (", not both" if has_p else ""))
+        if "experiment" not in data:
+            if has_s:
+                raise Invalid("experiment", "required key is missing with [sample] "
+                              "(one of 'explicit', 'biaxial', 'triaxial')")
+            data["experiment"] = "explicit"
+        mats = data.get("materials")
+        if mats is None or (isinstance(mats, Mapping) and not mats):
+            raise Invalid("materials", "required: define at least one [materials.<name>] table")
+        if not isinstance(mats, Mapping):
+            raise Invalid("materials", "must be a table", mats)
+        for name in mats:
+            if not isinstance(name, str) or not IDENTIFIER.match(name):
+                raise Invalid(join("materials", name), "material names must be identifiers "
+                              "([A-Za-z_][A-Za-z0-9_]*)")
+            if name == "rigid":
+                raise Invalid(join("materials", name), "the name 'rigid' is reserved (rigid walls); choose "
+                              "another name")
+        for name, empty in _TABLE_DEFAULTS.items():
+            if data.get(name) is None:
+                data[name] = copy.copy(empty)
+        return data
+
+    @field_validator("walls", "stages", mode="before")
+    @classmethod
+    def _array_of_tables(cls, value, info):
+        if isinstance(value, Mapping) or not isinstance(value, (list, tuple)):
+            raise Invalid("", f"must be an array of tables ([[{info.field_name}]])", value)
+        return list(value)
+
+    def rules(self, ctx):
+        self._material_rules()
+        self._material_names()
+        if self.experiment == "explicit" and self.run.duration is None and self.run.steps is None:
+            raise Invalid("run.steps", "required key is missing (give run.duration or run.steps)")
+        self._stage_rules()
+
+    def _material_rules(self):
+        model = self.contact.model
+        bound = MIN_RESTITUTION[model]
+        for name, m in self.materials.items():
+            key_ = join(join("materials", name), "restitution")
+            if m.restitution < bound:
+                raise Invalid(key_, f"must be in [{_ceil(bound)}, 1] with contact.model = \"{model}\" (the "
+                              f"smallest restitution its normal dashpot reaches is {bound:.6g})", m.restitution)
+            if not self.contact.dashpot and m.restitution < 1.0:
+                raise Invalid(key_, "must be 1 with contact.dashpot = false (no normal dashpot is compiled in "
+                              "to dissipate the impact energy)", m.restitution)
+
+    def _material_names(self):
+        mats = self.materials
+        if self.particles is not None:
+            mat = self.particles.material
+            if isinstance(mat, str):
+                _check_material_name("particles.material", mat, mats)
+            else:
+                for i, name in enumerate(mat):
+                    _check_material_name(f"particles.material[{i}]", name, mats)
+        if self.sample is not None:
+            if self.sample.material is not None:
+                _check_material_name("sample.material", self.sample.material, mats)
+            elif len(mats) == 1:
+                self.sample.material = next(iter(mats))
+            else:
+                raise Invalid("sample.material", "required key is missing (there is more than one material)")
+        for i, w in enumerate(self.walls):
+            _check_material_name(f"walls[{i}].material", w.material, mats, allow_rigid=True)
+
+    def _stage_rules(self):
+        """Fills the defaults that come from other tables and checks the stages as a sequence."""
+        held = None  # target_stress of the last compaction to a stress so far
+        for k, st in enumerate(self.stages):
+            if isinstance(st, RunningStage):
+                if st.strain_rate is None:
+                    st.strain_rate = self.servo.max_strain_rate
+                if st.record_every is None:
+                    st.record_every = self.run.record_every
+            if st.kind in _HOLDING and st.target_stress is None and held is None:
+                raise Invalid(f"stages[{k}].target_stress",
+                              f"required key is missing: a {st.kind} stage holds a confining stress, and no "
+                              f"earlier compaction has a target_stress (give stages[{k}].target_stress, or "
+                              f"compact to a target_stress first)")
+            if st.kind == "compaction" and st.target_stress is not None:
+                held = st.target_stress
+        self._void_ratio_targets()
+
+    def _void_ratio_targets(self):
+        """A first compaction to a void ratio must start above it (the packing bound is the key's range)."""
+        e_start = 1.0 / self.sample.solid_fraction - 1.0 if self.sample is not None else None
+        for k, st in enumerate(self.stages):
+            e = getattr(st, "target_void_ratio", None)
+            if e is None:
+                continue
+            key_ = f"stages[{k}].target_void_ratio"
+            if e_start is not None and k == 0 and e >= e_start:
+                raise Invalid(key_, f"must be below the void ratio of the initial gas, {e_start:.3f} "
+                                    f"(sample.solid_fraction = {self.sample.solid_fraction}), for a compaction", e)
+
+
+def _check_material_name(key_: str, name: str, materials: Mapping, allow_rigid: bool = False) -> None:
+    import difflib
+
+    if name in materials or (allow_rigid and name == "rigid"):
+        return
+    known = list(materials) + (["rigid"] if allow_rigid else [])
+    guess = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+    hint = f"did you mean '{guess[0]}'?" if guess else "defined: " + ", ".join(f"'{k}'" for k in known)
+    raise Invalid(key_, f"unknown material ({hint})", name)
+
+
+#: Every table of the schema, by its name in the reference, in the order of the page.
+TABLES: dict[str, type[Table]] = {
+    "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
+    "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
+    **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output,
+}
