@@ -475,6 +475,13 @@ def test_weird_keys_stay_on_one_line():
     raw["run"]["a\nb"] = 1
     e = err(raw)
     assert e.key == 'run."a\\nb"'
+    raw = spec_raw()
+    raw["dt\n"] = 1  # a trailing newline is not a bare key either
+    assert err(raw).key == '"dt\\n"'
+    raw = spec_raw()
+    raw["materials"]["glass\n"] = raw["materials"]["glass"]
+    e = err(raw)
+    assert e.key == 'materials."glass\\n"' and "identifiers" in str(e)
 
 
 # --------------------------------------------------------------------------- particles from files
@@ -620,19 +627,25 @@ def test_load_errors(tmp_path):
     assert "invalid TOML" in str(info.value) and "\n" not in str(info.value)
 
 
-def test_config_module_is_import_light():
-    """Importing the config package and validating every shipped config imports neither JAX nor
-    h5py nor tomli_w."""
+def test_config_module_is_import_light(tmp_path):
+    """Importing the config package, validating every shipped config, ``jaxdem config KEY`` and
+    writing the reference page import neither JAX nor h5py nor tomli_w."""
     root = Path(__file__).resolve().parents[1]
+    page = tmp_path / "configuration.md"
     code = (
         "import sys, pathlib\n"
         "import jaxdem.io.config as c\n"
         "for p in sorted(pathlib.Path('configs').rglob('*.toml')): c.load_config(p)\n"
-        "c.reference_markdown()\n"
+        "from jaxdem.cli import main\n"
+        "assert main(['config', 'stages.shear.axis']) == 0\n"
+        "from jaxdem.io.config.__main__ import main as write_reference\n"
+        f"assert write_reference(['--write', {str(page)!r}]) == 0\n"
         "bad = [m for m in ('jax', 'jaxlib', 'h5py', 'tomli_w') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert page.read_text(encoding="utf-8") == (root / "docs" / "configuration.md").read_text(encoding="utf-8")
 
 
 # --------------------------------------------------------------------------- property test

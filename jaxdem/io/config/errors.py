@@ -78,7 +78,7 @@ _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
 
 def key_repr(key: Any) -> str:
     """A key as it appears in a dotted key: bare if TOML allows it, else JSON-quoted (one line)."""
-    if isinstance(key, str) and _BARE_KEY.match(key):
+    if isinstance(key, str) and _BARE_KEY.fullmatch(key):
         return key
     return json.dumps(key if isinstance(key, str) else repr(key))
 

@@ -972,7 +972,7 @@ class Config(Table):
         if not isinstance(mats, Mapping):
             raise Invalid("materials", "must be a table", mats)
         for name in mats:
-            if not isinstance(name, str) or not IDENTIFIER.match(name):
+            if not isinstance(name, str) or not IDENTIFIER.fullmatch(name):
                 raise Invalid(join("materials", name), "material names must be identifiers "
                               "([A-Za-z_][A-Za-z0-9_]*)")
             if name == "rigid":
