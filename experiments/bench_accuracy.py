@@ -421,9 +421,10 @@ def _state_arrays(scene) -> dict:
 def prepare_sample(cfg, cache_dir: Path, fresh: bool):
     """Run the preparation stages once (float64, the config's dt_factor) and return the
     prepared state as numpy arrays, plus a summary; cached in ``cache_dir``."""
-    from jaxdem.api import check_time_step, default_ke_limit, energy_budget
+    from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
     from jaxdem.io.config import dump_toml
-    from jaxdem.lab.protocols import Protocol, build_lab_scene
+    from jaxdem.app.scenes import build_lab_scene
+    from jaxdem.lab.protocol import Protocol
     prep_end, _ = _split_stages(cfg)
     key = hashlib.sha256((dump_toml({k: v for k, v in cfg.items() if k != "stages"})
                           + json.dumps(cfg["stages"][:prep_end + 1], sort_keys=True)
@@ -471,8 +472,8 @@ class ShearTemplate:
     ALLOC_BOX_FACTOR = 0.9  # cells sized for a box 10 % more compressed than the prepared one
 
     def __init__(self, cfg, data):
-        from jaxdem.api import critical_time_step_of
-        from jaxdem.lab.protocols import build_lab_scene
+        from jaxdem.app.budget import critical_time_step_of
+        from jaxdem.app.scenes import build_lab_scene
         from jaxdem.space.neighbors import allocate, remap_pair_history
         self.scene = build_lab_scene(cfg)
         self.crit = critical_time_step_of(cfg, self.scene)
@@ -540,8 +541,8 @@ _LAST_RUNS: list = []
 
 def _capture_runs():
     """Keep the RunOutput of every runner call made by Protocol.run_stage (its compile time is
-    not in stage_info): wraps the name ``run`` in jaxdem.lab.protocols, in this process only."""
-    import jaxdem.lab.protocols as protocols
+    not in stage_info): wraps the name ``run`` in jaxdem.lab.protocol, in this process only."""
+    import jaxdem.lab.protocol as protocols
     if getattr(protocols.run, "_bench_wrapped", False):
         return
     original = protocols.run
@@ -555,7 +556,7 @@ def _capture_runs():
 
 
 def shear_variant(template, cfg, data, info, dt_factor, rate, axial_strain, precision, perturb_seed=None):
-    from jaxdem.lab.protocols import Protocol
+    from jaxdem.lab.protocol import Protocol
     _, shear = _split_stages(cfg)
     st = dict(cfg["stages"][shear])
     st.update(strain_rate=rate, axial_strain=axial_strain)

@@ -81,7 +81,7 @@ def build(dim: int, n: int, precision: str):
     import numpy as np
 
     import jaxdem
-    from jaxdem.api import sample_arrays, scene_kwargs
+    from jaxdem.app.scenes import sample_arrays, scene_kwargs
     from jaxdem.engine import Wall, make_scene
     from jaxdem.engine.state import Control
 
@@ -265,7 +265,7 @@ def main() -> None:
     for dim in a.dims:
         rows += bench_dim(dim, a.n, a.precision, a.steps, a.repeats)
     print_table(rows)
-    from jaxdem.api import versions
+    from jaxdem.app.run import versions
     meta = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
             "machine": platform.processor() or platform.machine(), "platform": platform.platform(),
             "cpus": os.cpu_count(), "versions": versions(), "git": git_state(),

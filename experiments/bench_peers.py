@@ -67,7 +67,7 @@ MARK = "PEERS_RESULT "
 
 # ----------------------------------------------------------------------------- scene
 def _material(cfg) -> dict:
-    from jaxdem.api import materials_from_config
+    from jaxdem.app.scenes import materials_from_config
     (name, mat), = materials_from_config(cfg).items()
     return {"young": mat.young_modulus, "shear": mat.shear_modulus, "poisson": mat.poisson_ratio,
             "density": mat.density, "friction": mat.friction, "restitution": mat.restitution, "material": name}
@@ -82,7 +82,7 @@ def _velocities(shape, v0: float, seed: int) -> np.ndarray:
 def lattice_scene(n: int, v0: float, seed: int) -> dict:
     """Lattice, velocities, dt and material of the lattice scene, from the jaxdem config."""
     import jaxdem
-    from jaxdem.api import sample_arrays
+    from jaxdem.app.scenes import sample_arrays
     from jaxdem.physics.timestep import rayleigh_time_step
     cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={n}"])
     box, position, radius = sample_arrays(cfg)
@@ -163,7 +163,7 @@ def random_scene(n: int, v0: float, seed: int, packing: Path) -> dict:
 def _jaxdem_initial_state(position, radius, lengths, cfg) -> tuple[float, float]:
     """Contacts and mean pressure (Pa) of a packing before any step, from jaxdem's force pass."""
     import jax
-    from jaxdem.api import scene_kwargs
+    from jaxdem.app.scenes import scene_kwargs
     from jaxdem.engine import make_scene
     from jaxdem.engine.forces import evaluate
     from jaxdem.measure.contacts import love_stress
@@ -179,7 +179,7 @@ def jaxdem_case(scene_file: str, steps: int, kernel: str = "auto") -> dict:
     """Run jaxdem on the scene in this process (called in a subprocess by the driver)."""
     import jax
     import jaxdem
-    from jaxdem.api import scene_kwargs
+    from jaxdem.app.scenes import scene_kwargs
     from jaxdem.engine import make_scene, run
     s = json.loads(Path(scene_file).read_text())
     cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={s['n']}", f"run.steps={steps}",
@@ -760,4 +760,7 @@ def _report(rows: list, s: dict, a, meta: dict, out: Path, work: Path) -> int:
 
 
 if __name__ == "__main__":
+    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     sys.exit(main())

@@ -30,7 +30,7 @@ def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
     import time
 
     import jaxdem
-    from jaxdem.api import build_scene
+    from jaxdem.app.scenes import build_scene
     from jaxdem.engine import run
     cfg = jaxdem.load_config(ROOT / "configs" / "bench" / f"periodic_{dim}d.toml",
                              [f"sample.n_particles={n}", f"precision=\"{precision}\"", f"run.steps={steps}"])
@@ -141,4 +141,7 @@ def _plot(rows, meta, path: Path, note: str = "") -> None:
 
 
 if __name__ == "__main__":
+    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     main()

@@ -38,12 +38,13 @@ def one_case(name: str, seed: int, overrides=()) -> dict:
     import numpy as np
 
     import jaxdem
-    from jaxdem.lab.protocols import Protocol
+    from jaxdem.app.scenes import build_lab_scene
+    from jaxdem.lab.protocol import Protocol
     cfg = jaxdem.load_config(ROOT / "configs" / f"{name}.toml", [f"seed={seed}", "run.progress=false", *overrides])
     kinds = [s["kind"] for s in cfg["stages"]]
     cfg["stages"] = cfg["stages"][:kinds.index("shear")] if "shear" in kinds else cfg["stages"]
     t0 = time.perf_counter()
-    p = Protocol(cfg, progress=False).run_all()
+    p = Protocol(cfg, build_lab_scene(cfg), progress=False).run_all()
     h = p.history()
     last = -1
     return {"config": name, "seed": seed, "steps": int(p.steps), "wall_s": time.perf_counter() - t0,
@@ -117,4 +118,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     main()

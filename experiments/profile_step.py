@@ -73,11 +73,11 @@ def main() -> None:
     from jax import lax
 
     import jaxdem
-    from jaxdem.api import build_scene
+    from jaxdem.app.scenes import build_scene
     cfg = jaxdem.load_config(a.config, a.set)
     if a.packing:
         import numpy as np
-        from jaxdem.api import scene_kwargs
+        from jaxdem.app.scenes import scene_kwargs
         from jaxdem.engine import make_scene
         from jaxdem.space.order import spatial_order
         data = np.load(a.packing)
@@ -138,4 +138,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     main()

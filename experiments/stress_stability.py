@@ -51,8 +51,9 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxdem.api import (KE_LIMIT_FACTOR, build_scene, critical_time_step_of, energy_budget,  # noqa: E402
-                        versions)
+from jaxdem.app.budget import KE_LIMIT_FACTOR, critical_time_step_of, energy_budget  # noqa: E402
+from jaxdem.app.run import versions  # noqa: E402
+from jaxdem.app.scenes import build_scene  # noqa: E402
 from jaxdem.engine import SimulationError, make_scene, run  # noqa: E402
 from jaxdem.engine import runner as R  # noqa: E402
 from jaxdem.engine.servo import strain_rate_control  # noqa: E402

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
             return 2
         out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
         from jaxdem.api import run, summary_line
-        from jaxdem.engine.checkpoint import CheckpointError
+        from jaxdem.io.checkpoint import CheckpointError
         from jaxdem.engine.runner import RunInterrupted, SimulationError
         try:
             summary = run(cfg, out=out, resume=args.resume)

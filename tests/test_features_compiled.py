@@ -296,3 +296,78 @@ def test_everything_off_is_the_smallest_step(traced):
     for field in ("angular_velocity", "wall_history", "box", "strain_rate"):
         assert bare.passthrough(field), field
     assert bare.n_eqns < 0.7 * on.n_eqns, (bare.n_eqns, on.n_eqns)
+
+
+# ----------------------------------------------------------------------------- static only by switch
+
+
+def _two_spheres(dim: int, friction: float, **kw):
+    """Two glass spheres pressed together and sheared (free space, jax.numpy pass)."""
+    r = 5.0e-3
+    position = np.zeros((2, dim))
+    position[1, 0] = 2 * r * (1 - 2.0e-3)
+    velocity = np.zeros((2, dim))
+    velocity[0, 1], velocity[1, 1] = 0.05, -0.05
+    mats = {"glass": Material(4.8e10, 0.2, 2800.0, friction=friction, restitution=1.0)}
+    return make_scene(dim=dim, position=position, radius=[r, r], species=[0, 0], materials=mats,
+                      species_names=["glass"], velocity=velocity, pair_kernel="xla", **kw)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_zero_values_do_not_compile_features_out(dim):
+    """Friction 0, restitution 1, no damping and zero gravity leave every switched-on feature in."""
+    scene = _two_spheres(dim, 0.0, damping=0.0, local_damping=0.0, gravity=[0.0] * dim, dashpot=True)
+    f = scene.features
+    assert f.tangential and f.rotation and f.normal_damping and f.gravity and f.global_damping and f.local_damping
+    traced = Traced(scene)
+    for leaf in ("params.pairs.friction", "params.pairs.damping", "params.gravity", "params.damping",
+                 "params.local_damping", "state.pair_history"):
+        assert traced.live(leaf), f"{leaf} compiled out although its switch is on"
+    off = _two_spheres(dim, 0.0, tangential=False, dashpot=False).features
+    assert not (off.tangential or off.rotation or off.normal_damping or off.gravity)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_damping_compiled_in_at_zero_is_bitwise_the_undamped_step(dim):
+    """Global and local damping are always compiled in: at α = 0 and c_l = 0 their arithmetic is
+    the identity, so 200 steps give bitwise the state of the step without them."""
+    scene = _two_spheres(dim, 0.3)
+    bare = scene.with_features(global_damping=False, local_damping=False)
+    step_on, step_off = jax.jit(scene.step_fn()), jax.jit(bare.step_fn())
+    a = b = scene.state
+    loaded = 0
+    for _ in range(200):
+        a, b = step_on(scene.params, a), step_off(bare.params, b)
+        for name in ("position", "velocity", "angular_velocity", "pair_history"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)),
+                                          err_msg=f"{name} at step {int(a.step)}")
+        loaded += bool(np.any(np.asarray(a.pair_history) != 0))
+    assert loaded >= 10, f"the tangential spring was loaded in {loaded} steps only: the comparison is void"
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_friction_is_batched_and_differentiated_through_zero(dim):
+    """One compiled step serves μ = 0 and μ = 0.3 side by side (vmap over the friction table), μ = 0
+    gives the frictionless forces, and the derivative of the tangential force in μ at μ = 0 is the
+    sliding limit F_n (|F_t| = μ F_n once the spring exceeds the Coulomb cap), against a finite difference."""
+    from jaxdem.engine.forces import evaluate
+    scene = _two_spheres(dim, 0.0)
+    frictionless = scene.with_features(tangential=False, rotation=False)
+    # a loaded spring well past the cap (μ F_n), so the contact slides for every μ used here
+    state = scene.state.set(pair_history=scene.state.pair_history.at[:, 1].set(1.0e3))
+    feats, space = scene.features, scene.space
+
+    def force_on_0(mu):
+        pairs = scene.params.pairs.set(friction=jnp.full_like(scene.params.pairs.friction, mu))
+        return evaluate(feats, space, scene.params.set(pairs=pairs), state, contact_set=False).force[0]
+
+    batched = jax.vmap(force_on_0)(jnp.asarray([0.0, 0.3]))
+    plain = evaluate(frictionless.features, space, scene.params, state, contact_set=False).force[0]
+    np.testing.assert_array_equal(np.asarray(batched[0]), np.asarray(plain))
+    assert abs(float(batched[1][1])) > 1.0, "the μ = 0.3 member has no tangential force: members do not differ"
+    fn = float(np.linalg.norm(np.asarray(plain)))
+    d_mu = jax.jacfwd(force_on_0)(jnp.asarray(0.0))
+    fd = (force_on_0(1.0e-6) - force_on_0(0.0)) / 1.0e-6
+    assert np.all(np.isfinite(np.asarray(d_mu)))
+    np.testing.assert_allclose(np.asarray(d_mu), np.asarray(fd), rtol=1e-6, atol=1e-9 * fn)
+    np.testing.assert_allclose(abs(float(d_mu[1])), fn, rtol=1e-9)

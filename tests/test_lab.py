@@ -3,7 +3,9 @@ import numpy as np
 import pytest
 
 from jaxdem.io import validate_config
-from jaxdem.lab.protocols import Protocol, void_ratio_of_box
+from jaxdem.app.scenes import build_lab_scene
+from jaxdem.lab.goals import void_ratio_of_box
+from jaxdem.lab.protocol import Protocol
 
 
 def _cfg(dim, n=60, stages=()):
@@ -27,7 +29,7 @@ def test_void_ratio_goal_and_stress_servo_hold(dim):
         {"kind": "compaction", "strain_rate": 10.0, "target_stress": target, "unbalanced_force_tol": 0.02},
         {"kind": "equilibrate", "unbalanced_force_tol": 1e-12, "max_steps": 6000},
     ])
-    p = Protocol(cfg, progress=False)
+    p = Protocol(cfg, build_lab_scene(cfg), progress=False)
     p.run_stage(0, cfg["stages"][0])
     e = p.stage_info[0]["final_void_ratio"]
     goal_e = cfg["stages"][0]["target_void_ratio"]
@@ -53,7 +55,7 @@ def test_shear_stage_reaches_axial_strain_and_reports_summary():
         {"kind": "compaction", "strain_rate": 10.0, "target_stress": 300e3, "unbalanced_force_tol": 0.02},
         {"kind": "shear", "axis": 0, "strain_rate": 20.0, "axial_strain": 0.03},
     ])
-    p = Protocol(cfg, progress=False).run_all()
+    p = Protocol(cfg, build_lab_scene(cfg), progress=False).run_all()
     h = p.history()
     s = p.summary(h)
     shear = h["stage"] == 2

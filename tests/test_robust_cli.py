@@ -24,7 +24,7 @@ import pytest
 import tomli_w
 
 from jaxdem.api import run
-from jaxdem.engine.checkpoint import read_checkpoint
+from jaxdem.io.checkpoint import read_checkpoint
 from jaxdem.io.config import load_config
 from jaxdem.io.output import read_result
 
@@ -148,8 +148,8 @@ def test_sigkill_leaves_a_usable_checkpoint(cluster):
 
 def test_resume_refuses_a_changed_config(tmp_path, capsys):
     from jaxdem import cli
-    from jaxdem.api import build_scene
-    from jaxdem.engine.checkpoint import RunSnapshot, save_checkpoint
+    from jaxdem.app.scenes import build_scene
+    from jaxdem.io.checkpoint import RunSnapshot, save_checkpoint
     from jaxdem.io.config import dump_toml
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(tomli_w.dumps(cluster_scene()))

@@ -21,9 +21,10 @@ import pytest
 import tomli_w
 
 from jaxdem import cli
-from jaxdem.api import KE_LIMIT_FACTOR, build_scene, critical_time_step_of, energy_budget
+from jaxdem.app.budget import KE_LIMIT_FACTOR, critical_time_step_of, energy_budget
+from jaxdem.app.scenes import build_scene
 from jaxdem.engine import runner as R
-from jaxdem.engine.checkpoint import read_checkpoint
+from jaxdem.io.checkpoint import read_checkpoint
 from jaxdem.io.config import load_config, validate_config
 from jaxdem.io.output import read_result, write_result
 from test_robust_common import pair_scene, wall_scene

@@ -25,11 +25,13 @@ import pytest
 import tomli_w
 
 from jaxdem import api, cli
+from jaxdem.app import lab as P
+from jaxdem.app.budget import KE_LIMIT_FACTOR, energy_budget
+from jaxdem.app.scenes import build_scene
 from jaxdem.engine import runner as R
-from jaxdem.engine.checkpoint import CheckpointError, RunSnapshot, read_checkpoint, save_checkpoint
+from jaxdem.io.checkpoint import CheckpointError, RunSnapshot, read_checkpoint, save_checkpoint
 from jaxdem.io.config import apply_overrides, dump_toml, load_config, validate_config
 from jaxdem.io.output import read_result
-from jaxdem.lab import protocols as P
 from test_robust_common import pair_scene
 
 CONFIG = str(Path(__file__).parents[1] / "configs" / "quickstart.toml")
@@ -105,8 +107,8 @@ def test_reference_run_and_its_energy_guard(lab):
     s = ref["summary"]
     assert sorted(starts) == [0, 1, 2, 3, 4] and s["stages"][0]["reached"]   # every stage recorded
     # the default guard: 1000 x the sample's energy budget, far above what the test needs
-    budget = api.energy_budget(cfg, P.build_lab_scene(cfg), 0)["total"]
-    assert s["ke_limit_j"] == pytest.approx(api.KE_LIMIT_FACTOR * budget)
+    budget = energy_budget(cfg, P.build_lab_scene(cfg), 0)["total"]
+    assert s["ke_limit_j"] == pytest.approx(KE_LIMIT_FACTOR * budget)
     assert ref["history"]["kinetic_energy"].max() < 1e-3 * s["ke_limit_j"]
     assert set(ref["fabric"]) >= {"rose_after_compaction_density", "rose_end_of_loading_density"}
 
@@ -184,7 +186,7 @@ def test_resume_refuses_another_config(lab, tmp_path, monkeypatch, capsys):
     # an explicit run's checkpoint for this lab config
     other = validate_config(pair_scene())
     explicit = tmp_path / "explicit.ckpt.h5"
-    save_checkpoint(explicit, RunSnapshot(scene=api.build_scene(other), history={}, trajectory=None, records_done=0,
+    save_checkpoint(explicit, RunSnapshot(scene=build_scene(other), history={}, trajectory=None, records_done=0,
                                           origin_step=0, steps=400, record_every=10), dump_toml(other))
     with pytest.raises(CheckpointError, match="different config"):
         api.run(cfg, out=tmp_path / "x.h5", resume=explicit)

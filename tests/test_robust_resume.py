@@ -12,9 +12,10 @@ import signal
 import numpy as np
 import pytest
 
-from jaxdem.api import build_scene, energy_budget
+from jaxdem.app.budget import energy_budget
+from jaxdem.app.scenes import build_scene
 from jaxdem.engine import runner as R
-from jaxdem.engine.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint)
+from jaxdem.io.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint)
 from jaxdem.io.config import validate_config
 from test_robust_common import approach_scene, pair_scene
 
@@ -169,7 +170,7 @@ def test_neighbor_list_that_cannot_grow_raises(base, tmp_path):
 def test_checkpoint_of_another_scene_is_refused(base, tmp_path):
     cfg, scene, limit, out = base
     path = tmp_path / "x.ckpt.h5"
-    from jaxdem.engine.checkpoint import RunSnapshot
+    from jaxdem.io.checkpoint import RunSnapshot
     save_checkpoint(path, RunSnapshot(scene=out.scene, history=out.history, trajectory=None, records_done=1,
                                       origin_step=0, steps=STEPS, record_every=EVERY), "")
     other = build_scene(validate_config(pair_scene()))
@@ -182,7 +183,7 @@ def test_checkpoint_of_another_scene_is_refused(base, tmp_path):
 def test_checkpoint_write_is_atomic(base, tmp_path, monkeypatch):
     """A write that dies half-way (as under SIGKILL) leaves the previous checkpoint intact."""
     cfg, scene, limit, out = base
-    from jaxdem.engine import checkpoint as C
+    from jaxdem.io import checkpoint as C
     from jaxdem.io import output
     path = tmp_path / "a.ckpt.h5"
     snap = C.RunSnapshot(scene=scene, history={}, trajectory=None, records_done=0, origin_step=0, steps=STEPS,
@@ -192,7 +193,7 @@ def test_checkpoint_write_is_atomic(base, tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk died")
 
-    monkeypatch.setattr(output, "_write_group", boom)
+    monkeypatch.setattr(output, "write_group", boom)
     with pytest.raises(OSError):
         save_checkpoint(path, C.RunSnapshot(scene=out.scene, history=out.history, trajectory=None,
                                             records_done=5, origin_step=0, steps=STEPS, record_every=EVERY), "2nd")
@@ -205,7 +206,7 @@ def test_sample_seed_reproducible():
     raw = {"dim": 2, "experiment": "explicit", "materials": {"m": {"young_modulus": 1e8, "poisson_ratio": 0.3, "density": 2600.0}},
            "sample": {"n_particles": 30, "diameters": [1e-3, 1.2e-3], "number_fractions": [0.5, 0.5]},
            "run": {"steps": 10}}
-    from jaxdem.api import sample_arrays
+    from jaxdem.app.scenes import sample_arrays
     a = sample_arrays(validate_config({**raw, "seed": 3}))
     b = sample_arrays(validate_config({**raw, "seed": 3}))
     c = sample_arrays(validate_config({**raw, "seed": 4}))

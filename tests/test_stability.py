@@ -33,9 +33,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem.api import KE_LIMIT_FACTOR, build_scene, critical_time_step_of, energy_budget
+from jaxdem.app.budget import KE_LIMIT_FACTOR, critical_time_step_of, energy_budget
+from jaxdem.app.scenes import build_scene
 from jaxdem.engine import SimulationError, make_scene, run
-from jaxdem.engine import runner as R
+from jaxdem.engine import reallocation
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.io.config import validate_config
 from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW
@@ -242,13 +243,13 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
     rate = np.log((phi0 / phi1) ** (1 / dim)) / (schedule * float(sc.params.dt))
     sc = replace(sc, params=sc.params.set(control=strain_rate_control(dim, rate, sc.dtype)))
     calls = []
-    original = R._reallocate
+    original = reallocation.reallocate
 
     def counting(scene, state, code):
         calls.append((int(state.step), int(code)))
         return original(scene, state, code)
 
-    monkeypatch.setattr(R, "_reallocate", counting)
+    monkeypatch.setattr(reallocation, "reallocate", counting)
     out = run(sc, steps, every, progress=False, trajectory_every=every)
     h, tr = out.history, out.trajectory
     counts = np.array([len(brute_force_contacts(np.linalg.solve(h["box"][k].T, tr["position"][k].T).T,

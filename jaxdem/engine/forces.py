@@ -22,7 +22,8 @@ from jax import lax
 
 from jaxdem.engine import fused
 from jaxdem.engine.state import Features, Params, State
-from jaxdem.measure.contacts import ContactSet, contact_virial
+from jaxdem.geometry import ContactSet, levers, sphere_pairs, sphere_plane
+from jaxdem.measure.contacts import contact_virial
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness,
                                     tangential_force)
 from jaxdem.physics.vector import matvec, moment, omega_cross, safe_norm, zeros_angular
@@ -38,13 +39,6 @@ class Contacts(NamedTuple):
     pair_history: jnp.ndarray  # (capacity, dim) new tangential forces
     wall_history: jnp.ndarray  # (n, W, dim)
     wall_normal_force: jnp.ndarray  # (n, W)
-
-
-def _levers(ri, rj, overlap):
-    """Lever arms from the centres to the contact point, R − δ/2 (YADE's choice): they add up to
-    the centre distance, so contact moments conserve angular momentum exactly."""
-    half = 0.5 * jnp.maximum(overlap, 0.0)
-    return ri - half, rj - half
 
 
 def sum_onto_particles(slots, columns, j_signs):
@@ -83,11 +77,8 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
     valid = idx[0] < n
     i = jnp.where(valid, idx[0], 0)
     j = jnp.where(valid, idx[1], 0)
-    branch = jax.vmap(space.displacement, (0, 0, None))(state.position[j], state.position[i], state.box)
-    dist = safe_norm(branch)
-    normal = branch / jnp.where(dist > 0, dist, 1.0)[:, None]
+    branch, _, normal, overlap = sphere_pairs(space.displacement, state.position, state.box, params.radius, i, j)
     ri, rj = params.radius[i], params.radius[j]
-    overlap = ri + rj - dist
     active = valid & (overlap > 0)
 
     mi, mj = params.mass[i], params.mass[j]
@@ -109,7 +100,7 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
         v_c = v_rel
         if features.rotation:
             w = state.angular_velocity
-            li, lj = _levers(ri, rj, overlap)
+            li, lj = levers(ri, rj, overlap)
             spin = li[:, None] * w[i] + lj[:, None] * w[j] if w.ndim == 2 else li * w[i] + lj * w[j]
             v_c = v_rel + omega_cross(spin, normal)
         k_t = pt.stiffness_ratio[si, sj] * elastic_tangent_stiffness(features.law, overlap, k)
@@ -124,9 +115,8 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
 def wall_contacts(features: Features, space, params: Params, state: State):
     """Sphere–plane contacts, dense over (particle, wall)."""
     x = space.real_position(state.position, state.box)
-    h = jnp.sum((x[:, None, :] - params.wall_point[None]) * params.wall_normal[None], axis=-1)
+    overlap = sphere_plane(x, params.radius, params.wall_point, params.wall_normal).overlap   # (n, W)
     r = params.radius[:, None]
-    overlap = r - h                                  # (n, W)
     active = overlap > 0
     normal = -jnp.broadcast_to(params.wall_normal[None], x.shape[:1] + params.wall_normal.shape)
     s = params.species
@@ -184,7 +174,7 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
     torque = zeros_angular(n, dim, f_i.dtype)
     if features.rotation and features.tangential:
-        # the moment on either end is (R_p − δ/2) n × F_t (the levers of _levers): sum
+        # the moment on either end is (R_p − δ/2) n × F_t (:func:`jaxdem.geometry.levers`): sum
         # n × F_t and (δ/2) n × F_t, then scale the first by R_p
         ri = params.radius[jnp.minimum(pairs.i, n - 1)]
         rj = params.radius[jnp.minimum(pairs.j, n - 1)]

@@ -36,11 +36,8 @@ identical to the uninterrupted run.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import signal
-import sys
-import threading
 import time as _time
 from dataclasses import dataclass, replace
 
@@ -49,116 +46,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxdem.engine.checkpoint import RunSnapshot
+from jaxdem.engine import reallocation
+from jaxdem.engine.guards import SimulationError, first_failure, guard_fields
+from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.scene import Scene
-from jaxdem.engine.state import State
-from jaxdem.space.neighbors import LOSSY_BITS, PAIR_LIST_OVERFLOW, allocate, describe_error, remap_pair_history
+from jaxdem.engine.signals import RunInterrupted, catch_signals, clear_interrupt, interrupt_requested, request_interrupt
+from jaxdem.engine.snapshot import RunSnapshot
+from jaxdem.space.neighbors import LOSSY_BITS, describe_error, quiet_scatter_warning
 
-
-class SimulationError(RuntimeError):
-    """A run that cannot continue safely.
-
-    Attributes:
-        state: the last good state (the last record that passed every guard).
-        step: the step at which the problem was seen.
-        particle: the particle concerned (None when not one particle's).
-        quantity: what went wrong ("position", "velocity", "kinetic_energy", "wall", "neighbors", ...).
-        value: the offending value, when there is one.
-        snapshot: :class:`RunSnapshot` of the last good state (history up to it).
-        checkpoint: path of the checkpoint written from it (set by the caller that wrote it).
-    """
-
-    def __init__(self, message, state=None, step=None, *, particle=None, quantity=None, value=None,
-                 snapshot=None):
-        super().__init__(message)
-        self.state = state
-        self.step = step
-        self.particle = particle
-        self.quantity = quantity
-        self.value = value
-        self.snapshot = snapshot
-        self.checkpoint = None
-
-
-class RunInterrupted(RuntimeError):
-    """The run was stopped by a signal (or Ctrl-C) at a chunk boundary.
-
-    Attributes:
-        signum: ``signal.SIGINT`` or ``signal.SIGTERM``.
-        snapshot: :class:`RunSnapshot` of the last completed chunk.
-        step: its step.
-        checkpoint: path of the checkpoint written from it (set by the caller that wrote it).
-    """
-
-    def __init__(self, message, signum=signal.SIGINT, snapshot=None):
-        super().__init__(message)
-        self.signum = int(signum)
-        self.snapshot = snapshot
-        self.step = None if snapshot is None else int(snapshot.scene.state.step)
-        self.checkpoint = None
-        self.result = None
-
-    @property
-    def exit_code(self) -> int:
-        """128 + signal number: 130 for SIGINT, 143 for SIGTERM."""
-        return 128 + self.signum
-
-
-# ----------------------------------------------------------------------------- interruption
-
-_INTERRUPT = {"signum": None}
-
-
-def request_interrupt(signum: int = signal.SIGINT) -> None:
-    """Ask the running loop to stop at the next chunk boundary (what the signal handler does)."""
-    if _INTERRUPT["signum"] is None:
-        _INTERRUPT["signum"] = int(signum)
-
-
-def interrupt_requested():
-    """The signal number of a pending interruption, or None."""
-    return _INTERRUPT["signum"]
-
-
-def clear_interrupt() -> None:
-    _INTERRUPT["signum"] = None
-
-
-@contextlib.contextmanager
-def catch_signals(signals=(signal.SIGINT, signal.SIGTERM)):
-    """Within the block, SIGINT/SIGTERM ask the run to stop at the next chunk boundary
-    (checkpoint, partial result) instead of killing it; a second signal raises
-    ``KeyboardInterrupt`` at once. Outside the main thread this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    clear_interrupt()
-
-    def handler(signum, frame):
-        if _INTERRUPT["signum"] is not None:
-            raise KeyboardInterrupt
-        request_interrupt(signum)
-        print(f"\n{signal.Signals(signum).name} received: finishing the current chunk, then stopping with a "
-              f"checkpoint and a partial result (send it again to stop sooner)", file=sys.stderr, flush=True)
-
-    previous = {}
-    try:
-        for s in signals:
-            previous[s] = signal.signal(s, handler)
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-        clear_interrupt()
+__all__ = ["RunInterrupted", "RunOutput", "RunSnapshot", "SimulationError", "catch_signals", "clear_interrupt",
+           "interrupt_requested", "request_interrupt", "run"]
 
 
 #: Test hook: called as ``_chunk_hook(state)`` after every accepted chunk (may raise
 #: ``KeyboardInterrupt`` or call :func:`request_interrupt`).
 _chunk_hook = None
-
-
-# ----------------------------------------------------------------------------- outputs
 
 
 @dataclass
@@ -185,54 +88,6 @@ class RunOutput:
 
 
 TRAJECTORY_FIELDS = ("position", "velocity", "angular_velocity")
-QUANTITIES = ("position", "velocity", "angular_velocity")
-#: A guard fires when a sphere travels more than this fraction of its radius in one step.
-MAX_TRAVEL = 0.5
-#: Centres closer than this fraction of R_i + R_j count as coincident (no contact normal).
-COINCIDENT = 1.0e-9
-
-
-def _guard_fields(features, space, params, state) -> dict:
-    """Per-record guard values (host-checked; names start with '_' and never reach /history)."""
-    x, v, w = state.position, state.velocity, state.angular_velocity
-    fin_x = jnp.all(jnp.isfinite(x), axis=-1)
-    fin_v = jnp.all(jnp.isfinite(v), axis=-1)
-    fin_w = jnp.isfinite(w) if w.ndim == 1 else jnp.all(jnp.isfinite(w), axis=-1)
-    ok = fin_x & fin_v & fin_w
-    p = jnp.argmin(ok)
-    g = {"_finite": jnp.all(ok), "_bad_particle": p.astype(jnp.int32), "_bad_count": jnp.sum(~ok).astype(jnp.int32),
-         "_bad_quantity": jnp.where(~fin_x[p], 0, jnp.where(~fin_v[p], 1, 2)).astype(jnp.int32)}
-    w2 = w**2 if w.ndim == 1 else jnp.sum(w**2, axis=-1)
-    ke = 0.5 * params.mass * jnp.sum(v**2, axis=-1) + 0.5 * w2 / params.inv_inertia
-    g["_ke_particle"] = jnp.argmax(ke).astype(jnp.int32)
-    g["_ke_particle_value"] = jnp.max(ke)
-    if features.n_walls and not space.periodic:
-        xr = space.real_position(x, state.box)
-        h = jnp.sum((xr[:, None, :] - params.wall_point[None]) * params.wall_normal[None], axis=-1)
-        depth = -(h + params.radius[:, None])  # > 0: the whole sphere is behind the wall
-        k = jnp.argmax(depth.reshape(-1))
-        nw = depth.shape[1]
-        g["_wall_depth"] = depth.reshape(-1)[k]
-        g["_wall_particle"] = (k // nw).astype(jnp.int32)
-        g["_wall_index"] = (k % nw).astype(jnp.int32)
-    # travel per step against the radius: a sphere that moves more than half its radius in
-    # one step can pass through a partner before any contact force acts
-    speed = jnp.sqrt(jnp.sum(v**2, axis=-1))
-    travel = speed * params.dt / params.radius
-    g["_travel"] = jnp.max(travel)
-    g["_travel_particle"] = jnp.argmax(travel).astype(jnp.int32)
-    # coincident centres: the contact normal is undefined (no force would ever separate them)
-    n = x.shape[0]
-    idx = state.neighbors.idx
-    valid = idx[0] < n
-    i, j = jnp.where(valid, idx[0], 0), jnp.where(valid, idx[1], 0)
-    d = jax.vmap(space.displacement, (0, 0, None))(x[j], x[i], state.box)
-    close = valid & (jnp.sum(d * d, axis=-1) <= (COINCIDENT * (params.radius[i] + params.radius[j]))**2)
-    k = jnp.argmax(close)
-    g["_coincident"] = jnp.sum(close).astype(jnp.int32)
-    g["_coincident_pair"] = jnp.stack([i[k], j[k]]).astype(jnp.int32)
-    g["_nbr_error"] = state.neighbors.error.code.astype(jnp.int32)
-    return g
 
 
 def _chunk_fn(scene: Scene, capacity: int, record_every: int, trajectory: bool, stop_fn):
@@ -247,7 +102,7 @@ def _chunk_fn(scene: Scene, capacity: int, record_every: int, trajectory: bool, 
             row["position"] = space.real_position(state.position, state.box)
             row["velocity"] = state.velocity
             row["angular_velocity"] = state.angular_velocity
-        row.update(_guard_fields(features, space, params, state))
+        row.update(guard_fields(features, space, params, state))
         return row
 
     def chunk(params, state, goal, n):
@@ -293,157 +148,15 @@ def _compiled_chunk(scene: Scene, capacity, record_every, trajectory, stop_fn, a
         return _CACHE[key], 0.0
     t0 = _time.perf_counter()
     fn = _chunk_fn(scene, capacity, record_every, trajectory, stop_fn)
-    _CACHE[key] = fn.lower(*args).compile()
+    with quiet_scatter_warning():
+        _CACHE[key] = fn.lower(*args).compile()
     return _CACHE[key], _time.perf_counter() - t0
-
-
-def _reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
-    """New neighbor list after an error: more capacity and/or coarser cells.
-
-    Cells too small: cells sized for the current box compressed by 15 %; otherwise the
-    cells stay as they were (sized for the box of the last allocation). jax-md's grid
-    or cell list overflowed: the grid gets ``extra`` places per particle and per cell
-    (16, then twice as many each time). Our pruned pair list overflowed: its capacity
-    and slot-map width grow by half at least. Growth is never undone by a later
-    reallocation. Either way the pair capacity is counted in the current box (not in the
-    compressed one, whose extra pairs would only be padding that every step computes).
-    The allocation inputs are kept in ``scene.info["neighbor_alloc"]`` so that a
-    checkpoint can rebuild exactly this list (same static fields) on resume."""
-    prev = scene.info.get("neighbor_alloc", {})
-    last_cells = prev.get("box", scene.info.get("cell_box"))
-    if code & 4 or last_cells is None:
-        alloc_box = state.box * (0.85 if code & 4 else scene.alloc_box_factor)
-    else:
-        alloc_box = jnp.asarray(last_cells, state.box.dtype)
-    nb = state.neighbors
-    # growth is kept: without it the grid and the pair list took turns overflowing
-    extra, min_capacity, min_width = (prev.get(k, 0) for k in ("extra_capacity", "min_capacity", "min_width"))
-    if code & 3:
-        extra = max(16, 2 * extra)
-    if code & PAIR_LIST_OVERFLOW:
-        min_capacity = max(min_capacity, int(1.5 * nb.idx.shape[1]) + 1)
-        min_width = max(min_width, int(1.5 * nb.slots.shape[1]) + 1)
-    new = allocate(scene.neighbor_fns, state.position, alloc_box, scene.space.periodic, extra_capacity=extra,
-                   count_box=state.box, min_capacity=min_capacity, min_width=min_width)
-    history = remap_pair_history(nb.idx, state.pair_history, new.idx, scene.n)
-    state = replace(state, neighbors=new, pair_history=history,
-                    reference_position=state.position, reference_box=state.box)
-    info = dict(scene.info)
-    info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
-                              "extra_capacity": int(extra), "count_box": np.asarray(state.box),
-                              "min_capacity": min_capacity, "min_width": min_width}
-    return replace(scene, state=state, info=info), state
-
-
-# ----------------------------------------------------------------------------- guards
-
-
-def _critical_note(scene: Scene) -> str:
-    crit = scene.info.get("critical_dt")
-    dt = float(scene.params.dt)
-    if crit:
-        return f"dt = {dt:.3e} s = {dt / crit:.3g} x the critical time step {crit:.3e} s"
-    return f"dt = {dt:.3e} s"
-
-
-def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
-    """The first record of ``rows`` that fails a runtime guard, as
-    ``(index, message, details)``, or None. ``details`` has step, particle, quantity, value."""
-    ke = np.asarray(rows["kinetic_energy"])
-    m = ke.shape[0]
-    if m == 0:
-        return None
-    steps = np.asarray(rows["step"])
-    bad = ~np.isfinite(ke)
-    finite = np.asarray(rows["_finite"]) if "_finite" in rows else np.ones(m, bool)
-    bad |= ~finite
-    over = np.zeros(m, bool) if ke_limit is None else (ke > ke_limit)
-    through = np.asarray(rows["_wall_depth"]) > 0 if "_wall_depth" in rows else np.zeros(m, bool)
-    fast = np.asarray(rows["_travel"]) > MAX_TRAVEL if "_travel" in rows else np.zeros(m, bool)
-    coincide = np.asarray(rows["_coincident"]) > 0 if "_coincident" in rows else np.zeros(m, bool)
-    any_bad = bad | over | through | fast | coincide
-    if not any_bad.any():
-        return None
-    j = int(np.argmax(any_bad))
-    step = int(steps[j])
-    last = f"; last good state at step {int(steps[j - 1])}" if j > 0 else ""
-    if bad[j]:
-        if not finite[j]:
-            p = int(rows["_bad_particle"][j])
-            q = QUANTITIES[int(rows["_bad_quantity"][j])]
-        else:
-            p, q = None, "kinetic_energy"
-        who = ""
-        if p is not None:
-            count = int(rows["_bad_count"][j]) if "_bad_count" in rows else 1
-            who = f" of particle {p}" + (f" (and of {count - 1} more)" if count > 1 else "")
-        msg = (f"non-finite {q.replace('_', ' ')}{who} at step {step}{last}: the run blew up "
-               f"({_critical_note(scene)}; time step too large?)")
-        return j, msg, {"step": step, "particle": p, "quantity": q, "value": float("nan")}
-    if coincide[j]:
-        pi, pj = (int(a) for a in rows["_coincident_pair"][j])
-        count = int(rows["_coincident"][j])
-        more = f" (and {count - 1} more pairs)" if count > 1 else ""
-        msg = (f"particles {pi} and {pj} have coincident centres at step {step}{more}{last}: their contact "
-               f"normal is undefined and no force can separate them (overlapping input positions?)")
-        return j, msg, {"step": step, "particle": pi, "quantity": "position", "value": 0.0, "partner": pj}
-    if through[j]:
-        p = int(rows["_wall_particle"][j])
-        w = int(rows["_wall_index"][j])
-        d = float(rows["_wall_depth"][j])
-        msg = (f"particle {p} passed through wall {w} at step {step} (its surface is {d:.3e} m behind the "
-               f"wall plane){last}: time step too large or impact too fast ({_critical_note(scene)})")
-        return j, msg, {"step": step, "particle": p, "quantity": "wall", "value": d, "wall": w}
-    if fast[j]:
-        p = int(rows["_travel_particle"][j])
-        t = float(rows["_travel"][j])
-        msg = (f"particle {p} moves {t:.2f} of its radius per step at step {step} (limit {MAX_TRAVEL}){last}: "
-               f"too fast for the time step, it could pass through a partner before the contact acts "
-               f"({_critical_note(scene)}; reduce the time step or the speeds)")
-        return j, msg, {"step": step, "particle": p, "quantity": "velocity", "value": t}
-    p = int(rows["_ke_particle"][j]) if "_ke_particle" in rows else None
-    pv = float(rows["_ke_particle_value"][j]) if "_ke_particle_value" in rows else float("nan")
-    who = f" (particle {p} carries the most, {pv:.3e} J)" if p is not None else ""
-    msg = (f"kinetic energy blew up to {ke[j]:.3e} J (limit {ke_limit:.3e} J) at step {step}{who}{last}: "
-           f"the time step is too large for these contacts ({_critical_note(scene)})")
-    return j, msg, {"step": step, "particle": p, "quantity": "kinetic_energy", "value": float(ke[j])}
-
-
-def check_state(scene: Scene, state: State, rows: dict, ke_limit: float | None):
-    """Runtime guards after a chunk; raise SimulationError naming step, particle and quantity."""
-    if "_finite" not in rows:  # rows without guard fields: check the final state
-        for name in QUANTITIES:
-            arr = np.asarray(getattr(state, name))
-            bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=-1)
-            if bad.any():
-                p = int(np.argmax(bad))
-                raise SimulationError(
-                    f"non-finite {name.replace('_', ' ')} of particle {p} by step {int(state.step)} "
-                    f"({_critical_note(scene)}; time step too large?)", step=int(state.step), particle=p,
-                    quantity=name)
-    fail = first_failure(scene, rows, ke_limit)
-    if fail is not None:
-        _, msg, d = fail
-        raise SimulationError(msg, step=d["step"], particle=d["particle"], quantity=d["quantity"], value=d["value"])
-    if "_wall_depth" not in rows and scene.features.n_walls and not scene.space.periodic:
-        x = np.asarray(scene.space.real_position(state.position, state.box))
-        h = np.einsum("nwd,wd->nw", x[:, None, :] - np.asarray(scene.params.wall_point)[None],
-                      np.asarray(scene.params.wall_normal))
-        through = h < -np.asarray(scene.params.radius)[:, None]
-        if through.any():
-            p, w = np.argwhere(through)[0]
-            raise SimulationError(f"particle {p} passed through wall {w} by step {int(state.step)} "
-                                  f"(time step too large or impact too fast)", step=int(state.step),
-                                  particle=int(p), quantity="wall")
-
-
-# ----------------------------------------------------------------------------- the loop
 
 
 def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int = 2000, trajectory_every: int = 0,
         progress: bool = True, stop=None, label: str = "run", ke_limit: float | None = None,
         max_reallocations: int = 20, checkpoint_every: int = 0, on_checkpoint=None,
-        resume: RunSnapshot | None = None) -> RunOutput:
+        resume: RunSnapshot | None = None, progress_fn=None) -> RunOutput:
     """Advance ``scene`` by ``steps`` steps, recording every ``record_every``.
 
     ``ceil(steps / record_every)`` records are taken, so the run ends on a record.
@@ -454,6 +167,9 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
             recompile); the run ends at the first record where it holds.
         trajectory_every: record positions/velocities every this many steps
             (a multiple of ``record_every``; 0 = none).
+        progress: show progress on stderr (:class:`jaxdem.engine.progress.Progress`).
+        progress_fn: ``(first_row, last_row) -> (text, fraction)``: progress toward the
+            goal of a run that ends on ``stop`` (None: progress in steps).
         ke_limit: kinetic energy (J) that signals an instability (None = no limit).
         max_reallocations: neighbor-list reallocations allowed in the whole run; one more
             raises :class:`SimulationError` (the list cannot grow).
@@ -463,7 +179,7 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
         on_checkpoint: callable receiving a :class:`RunSnapshot`; also called with the
             last good state before :class:`SimulationError` and with the last completed
             chunk before :class:`RunInterrupted` is raised.
-        resume: a :class:`RunSnapshot` (:func:`jaxdem.engine.checkpoint.load_checkpoint`)
+        resume: a :class:`RunSnapshot` (:func:`jaxdem.io.checkpoint.load_checkpoint`)
             to continue from; its ``scene`` replaces ``scene``, ``steps`` and
             ``record_every`` must be those of the original run. The result (history,
             trajectory, final state) is bitwise that of the uninterrupted run.
@@ -507,11 +223,8 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
     session_start = int(state.step)
     done = resume is not None and resume.stopped  # a snapshot taken as the stop predicate held: nothing left
     t0 = _time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=n_records_total * record_every, initial=records_done * record_every, unit="step",
-                   desc=label, file=sys.stderr, dynamic_ncols=True, mininterval=1.0, leave=False)
+    bar = Progress(label, n_records_total * record_every, records_done * record_every, progress_fn) \
+        if progress else None
     compile_time = 0.0
     next_ckpt = (int(state.step) // checkpoint_every + 1) * checkpoint_every if checkpoint_every > 0 else None
 
@@ -611,15 +324,14 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
                                 f"{reallocs - 1} reallocations (capacity {cap} pairs, max_reallocations = "
                                 f"{max_reallocations}); last good state at step {int(state.step)}",
                                 step=bad_step, quantity="neighbors", value=cap)
-                        scene, state = _reallocate(scene, state, code)
+                        scene, state = reallocation.reallocate(scene, state, code)
                         committed = (state,) + committed[1:]
                         continue
                     _, msg, d = fail
                     raise fail_with(msg, step=d["step"], particle=d["particle"], quantity=d["quantity"],
                                     value=d["value"])
                 if bar is not None:
-                    bar.update(records_done * record_every - bar.n)
-                    bar.set_postfix_str(f"t={float(state.time):.3e} s", refresh=False)
+                    bar.update(records_done * record_every, float(state.time), hist_parts)
                 if _chunk_hook is not None:
                     _chunk_hook(state)
             except KeyboardInterrupt:

@@ -79,8 +79,13 @@ class Scene:
 
 
 def _dtype(precision: str):
+    """The floating dtype of ``precision``; float64 needs JAX's 64-bit mode, switched on by the caller
+    (a process-wide JAX setting is the program's choice, not a scene's)."""
     if precision == "float64":
-        jax.config.update("jax_enable_x64", True)
+        if not jax.config.jax_enable_x64:
+            raise ValueError("precision 'float64' needs JAX's 64-bit mode: call "
+                             "jax.config.update('jax_enable_x64', True) at the start of the program, or build and "
+                             "run the scene inside `with jax.enable_x64(True):` (jaxdem.run does this itself)")
         return jnp.float64
     if precision == "float32":
         return jnp.float32
@@ -118,10 +123,10 @@ def use_fused_pairs(pair_kernel: str) -> bool:
 
 def make_scene(*, dim: int, position, radius, species, materials: dict[str, Material], species_names,
                velocity=None, angular_velocity=None, box_rows=None, walls=(), model="hertz_mindlin",
-               rotation=True, tangential=True, linear_stiffness=0.0, stiffness_ratio=None,
+               rotation=True, tangential=True, dashpot=True, linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
-               precision="float64", alloc_box_factor=1.0, force_all_features=False, pair_kernel="auto") -> Scene:
+               precision="float64", alloc_box_factor=1.0, pair_kernel="auto") -> Scene:
     """Build a scene from plain arrays (SI units).
 
     Args:
@@ -137,8 +142,16 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         skin_ratio: neighbor skin as a fraction of the largest diameter.
         alloc_box_factor: cells are sized for the box scaled by this factor (< 1 when
             the cell will be compressed), until a reallocation sizes them anew.
-        force_all_features: keep rotation/tangential/damping code compiled in even if
-            the initial values make them unnecessary (used by multi-stage protocols).
+        rotation, tangential, dashpot: compile rotations, tangential springs with Coulomb
+            sliders, and normal dashpots in (the config's ``contact.rotation``,
+            ``contact.tangential``, ``contact.dashpot``). A feature is compiled out only by
+            its switch, never because a value is zero: friction 0 with ``tangential``
+            on is a frictional law at μ = 0 (a batch or a gradient may move μ off 0).
+        gravity: ``(dim,)`` (m/s²) compiles the body force in (zeros included); None leaves it out.
+
+    Global and local damping are always compiled in: they cost O(n) per step, and at
+    α = 0 (c_l = 0) their arithmetic is the identity, so results are bitwise those of a
+    step without them (tested).
         pair_kernel: ``"fused"`` (the compiled CPU loops of :mod:`jaxdem.engine.fused`),
             ``"xla"`` (the ``jax.numpy`` pass), or ``"auto"``: fused when jax runs on the
             CPU and numba is installed (see :func:`use_fused_pairs`).
@@ -179,16 +192,12 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
     if dt is None:
         dt = dt_factor * critical_time_step(law, {i: m for i, m in enumerate(mats)}, species, radius, mass,
                                             linear_stiffness=linear_stiffness)
-    any_friction = any(m.friction > 0 for m in mats)
-    any_damping = any(m.restitution < 1 for m in mats)
+    if not dashpot and any(m.restitution < 1 for m in mats):
+        raise ValueError("a restitution below 1 needs the normal dashpot (dashpot=True)")
     features = Features(
-        dim=dim, law=law,
-        rotation=bool(rotation) and (bool(tangential) and (any_friction or force_all_features)),
-        tangential=bool(tangential) and (any_friction or force_all_features),
-        normal_damping=any_damping or force_all_features,
-        n_walls=len(walls), gravity=gravity is not None and any(g != 0 for g in gravity),
-        periodic=periodic, deforming=bool(deforming),
-        global_damping=damping > 0 or force_all_features, local_damping=local_damping > 0,
+        dim=dim, law=law, rotation=bool(rotation) and bool(tangential), tangential=bool(tangential),
+        normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
+        periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
         fused_pairs=use_fused_pairs(pair_kernel))
 
     r_contact = 2.0 * float(radius.max())

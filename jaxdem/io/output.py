@@ -44,14 +44,14 @@ FORMAT_VERSION = 1
 _RESERVED = ("history", "final", "trajectory", "config", "summary")
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """Converts numpy values to Python ones and NaN / inf to ``None`` (JSON ``null``)."""
     if isinstance(value, Mapping):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
+        return json_safe(value.tolist())
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
@@ -72,12 +72,12 @@ def _as_array(group: str, name: str, value: Any) -> np.ndarray:
     return arr
 
 
-def _write_group(h5: h5py.Group, group: str, data: Mapping[str, Any]) -> None:
+def write_group(h5: h5py.Group, group: str, data: Mapping[str, Any]) -> None:
     grp = h5.create_group(group)
     for name, value in data.items():
         if isinstance(value, Mapping):  # nested group
             _as_array(group, name, 0)  # checks the name
-            _write_group(grp, name, value)
+            write_group(grp, name, value)
             continue
         arr = _as_array(group, name, value)
         kwargs: dict[str, Any] = {}
@@ -88,7 +88,7 @@ def _write_group(h5: h5py.Group, group: str, data: Mapping[str, Any]) -> None:
         grp.create_dataset(name, data=arr, **kwargs)
 
 
-def _tmp_path(path: Path) -> Path:
+def tmp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
@@ -240,27 +240,27 @@ def write_result(
     for group in extra:
         if not isinstance(group, str) or not group or "/" in group or group in _RESERVED:
             raise ValueError(f"extra group name {group!r} is reserved or malformed")
-    summary_text = json.dumps(_json_safe(dict(summary)), allow_nan=False)
+    summary_text = json.dumps(json_safe(dict(summary)), allow_nan=False)
     xdmf = None
     if trajectory is not None:
         radius_ds = "/trajectory/radius" if "radius" in trajectory else "/final/radius"
         xdmf = xdmf_text(path.name, trajectory, radius_ds, final.get("radius"))
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
+    tmp = tmp_path(path)
     xdmf_path = _xdmf_path(path)
-    xdmf_tmp = _tmp_path(xdmf_path)
+    xdmf_tmp = tmp_path(xdmf_path)
     try:
         with h5py.File(tmp, "w") as h5:
             h5.attrs["format"] = FORMAT
             h5.attrs["format_version"] = FORMAT_VERSION
             h5.attrs["config"] = str(config_toml)
             h5.attrs["summary"] = summary_text
-            _write_group(h5, "history", history)
-            _write_group(h5, "final", final)
+            write_group(h5, "history", history)
+            write_group(h5, "final", final)
             if trajectory is not None:
-                _write_group(h5, "trajectory", trajectory)
+                write_group(h5, "trajectory", trajectory)
             for group, data in extra.items():
-                _write_group(h5, group, data)
+                write_group(h5, group, data)
             h5.flush()
         _fsync(tmp)
         if xdmf is not None:

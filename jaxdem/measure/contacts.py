@@ -43,7 +43,6 @@ scalar ``a`` is the Fourier coefficient of ``E(theta) = (1/2pi)(1 + a cos
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -51,8 +50,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdem.geometry.contact_set import ContactSet
 from jaxdem.measure.conventions import deviatoric_part
-from jaxdem.physics.vector import outer_sum
+from jaxdem.physics.vector import outer_sum, safe_norm, safe_sqrt
 
 __all__ = [
     "ContactSet",
@@ -76,49 +76,9 @@ __all__ = [
 ]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class ContactSet:
-    """A padded set of ``m`` contact slots (a pytree; every field is traced).
-
-    Attributes:
-      i: ``(m,)`` int32, first particle; padded slots hold ``n``.
-      j: ``(m,)`` int32, second particle; padded slots hold ``n``.
-      active: ``(m,)`` bool, slot valid and overlap > 0.
-      branch: ``(m, d)`` vector from the centre of ``i`` to the centre of ``j``
-        (minimum image) [m].
-      normal: ``(m, d)`` unit vector from ``i`` to ``j``.
-      normal_force: ``(m,)`` magnitude ``F_n >= 0`` of the repulsive normal
-        force [N] (0 where inactive).
-      tangential_force: ``(m, d)`` tangential force acting ON particle ``i``
-        [N] (zero where inactive). Particle ``j`` receives its opposite.
-      friction: ``(m,)`` Coulomb coefficient ``mu`` of the pair.
-    """
-
-    i: jax.Array
-    j: jax.Array
-    active: jax.Array
-    branch: jax.Array
-    normal: jax.Array
-    normal_force: jax.Array
-    tangential_force: jax.Array
-    friction: jax.Array
-
-
 # --------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------
-
-
-def _safe_sqrt(x):
-    """sqrt with a zero (never NaN) gradient at and below 0."""
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
-
-
-def _safe_norm(v, axis=-1):
-    """Euclidean norm along ``axis`` with a finite gradient at ``v = 0``."""
-    return _safe_sqrt(jnp.sum(v * v, axis=axis))
 
 
 def _safe_divide(num, den):
@@ -296,7 +256,7 @@ def sliding_ratio(c: ContactSet):
     Returns:
       scalar in ``[0, 1]``.
     """
-    ft = _safe_norm(c.tangential_force)
+    ft = safe_norm(c.tangential_force)
     fn = c.normal_force
     sliding = c.active & (fn > 0) & (ft >= (1.0 - 1e-6) * c.friction * fn)
     dtype = c.normal.dtype
@@ -343,7 +303,7 @@ def anisotropy_magnitude(a):
     else:
         raise ValueError(f"anisotropy_magnitude: dimension must be 2 or 3, got {d}")
     dev = deviatoric_part(a)
-    return _safe_sqrt(factor * jnp.sum(dev * dev, axis=(-2, -1)))
+    return safe_sqrt(factor * jnp.sum(dev * dev, axis=(-2, -1)))
 
 
 def _fabric_factor(d: int) -> float:
@@ -505,7 +465,7 @@ def unbalanced_force_index(net_force, c: ContactSet):
     Returns:
       scalar.
     """
-    num = jnp.mean(_safe_norm(net_force))
+    num = jnp.mean(safe_norm(net_force))
     w = _mask(c)
     den = _safe_divide(jnp.sum(c.normal_force * w), jnp.sum(w))
     ratio = _safe_divide(num, den)

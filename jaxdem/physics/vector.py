@@ -10,15 +10,19 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def safe_sqrt(x):
+    """sqrt with a zero value and a zero (never NaN) gradient at and below 0 (double ``where``)."""
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def safe_norm(v, axis: int = -1, keepdims: bool = False):
     """Euclidean norm with a gradient-safe zero: sqrt is never evaluated at 0.
 
     The double ``where`` keeps reverse-mode gradients finite for zero vectors
     (padded neighbor slots, inactive contacts).
     """
-    sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    return safe_sqrt(jnp.sum(v * v, axis=axis, keepdims=keepdims))
 
 
 def matvec(m, v):

@@ -28,8 +28,10 @@ and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses as std_dataclasses
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -262,15 +264,25 @@ def slot_map(idx, n: int, width: int):
     return slots[:n], jnp.max(degree, initial=0) > width
 
 
+@contextlib.contextmanager
+def quiet_scatter_warning():
+    """Silence, within the block only, jax-md's FutureWarning about an int64 → int32 scatter in
+    64-bit mode (harmless: the indices fit int32); tracing the list's build or update emits it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types", category=FutureWarning)
+        yield
+
+
 def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
              min_width: int = 0):
     """Allocate a list (host side, not jittable). ``box`` sizes the cells: pass the
     most compressed box expected before the next reallocation; ``count_box`` (default
     ``box``) is the box whose pairs size the capacity (see :meth:`PairListFns.allocate`)."""
     kw = dict(extra_capacity=extra_capacity, count_box=count_box, min_capacity=min_capacity, min_width=min_width)
-    if periodic:
-        return fns.allocate(position, box=jnp.asarray(box), **kw)
-    return fns.allocate(position, **kw)
+    with quiet_scatter_warning():
+        if periodic:
+            return fns.allocate(position, box=jnp.asarray(box), **kw)
+        return fns.allocate(position, **kw)
 
 
 def error_bits(nbrs) -> int:

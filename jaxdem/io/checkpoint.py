@@ -39,11 +39,17 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import h5py
 import numpy as np
+import tomllib
+
+from jaxdem.engine.snapshot import RunSnapshot
+from jaxdem.io import output
+from jaxdem.io.config import dump_toml
+from jaxdem.space.neighbors import allocate
 
 FORMAT = "jaxdem-checkpoint"
 FORMAT_VERSION = 3  # 2: the neighbor list carries its slot map; allocation inputs gained count box and minima;
@@ -54,48 +60,32 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used with this scene/config."""
 
 
-@dataclass
-class RunSnapshot:
-    """Everything a run needs to continue (what a checkpoint stores).
+#: Config keys that may differ between a checkpoint and the run that resumes it.
+RESUME_MAY_CHANGE = ("run.steps", "run.duration", "run.progress", "run.chunk_steps", "run.checkpoint_every",
+                     "run.ke_limit")
 
-    Attributes:
-        scene: the scene with the state (and params) at the snapshot.
-        history: rows recorded so far (numpy arrays, one row per record).
-        trajectory: frames so far (``time``, ``position``, ``velocity``,
-            ``angular_velocity``) or None.
-        records_done: records taken since the start of the run.
-        origin_step: the state's step at the start of the run.
-        steps: the run's target number of steps.
-        record_every, trajectory_every: as given to the runner.
-        reallocations: neighbor-list reallocations so far.
-        wall_time_s, compile_time_s: accumulated over the sessions so far.
-        reason: "periodic", "interrupted" or "failed".
-        stopped: the stop predicate held.
-        meta: the caller's JSON-able metadata, kept in the checkpoint and restored
-            (a lab protocol: the running stage, the finished stages' summaries, ...).
-        arrays: the caller's arrays, a nested dict of numpy arrays, kept and restored
-            likewise (a lab protocol: the running stage's goal, the finished stages' rows, ...).
-    """
 
-    scene: object
-    history: dict
-    trajectory: dict | None
-    records_done: int
-    origin_step: int
-    steps: int
-    record_every: int
-    trajectory_every: int = 0
-    reallocations: int = 0
-    wall_time_s: float = 0.0
-    compile_time_s: float = 0.0
-    reason: str = "periodic"
-    stopped: bool = False
-    meta: dict = field(default_factory=dict)
-    arrays: dict = field(default_factory=dict)
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
 
-    @property
-    def step(self) -> int:
-        return int(self.scene.state.step)
+
+def check_resume_config(stored_text: str, cfg: dict, path) -> None:
+    """Refuse a checkpoint written for another config (only :data:`RESUME_MAY_CHANGE` may differ)."""
+    if not stored_text:
+        return
+    a, b = _flat(tomllib.loads(stored_text)), _flat(tomllib.loads(dump_toml(cfg)))
+    missing = object()
+    diff = sorted(k for k in set(a) | set(b) if a.get(k, missing) != b.get(k, missing) and k not in RESUME_MAY_CHANGE)
+    if diff:
+        raise CheckpointError(f"cannot resume from {path}: it was written for a different config "
+                              f"(differs in {', '.join(diff)}); only {', '.join(RESUME_MAY_CHANGE)} may change")
 
 
 def default_checkpoint_path(out: str | Path) -> Path:
@@ -125,8 +115,7 @@ def _static_neighbor_fields(nbrs) -> dict:
 
 def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") -> Path:
     """Write ``snap`` to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
-    from jaxdem.io.output import _tmp_path, _write_group
-
+    
     path = Path(path)
     scene = snap.scene
     state_leaves, _ = _leaves(scene.state)
@@ -142,7 +131,7 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
         "caller": snap.meta,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
+    tmp = output.tmp_path(path)
     try:
         with h5py.File(tmp, "w") as h5:
             h5.attrs["format"] = FORMAT
@@ -162,11 +151,11 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
                 g.create_dataset("count_box", data=np.asarray(alloc["count_box"]))
                 g.attrs["min_capacity"] = int(alloc["min_capacity"])
                 g.attrs["min_width"] = int(alloc["min_width"])
-            _write_group(h5, "history", snap.history or {})
+            output.write_group(h5, "history", snap.history or {})
             if snap.trajectory:
-                _write_group(h5, "trajectory", snap.trajectory)
+                output.write_group(h5, "trajectory", snap.trajectory)
             if snap.arrays:
-                _write_group(h5, "extra", snap.arrays)
+                output.write_group(h5, "extra", snap.arrays)
             h5.flush()
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -184,7 +173,7 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
 
 
 def _read_group(group) -> dict:
-    """A group as a nested dict of numpy arrays (the inverse of ``_write_group``)."""
+    """A group as a nested dict of numpy arrays (the inverse of :func:`jaxdem.io.output.write_group`)."""
     return {k: _read_group(v) if isinstance(v, h5py.Group) else np.asarray(v[()]) for k, v in group.items()}
 
 
@@ -246,7 +235,6 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
     Raises:
         CheckpointError: unreadable file, or one written for another scene.
     """
-    from jaxdem.space.neighbors import allocate
 
     data = read_checkpoint(path) if data is None else data
     meta = data["meta"]

@@ -1,0 +1,54 @@
+"""The traced end condition of a lab stage: one :class:`Goal` pytree and one predicate for every kind.
+
+A stage's goal is data, not code: a new goal does not recompile the chunk, and
+consecutive stages of a protocol share one compiled step.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax_md import dataclasses
+
+GOAL_VOID_RATIO, GOAL_STRESS, GOAL_AXIAL_STRAIN, GOAL_UNLOADED, GOAL_EQUILIBRIUM = range(5)
+
+
+@dataclasses.dataclass
+class Goal:
+    """Traced end condition of a stage (one predicate serves every stage kind)."""
+
+    kind: jnp.ndarray           # one of the GOAL_* codes
+    void_ratio: jnp.ndarray
+    stress: jnp.ndarray         # (dim,) compression-positive targets
+    stress_tol: jnp.ndarray
+    ufi_tol: jnp.ndarray
+    axis_mask: jnp.ndarray      # (dim,) one-hot loading axis
+    axial_strain: jnp.ndarray
+    box0: jnp.ndarray           # (dim, dim) box at the stage start (columns)
+    solids: jnp.ndarray         # solids volume (3D) / area (2D)
+
+
+def void_ratio_of_box(box, solids):
+    """e = (V_cell − V_s)/V_s; in 2D the cell area against the disc cross-sections."""
+    return (jnp.abs(jnp.linalg.det(box)) - solids) / solids
+
+
+def axial_strain_of_box(box, box0, axis_mask):
+    """Engineering strain of the loading axis since the stage start, compression positive."""
+    lengths = jnp.sqrt(jnp.sum(box**2, axis=0))
+    lengths0 = jnp.sqrt(jnp.sum(box0**2, axis=0))
+    return jnp.sum(axis_mask * (1.0 - lengths / lengths0))
+
+
+def stage_done(goal: Goal, params, state, row):
+    """The one stop predicate of every stage (traced)."""
+    s = jnp.diagonal(row["stress"])
+    equilibrated = row["unbalanced_force_index"] < goal.ufi_tol
+    at_stress = jnp.all(jnp.abs(s - goal.stress) <= goal.stress_tol * goal.stress)
+    e = void_ratio_of_box(state.box, goal.solids)
+    strain = axial_strain_of_box(state.box, goal.box0, goal.axis_mask)
+    axial = jnp.sum(goal.axis_mask * s)
+    lateral = jnp.sum((1.0 - goal.axis_mask) * s) / jnp.maximum(jnp.sum(1.0 - goal.axis_mask), 1.0)
+    return jnp.select(
+        [goal.kind == GOAL_VOID_RATIO, goal.kind == GOAL_STRESS, goal.kind == GOAL_AXIAL_STRAIN,
+         goal.kind == GOAL_UNLOADED],
+        [e <= goal.void_ratio, at_stress & equilibrated, strain >= goal.axial_strain, axial <= lateral],
+        equilibrated)
