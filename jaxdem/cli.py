@@ -1,4 +1,4 @@
-"""The ``jaxdem`` command: ``run``, ``plot``, ``config`` (and ``calibrate``).
+"""The ``jaxdem`` command: ``run``, ``plot`` and ``config``.
 
 ``jaxdem config [KEY]`` prints the configuration reference of one key (``run.dt``), one
 table (``run``) or one stage kind (``stages.shear``); without KEY, the list of tables.
