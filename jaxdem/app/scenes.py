@@ -22,11 +22,11 @@ def scene_kwargs(cfg: dict) -> dict:
         tangential=contact["tangential"], dashpot=contact["dashpot"],
         linear_stiffness=contact.get("normal_stiffness", 0.0),
         stiffness_ratio=contact.get("tangential_stiffness_ratio"),
-        dt=run.get("dt"), dt_factor=run.get("dt_factor", 0.2), damping=run["damping"],
+        dt=run.get("dt"), dt_factor=run.get("dt_factor"), damping=run["damping"],
         local_damping=run["local_damping"], gravity=run.get("gravity"),
         walls=[Wall(tuple(w["point"]), tuple(w["normal"]), w["material"]) for w in cfg["walls"]],
         skin_ratio=nb["skin"], capacity_multiplier=nb["capacity_multiplier"],
-        pair_kernel=run.get("pair_kernel", "auto"))
+        pair_kernel=run["pair_kernel"])
 
 
 def sample_arrays(cfg: dict):
