@@ -35,7 +35,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -67,12 +66,8 @@ CASES = [
 
 
 def git_state() -> dict:
-    def git(*args):
-        try:
-            return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10).stdout.strip()
-        except Exception:  # pragma: no cover - no git
-            return ""
-    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+    from jaxdem.app.run import source_revision
+    return source_revision()
 
 
 def build(dim: int, n: int, precision: str):

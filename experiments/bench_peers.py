@@ -505,15 +505,9 @@ def machine_info() -> dict:
 
 def git_state() -> str | None:
     """Commit of the jaxdem checkout, with '+dirty' when it has uncommitted changes."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-        if head.returncode != 0:
-            return None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout.strip()
-        return head.stdout.strip() + ("+dirty" if dirty else "")
-    except OSError:
-        return None
+    from jaxdem.app.run import source_revision
+    rev = source_revision()
+    return None if rev["commit"] is None else rev["commit"] + ("+dirty" if rev["dirty"] else "")
 
 
 def loadavg() -> list[float] | None:
@@ -760,7 +754,8 @@ def _report(rows: list, s: dict, a, meta: dict, out: Path, work: Path) -> int:
 
 
 if __name__ == "__main__":
-    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import importlib
+    importlib.import_module("jaxdem")  # first: it sets XLA_FLAGS before jax starts its backend
     import jax
     jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     sys.exit(main())

@@ -138,7 +138,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    import jaxdem  # noqa: F401, I001  (first: it sets XLA_FLAGS before jax starts its backend)
+    import importlib
+    importlib.import_module("jaxdem")  # first: it sets XLA_FLAGS before jax starts its backend
     import jax
     jax.config.update("jax_enable_x64", True)  # float64 scenes: 64-bit JAX is this program's choice
     main()

@@ -488,10 +488,9 @@ def main() -> None:
     load0 = os.getloadavg()
     t0 = time.perf_counter()
     results = {}
-    import subprocess
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                                capture_output=True, text=True).stdout.strip())
+    from jaxdem.app.run import source_revision
+    rev = source_revision()
+    commit, dirty = rev["commit"], rev["dirty"]
     for name in a.only:
         t = time.perf_counter()
         load = os.getloadavg()
