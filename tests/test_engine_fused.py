@@ -31,7 +31,7 @@ CASES = {
     "2d_hertz": dict(dim=2),
     "3d_linear_damped": dict(dim=3, model="linear", restitution=0.5),
     "2d_hertz_damped": dict(dim=2, restitution=0.7),
-    "3d_frictionless": dict(dim=3, friction=0.0),
+    "3d_frictionless": dict(dim=3, friction=0.0, tangential=False),   # compiled out by its switch
     "3d_no_rotation": dict(dim=3, rotation=False),
     "3d_deforming": dict(dim=3, deforming=True),
     "2d_deforming": dict(dim=2, deforming=True),
@@ -42,7 +42,7 @@ CASES = {
 
 
 def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=True, deforming=False,
-           two_species=False, precision="float64", walls=False, pair_kernel="xla", n=None, seed=3):
+           two_species=False, precision="float64", walls=False, pair_kernel="xla", n=None, seed=3, tangential=True):
     n = n or (120 if dim == 2 else 150)
     rows, x, r = relaxed_packing(n, dim, 0.9 if dim == 2 else 0.66, seed=seed + dim, iters=0)
     mats = {"a": Material(**GLASS, friction=friction, restitution=restitution)}
@@ -60,7 +60,8 @@ def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=T
                        Wall(tuple(np.r_[lo[0] + 0.5 * r.mean(), 0.0]), (1.0, 0.0), "rigid")]
         rows = None
     sc = make_scene(dim=dim, position=x, radius=r, species=species, materials=mats, species_names=names,
-                    box_rows=rows, model=model, rotation=rotation, deforming=deforming, precision=precision,
+                    box_rows=rows, model=model, rotation=rotation, tangential=tangential, deforming=deforming,
+                    precision=precision,
                     pair_kernel=pair_kernel, **kw)
     rng = np.random.default_rng(seed)
     st = sc.state
