@@ -124,7 +124,8 @@ def test_spec_scene_loads_and_fills_defaults(tmp_path):
     assert glass["young_modulus"] == 4.8e10
     assert glass["shear_modulus"] == pytest.approx(4.8e10 / (2 * 1.2))
     assert glass["friction"] == 0.35 and glass["restitution"] == 1.0
-    assert cfg["contact"] == {"model": "hertz_mindlin", "rotation": True, "tangential": True, "dashpot": True}
+    assert cfg["contact"] == {"model": "hertz_mindlin", "rotation": True, "tangential": True, "dashpot": True,
+                              "rolling": False, "rotation_blocked": False}
     p = cfg["particles"]
     assert p["radius"] == [0.01, 0.01] and p["position"][1] == [0.0201, 0.0, 0.0]
     assert cfg["cell"]["box"][2] == [0.0, 0.0, 0.1]
@@ -898,6 +899,55 @@ def test_dashpot_key():
     assert validate_config(raw)["contact"]["dashpot"] is False
     raw["contact"]["dashpot"] = 0
     assert str(err(raw)) == "config error: contact.dashpot = 0: must be true or false"
+
+
+def test_rolling_and_rotation_blocked_keys():
+    from jaxdem.app.scenes import materials_from_config, scene_kwargs
+
+    cfg = validate_config(spec_raw())
+    assert cfg["contact"]["rolling"] is False and cfg["contact"]["rotation_blocked"] is False
+    assert cfg["materials"]["glass"]["rolling_friction"] == 0.0
+    raw = spec_raw()
+    raw["contact"].update(rolling=True, rotation_blocked=True)
+    raw["materials"]["glass"]["rolling_friction"] = 0.05
+    cfg = validate_config(raw)
+    kw = scene_kwargs(cfg)   # what make_scene receives
+    assert kw["rolling"] is True and kw["rotation_blocked"] is True and kw["pair_kernel"] == "auto"
+    assert materials_from_config(cfg)["glass"].rolling_friction == 0.05
+    # rolling needs rotations, and the tangential spring that rotations need
+    for key in ("rotation", "tangential"):
+        bad = copy.deepcopy(raw)
+        bad["contact"][key] = False
+        e = err(bad)
+        assert e.key in ("contact.rolling", "contact.rotation_blocked") and f"contact.{key} = true" in str(e)
+    bad = copy.deepcopy(raw)
+    bad["contact"].update(rolling=False, rotation_blocked=False)
+    assert err(bad).key == "materials.glass.rolling_friction"   # μ_r > 0 needs the rolling law
+    bad["materials"]["glass"]["rolling_friction"] = 0.0
+    bad["contact"].update(rotation=False, rotation_blocked=True)
+    e = err(bad)
+    assert e.key == "contact.rotation_blocked" and "contact.rotation = true" in str(e)
+    # the fused pass has no rolling law: 'fused' is an error naming the key, 'auto' and 'xla' pass
+    bad = copy.deepcopy(raw)
+    bad["run"]["pair_kernel"] = "fused"
+    e = err(bad)
+    assert e.key == "run.pair_kernel" and "rolling" in str(e)
+    bad["run"]["pair_kernel"] = "xla"
+    validate_config(bad)
+    bad = copy.deepcopy(raw)
+    bad["materials"]["glass"]["rolling_friction"] = -0.1
+    assert err(bad).key == "materials.glass.rolling_friction"
+    bad["materials"]["glass"]["rolling_friction"] = 0.1
+    bad["contact"]["rolling"] = 1
+    assert str(err(bad)) == "config error: contact.rolling = 1: must be true or false"
+
+
+def test_fused_pass_refuses_rolling():
+    from jaxdem.engine.scene import use_fused_pairs
+
+    assert use_fused_pairs("auto", rolling=True) is False and use_fused_pairs("xla", rolling=True) is False
+    with pytest.raises(ValueError, match="run.pair_kernel = 'fused' does not implement rolling"):
+        use_fused_pairs("fused", rolling=True)
 
 
 # --------------------------------------------------------------------------- reference page and `jaxdem config`

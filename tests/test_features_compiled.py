@@ -119,8 +119,9 @@ class Traced:
 # ----------------------------------------------------------------------------- scenes
 
 
-def full_scene(dim: int):
-    """2^dim spheres on a periodic lattice with every feature on and its parameters set."""
+def full_scene(dim: int, rolling: bool = False):
+    """2^dim spheres on a periodic lattice with every feature on and its parameters set (rolling
+    resistance with ``rolling``: it changes the state's history arrays, so it is a scene of its own)."""
     k, d = 2, 1.0e-3
     a = d * (1.0 - 1.0e-3)
     grid = np.stack(np.meshgrid(*([np.arange(k)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
@@ -137,11 +138,11 @@ def full_scene(dim: int):
         normal[axis] = sign
         walls.append(Wall(tuple(point), tuple(normal)))
     gravity = [0.0] * (dim - 1) + [-9.81]
-    mats = {"glass": Material(4.8e10, 0.2, 2800.0, friction=0.5, restitution=0.8)}
+    mats = {"glass": Material(4.8e10, 0.2, 2800.0, friction=0.5, restitution=0.8, rolling_friction=0.1)}
     scene = make_scene(dim=dim, position=position, radius=np.full(n, 0.5 * d), species=np.zeros(n, np.int32),
                        materials=mats, species_names=["glass"], box_rows=np.eye(dim) * side, walls=walls,
                        damping=10.0, local_damping=0.1, gravity=gravity, deforming=True, linear_stiffness=1.0e6,
-                       pair_kernel="xla")
+                       pair_kernel="xla", rolling=rolling)
     f = scene.features
     assert (f.rotation and f.tangential and f.normal_damping and f.gravity and f.deforming and f.global_damping
             and f.local_damping and f.n_walls == N_WALLS and f.law is NormalLaw.HERTZ), f
@@ -235,6 +236,22 @@ def test_walls_off(traced):
         assert not off.live(leaf), f"walls off: the step still depends on {leaf}"
     assert off.passthrough("wall_history") and not on.passthrough("wall_history")
     assert not {s for s in off.shapes if len(s) >= 2 and s[:2] == (n, N_WALLS)}, "walls off: (n, W) arrays remain"
+    _fewer_eqns(off, on)
+
+
+def test_rolling_off(traced):
+    """Rolling resistance is compiled in only by its switch: without it the step never reads μ_r and
+    has no rolling-moment history (``State.pair_rolling``/``wall_rolling`` are None, no leaves)."""
+    scene, v = traced
+    off = v()
+    on = Traced(full_scene(scene.features.dim, rolling=True))
+    for leaf in ("params.pairs.rolling_friction", "params.walls.rolling_friction", "state.pair_rolling",
+                 "state.wall_rolling"):
+        assert on.live(leaf), leaf
+        assert not off.live(leaf), f"rolling off: the step still depends on {leaf}"
+    assert scene.state.pair_rolling is None and scene.state.wall_rolling is None
+    # the rolling moments' own slot sum (a gather and sum inside a cond of its own)
+    assert on.count("cond") == off.count("cond") + 1, (on.count("cond"), off.count("cond"))
     _fewer_eqns(off, on)
 
 

@@ -9,7 +9,8 @@ from jaxdem.lab.sample import cubic_lattice, generate_sample
 
 def materials_from_config(cfg: dict):
     """``{name: Material}`` in config order."""
-    return {name: Material(m["young_modulus"], m["poisson_ratio"], m["density"], m["friction"], m["restitution"])
+    return {name: Material(m["young_modulus"], m["poisson_ratio"], m["density"], m["friction"], m["restitution"],
+                           m["rolling_friction"])
             for name, m in cfg["materials"].items()}
 
 
@@ -19,7 +20,8 @@ def scene_kwargs(cfg: dict) -> dict:
     return dict(
         dim=cfg["dim"], precision=cfg["precision"], materials=materials_from_config(cfg),
         species_names=list(cfg["materials"]), model=contact["model"], rotation=contact["rotation"],
-        tangential=contact["tangential"], dashpot=contact["dashpot"],
+        tangential=contact["tangential"], dashpot=contact["dashpot"], rolling=contact["rolling"],
+        rotation_blocked=contact["rotation_blocked"],
         linear_stiffness=contact.get("normal_stiffness", 0.0),
         stiffness_ratio=contact.get("tangential_stiffness_ratio"),
         dt=run.get("dt"), dt_factor=run.get("dt_factor"), damping=run["damping"],

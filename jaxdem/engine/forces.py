@@ -7,7 +7,9 @@ slots each particle takes part in and a row sum (:func:`sum_onto_particles`), wh
 on the CPU costs a fraction of a scatter-add. Padded slots carry zero forces.
 Sign conventions: **n** points from i to j,
 the branch vector is x_j − x_i (minimum image), the stored tangential force acts on
-i; the force on j is the opposite of the force on i.
+i; the force on j is the opposite of the force on i. With rolling resistance each
+contact also carries its rolling moment on i (``State.pair_rolling``, ``wall_rolling``),
+and j takes the opposite moment.
 """
 from __future__ import annotations
 
@@ -24,8 +26,8 @@ from jaxdem.engine import fused
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.geometry import ContactSet, levers, sphere_pairs, sphere_plane
 from jaxdem.measure.contacts import contact_virial
-from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness,
-                                    tangential_force)
+from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness, rolling_moment,
+                                    rolling_stiffness, tangential_force)
 from jaxdem.physics.vector import matvec, moment, omega_cross, safe_norm, zeros_angular
 
 
@@ -39,6 +41,8 @@ class Contacts(NamedTuple):
     pair_history: jnp.ndarray  # (capacity, dim) new tangential forces
     wall_history: jnp.ndarray  # (n, W, dim)
     wall_normal_force: jnp.ndarray  # (n, W)
+    pair_rolling: jnp.ndarray | None = None  # (capacity, a) new rolling moments, with Features.rolling
+    wall_rolling: jnp.ndarray | None = None  # (n, W, a)
 
 
 def sum_onto_particles(slots, columns, j_signs):
@@ -70,9 +74,11 @@ def sum_onto_particles(slots, columns, j_signs):
     return lax.cond(slots[0, 0] < jnp.iinfo(jnp.int32).max, gather_and_sum, never, columns)
 
 
-def pair_contacts(features: Features, space, params: Params, state: State, idx, history):
+def pair_contacts(features: Features, space, params: Params, state: State, idx, history, rolling=None):
     """Sphere–sphere contacts of the neighbor slots ``idx`` (``(2, S)``, a prefix of the
-    list) with their tangential ``history``."""
+    list) with their tangential ``history`` and, with ``features.rolling``, their rolling
+    moments ``rolling`` (``(S, a)``). Returns ``(contact set, new tangential forces, new
+    rolling moments or None)``."""
     n = params.radius.shape[0]
     valid = idx[0] < n
     i = jnp.where(valid, idx[0], 0)
@@ -96,6 +102,7 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
     fn = jnp.where(active, fn, 0.0)
     mu = pt.friction[si, sj]
 
+    ft, mr = jnp.zeros_like(branch), None
     if features.tangential:
         v_c = v_rel
         if features.rotation:
@@ -103,17 +110,22 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
             li, lj = levers(ri, rj, overlap)
             spin = li[:, None] * w[i] + lj[:, None] * w[j] if w.ndim == 2 else li * w[i] + lj * w[j]
             v_c = v_rel + omega_cross(spin, normal)
-        k_t = pt.stiffness_ratio[si, sj] * elastic_tangent_stiffness(features.law, overlap, k)
+        k_tangent = elastic_tangent_stiffness(features.law, overlap, k)
+        k_t = pt.stiffness_ratio[si, sj] * k_tangent
         ft, _ = tangential_force(history, normal, v_c, params.dt, k_t, mu, fn, active)
-    else:
-        ft = jnp.zeros_like(branch)
+        if features.rolling:
+            mu_r = pt.rolling_friction[si, sj]
+            w_rel = (w[i] - w[j]).reshape(rolling.shape)
+            mr = rolling_moment(rolling, normal, w_rel, params.dt, rolling_stiffness(mu_r, r_star, k_tangent),
+                                mu_r * r_star * fn, active)
     contacts = ContactSet(i=jnp.where(valid, idx[0], n), j=jnp.where(valid, idx[1], n), active=active,
                           branch=branch, normal=normal, normal_force=fn, tangential_force=ft, friction=mu)
-    return contacts, ft
+    return contacts, ft, mr
 
 
 def wall_contacts(features: Features, space, params: Params, state: State):
-    """Sphere–plane contacts, dense over (particle, wall)."""
+    """Sphere–plane contacts, dense over (particle, wall): ``(force, torque, new tangential
+    forces, new rolling moments (``state.wall_rolling`` without rolling), F_n)``."""
     x = space.real_position(state.position, state.box)
     overlap = sphere_plane(x, params.radius, params.wall_point, params.wall_normal).overlap   # (n, W)
     r = params.radius[:, None]
@@ -127,19 +139,25 @@ def wall_contacts(features: Features, space, params: Params, state: State):
     m = params.mass[:, None]
     fn, _ = normal_force(features.law, overlap, rate, k, m, wt.damping[s], features.normal_damping)
     fn = jnp.where(active, fn, 0.0)
+    ft, mr = jnp.zeros_like(normal), state.wall_rolling
     if features.tangential:
         v_c = jnp.broadcast_to(v, normal.shape)
         if features.rotation:
             w = state.angular_velocity[:, None] * r if state.angular_velocity.ndim == 1 else \
                 state.angular_velocity[:, None, :] * r[..., None]
             v_c = v_c + omega_cross(w, normal)
-        k_t = wt.stiffness_ratio[s] * elastic_tangent_stiffness(features.law, overlap, k)
+        k_tangent = elastic_tangent_stiffness(features.law, overlap, k)
+        k_t = wt.stiffness_ratio[s] * k_tangent
         ft, _ = tangential_force(state.wall_history, normal, v_c, params.dt, k_t, wt.friction[s], fn, active)
-    else:
-        ft = jnp.zeros_like(normal)
-    force = jnp.sum(-fn[..., None] * normal + ft, axis=1)
     torque = jnp.sum(moment(r[..., None] * normal, ft), axis=1)
-    return force, torque, ft, fn
+    if features.rolling:   # R* = R, ω_j = 0
+        mu_r = wt.rolling_friction[s]
+        w_i = state.angular_velocity.reshape(r.shape[0], 1, -1)
+        mr = rolling_moment(state.wall_rolling, normal, w_i, params.dt, rolling_stiffness(mu_r, r, k_tangent),
+                            mu_r * r * fn, active)
+        torque = torque + jnp.sum(mr, axis=1).reshape(torque.shape)
+    force = jnp.sum(-fn[..., None] * normal + ft, axis=1)
+    return force, torque, ft, mr, fn
 
 
 #: Lists with at least this many slots evaluate the contact law on a prefix of their slots
@@ -165,17 +183,20 @@ def _pad(x, capacity: int, fill):
 
 def _pair_sums(features: Features, space, params: Params, state: State, size: int):
     """Contacts of the first ``size`` slots, their sums onto particles, and the contact set
-    and new history padded back to the capacity."""
+    and new history padded back to the capacity: the tangential forces, or with
+    ``features.rolling`` the pair (tangential forces, rolling moments)."""
     n, dim = state.position.shape
     capacity = state.neighbors.idx.shape[1]
-    pairs, ft = pair_contacts(features, space, params, state, state.neighbors.idx[:, :size],
-                              state.pair_history[:size])
+    rolling = state.pair_rolling[:size] if features.rolling else None
+    pairs, ft, mr = pair_contacts(features, space, params, state, state.neighbors.idx[:, :size],
+                                  state.pair_history[:size], rolling)
     slots = state.neighbors.slots
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
     torque = zeros_angular(n, dim, f_i.dtype)
     if features.rotation and features.tangential:
         # the moment on either end is (R_p − δ/2) n × F_t (:func:`jaxdem.geometry.levers`): sum
-        # n × F_t and (δ/2) n × F_t, then scale the first by R_p
+        # n × F_t and (δ/2) n × F_t, then scale the first by R_p; the rolling moment M_r is
+        # +M_r on i and −M_r on j
         ri = params.radius[jnp.minimum(pairs.i, n - 1)]
         rj = params.radius[jnp.minimum(pairs.j, n - 1)]
         half = 0.5 * jnp.maximum(ri + rj - safe_norm(pairs.branch), 0.0)
@@ -184,7 +205,12 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
         sums = sum_onto_particles(slots, jnp.concatenate([f_i, n_x_ft, half[:, None] * n_x_ft], axis=1),
                                   [-1.0] * dim + [1.0] * (2 * a))
         force = sums[:, :dim]
-        torque = (params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]).reshape(torque.shape)
+        moments = params.radius[:, None] * sums[:, dim:dim + a] - sums[:, dim + a:]
+        if features.rolling:
+            # a sum of its own: more columns in the one above change XLA's reduction order, and
+            # μ_r = 0 would no longer give bitwise the forces without rolling
+            moments = moments + sum_onto_particles(slots, mr, [-1.0] * a)
+        torque = moments.reshape(torque.shape)
     else:
         force = sum_onto_particles(slots, f_i, [-1.0] * dim)
     if size < capacity:
@@ -192,7 +218,8 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
         pairs = ContactSet(**{f.name: _pad(getattr(pairs, f.name), capacity, fill.get(f.name, 0.0))
                               for f in dataclasses.fields(pairs)})
         ft = _pad(ft, capacity, 0.0)
-    return pairs, force, torque, ft
+        mr = None if mr is None else _pad(mr, capacity, 0.0)
+    return pairs, force, torque, (ft if mr is None else (ft, mr))
 
 
 def _reference_sums(features: Features, space, contact_set: bool, virial: bool, params: Params, state: State,
@@ -247,10 +274,12 @@ def evaluate(features: Features, space, params: Params, state: State, contact_se
         pairs, w, force, torque, ft = lax.switch(
             jnp.argmax(fits), [functools.partial(_reference_sums, features, space, contact_set, virial, size=s)
                                for s in sizes], params, state)
-    wall_history, wall_fn = state.wall_history, jnp.zeros((n, features.n_walls), force.dtype)
+    ft, pair_rolling = ft if features.rolling else (ft, state.pair_rolling)
+    wall_history, wall_rolling = state.wall_history, state.wall_rolling
+    wall_fn = jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
-        fw, tw, wall_history, wall_fn = wall_contacts(features, space, params, state)
+        fw, tw, wall_history, wall_rolling, wall_fn = wall_contacts(features, space, params, state)
         force = force + fw
         if features.rotation:
             torque = torque + tw
-    return Contacts(pairs, w, force, torque, ft, wall_history, wall_fn)
+    return Contacts(pairs, w, force, torque, ft, wall_history, wall_fn, pair_rolling, wall_rolling)

@@ -1,4 +1,5 @@
-"""Neighbor-list reallocation after an error bit: more capacity or coarser cells, history kept."""
+"""Neighbor-list reallocation after an error bit: more capacity or coarser cells, history kept
+(tangential forces and, with rolling resistance, rolling moments, remapped by partner id)."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -39,9 +40,10 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
         min_width = max(min_width, int(1.5 * nb.slots.shape[1]) + 1)
     new = allocate(scene.neighbor_fns, state.position, alloc_box, scene.space.periodic, extra_capacity=extra,
                    count_box=state.box, min_capacity=min_capacity, min_width=min_width)
-    history = remap_pair_history(nb.idx, state.pair_history, new.idx, scene.n)
-    state = replace(state, neighbors=new, pair_history=history,
-                    reference_position=state.position, reference_box=state.box)
+    remap = lambda h: None if h is None else remap_pair_history(nb.idx, h, new.idx, scene.n)
+    state = replace(state, neighbors=new, pair_history=remap(state.pair_history),
+                    pair_rolling=remap(state.pair_rolling), reference_position=state.position,
+                    reference_box=state.box)
     info = dict(scene.info)
     info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
                               "extra_capacity": int(extra), "count_box": np.asarray(state.box),

@@ -19,20 +19,22 @@ from jaxdem.physics import timestep
 from jaxdem.physics.contact import NormalLaw
 from jaxdem.physics.materials import MaterialTable, mix_pairs, mix_walls
 from jaxdem.physics.restitution import min_restitution
-from jaxdem.physics.vector import zeros_angular
+from jaxdem.physics.vector import angular_size, zeros_angular
 from jaxdem.space.cell import make_space
 from jaxdem.space.neighbors import NeighborSetup, allocate
 
 
 @dataclass(frozen=True)
 class Material:
-    """One material (SI). ``shear_modulus`` defaults from E = 2G(1 + ν)."""
+    """One material (SI). ``shear_modulus`` defaults from E = 2G(1 + ν). ``rolling_friction`` is
+    μ_r of the rolling model (dimensionless, read only when rolling resistance is compiled in)."""
 
     young_modulus: float
     poisson_ratio: float
     density: float
     friction: float = 0.0
     restitution: float = 1.0
+    rolling_friction: float = 0.0
 
     @property
     def shear_modulus(self) -> float:
@@ -106,11 +108,19 @@ def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e
     return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
 
 
-def use_fused_pairs(pair_kernel: str) -> bool:
-    """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused."""
+def use_fused_pairs(pair_kernel: str, rolling: bool = False) -> bool:
+    """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused.
+
+    The fused loops do not implement rolling resistance: with ``rolling``, ``"auto"`` is the
+    ``jax.numpy`` pass and ``"fused"`` an error."""
     if pair_kernel not in ("auto", "fused", "xla"):
         raise ValueError(f"run.pair_kernel must be 'auto', 'fused' or 'xla', got {pair_kernel!r}")
     on_cpu = jax.default_backend() == "cpu"
+    if rolling:
+        if pair_kernel == "fused":
+            raise ValueError("run.pair_kernel = 'fused' does not implement rolling resistance "
+                             "(contact.rolling = true): use 'auto' or 'xla'")
+        return False
     if pair_kernel == "fused":
         if not fused.available():
             raise ValueError("run.pair_kernel = 'fused' needs numba (pip install numba); use 'xla' or 'auto'")
@@ -123,7 +133,8 @@ def use_fused_pairs(pair_kernel: str) -> bool:
 
 def make_scene(*, dim: int, position, radius, species, materials: dict[str, Material], species_names,
                velocity=None, angular_velocity=None, box_rows=None, walls=(), model="hertz_mindlin",
-               rotation=True, tangential=True, dashpot=True, linear_stiffness=0.0, stiffness_ratio=None,
+               rotation=True, tangential=True, dashpot=True, rolling=False, rotation_blocked=False,
+               linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
                precision="float64", alloc_box_factor=1.0, pair_kernel="auto") -> Scene:
@@ -147,6 +158,12 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             ``contact.tangential``, ``contact.dashpot``). A feature is compiled out only by
             its switch, never because a value is zero: friction 0 with ``tangential``
             on is a frictional law at μ = 0 (a batch or a gradient may move μ off 0).
+        rolling: compile rolling resistance in (``contact.rolling``; each material's
+            ``rolling_friction`` μ_r, traced); needs rotation and tangential, and the
+            ``jax.numpy`` pair pass (see :func:`use_fused_pairs`).
+        rotation_blocked: start with rotations blocked (``contact.rotation_blocked``): the
+            traced ``Params.rotation_blocked`` (1.0 or 0.0), so blocked and free scenes share one
+            compiled step; needs ``rotation``.
         gravity: ``(dim,)`` (m/s²) compiles the body force in (zeros included); None leaves it out.
 
     Global and local damping are always compiled in: they cost O(n) per step, and at
@@ -169,7 +186,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
 
     table = MaterialTable(*(jnp.asarray(np.array(v), dtype) for v in (
         [m.young_modulus for m in mats], [m.poisson_ratio for m in mats], [m.shear_modulus for m in mats],
-        [m.density for m in mats], [m.friction for m in mats], [m.restitution for m in mats])))
+        [m.density for m in mats], [m.friction for m in mats], [m.restitution for m in mats],
+        [m.rolling_friction for m in mats])))
     for m in mats:
         if m.restitution < min_restitution(law.exponent):
             raise ValueError(f"restitution {m.restitution} below the smallest supported "
@@ -194,11 +212,18 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                                             linear_stiffness=linear_stiffness)
     if not dashpot and any(m.restitution < 1 for m in mats):
         raise ValueError("a restitution below 1 needs the normal dashpot (dashpot=True)")
+    rotates = bool(rotation) and bool(tangential)
+    if rolling and not rotates:
+        raise ValueError("rolling resistance (contact.rolling) needs rotation and tangential on "
+                         "(contact.rotation and contact.tangential)")
+    if rotation_blocked and not rotates:
+        raise ValueError("rotation_blocked (contact.rotation_blocked) needs rotation and tangential on: with "
+                         "rotation compiled out there is nothing to block")
     features = Features(
-        dim=dim, law=law, rotation=bool(rotation) and bool(tangential), tangential=bool(tangential),
+        dim=dim, law=law, rotation=rotates, tangential=bool(tangential),
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
-        fused_pairs=use_fused_pairs(pair_kernel))
+        fused_pairs=use_fused_pairs(pair_kernel, bool(rolling)), rolling=bool(rolling))
 
     r_contact = 2.0 * float(radius.max())
     skin = skin_ratio * r_contact
@@ -228,12 +253,15 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         inv_mass=f(1.0 / mass), inv_inertia=f(1.0 / inertia), species=jnp.asarray(species),
         pairs=pairs, walls=wall_pairs, wall_point=f(wpoint), wall_normal=f(wnorm),
         linear_stiffness=f(linear_stiffness), gravity=f(np.zeros(dim) if gravity is None else gravity),
-        thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype))
+        thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype),
+        rotation_blocked=f(1.0 if rotation_blocked else 0.0))
     state = State(
         position=f(pos_internal), velocity=f(velocity), angular_velocity=omega, box=box_j,
         strain_rate=jnp.zeros((dim, dim), dtype), neighbors=nbrs, pair_history=jnp.zeros((cap, dim), dtype),
         wall_history=jnp.zeros((n, len(walls), dim), dtype), reference_position=f(pos_internal),
-        reference_box=box_j, step=jnp.asarray(0, jnp.int32), time=f(0.0), rebuilds=jnp.asarray(0, jnp.int32))
+        reference_box=box_j, step=jnp.asarray(0, jnp.int32), time=f(0.0), rebuilds=jnp.asarray(0, jnp.int32),
+        pair_rolling=jnp.zeros((cap, angular_size(dim)), dtype) if rolling else None,
+        wall_rolling=jnp.zeros((n, len(walls), angular_size(dim)), dtype) if rolling else None)
     return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
                  info={"dt": float(dt), "critical_dt_factor": dt_factor,
                        "cell_box": np.asarray(box_j * alloc_box_factor)})

@@ -34,6 +34,10 @@ class Features:
         local_damping: Cundall local non-viscous damping.
         fused_pairs: the sphere–sphere pass runs as the compiled CPU loops of
             :mod:`jaxdem.engine.fused` (same forces to round-off, same derivatives).
+        rolling: rolling resistance (elastic–plastic rolling spring,
+            :func:`jaxdem.physics.contact.rolling_moment`); needs ``rotation``, and the
+            ``jax.numpy`` pair pass (the fused loops do not implement it). Each contact's
+            rolling moment is history of its own (``State.pair_rolling``, ``wall_rolling``).
     """
 
     dim: int
@@ -48,7 +52,13 @@ class Features:
     global_damping: bool = False
     local_damping: bool = False
     fused_pairs: bool = False
+    rolling: bool = False
 
+    def __post_init__(self):
+        if self.rolling and not (self.rotation and self.tangential):
+            raise ValueError("rolling resistance needs rotation (and the tangential spring that rotation needs)")
+        if self.rolling and self.fused_pairs:
+            raise ValueError("the fused pair pass does not implement rolling resistance: use the jax.numpy pass")
 
 @dataclasses.dataclass
 class Control:
@@ -90,6 +100,7 @@ class Params:
     gravity: jnp.ndarray         # (dim,)
     thickness: jnp.ndarray       # out-of-plane thickness for 2D stresses (m)
     control: Control
+    rotation_blocked: jnp.ndarray  # 1.0: angular velocities held at their value (torques still computed); 0.0: free
 
 
 @dataclasses.dataclass
@@ -97,7 +108,13 @@ class State:
     """Evolving state of a run. Velocities are at half steps (t − ½).
 
     ``position`` is fractional in a periodic cell and real in free space;
-    ``velocity`` is the fluctuating velocity (real units).
+    ``velocity`` is the fluctuating velocity (real units). A contact's history is its
+    tangential force on i and, with ``Features.rolling``, its rolling moment on i
+    (``pair_rolling``, ``wall_rolling``: a components, 1 in 2D, 3 in 3D; ``None``, no
+    leaves at all, without rolling). The rolling moments are arrays of their own, not
+    columns of ``pair_history``: the tangential law then reads the very same array with
+    and without rolling, which keeps μ_r = 0 bitwise the step without rolling (XLA:CPU
+    fuses, and so rounds, a strided slice differently).
     """
 
     position: jnp.ndarray          # (n, dim)
@@ -113,3 +130,5 @@ class State:
     step: jnp.ndarray              # int
     time: jnp.ndarray              # s
     rebuilds: jnp.ndarray          # int, neighbor rebuilds so far
+    pair_rolling: jnp.ndarray | None = None  # (capacity, a) rolling moment on i of each slot (Features.rolling)
+    wall_rolling: jnp.ndarray | None = None  # (n, W, a) rolling moment of each sphere–wall contact

@@ -3,10 +3,13 @@ r"""One time step, built once from a scene: ``step(params, state) -> state``.
 Order within a step (Cundall's cycle, reference paper Fig. 2 and eqs. 2–5):
 
 1. contact forces at x(t) from the current overlaps, velocities at t − ½;
-2. body forces, optional local damping, new half-step velocities (eqs. 2–3);
+2. body forces, optional local damping, new half-step velocities (eqs. 2–3); with
+   rotations blocked (the traced ``Params.rotation_blocked`` = 1, the reference paper's
+   §3.2) the angular update has neither moment nor damping, so ω keeps its value;
 3. cell: servo strain rate from the Love stress (eq. 6), B ← (I + LΔt) B;
 4. positions x(t+1) = x(t) + v(t+½) Δt (relative to the cell when periodic);
-5. neighbor list rebuilt when our criterion says so, history remapped.
+5. neighbor list rebuilt when our criterion says so, history (tangential forces and
+   rolling moments) remapped.
 """
 from __future__ import annotations
 
@@ -60,7 +63,10 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
         velocity = centred_difference_velocity(state.velocity, force, params.inv_mass, params.dt, alpha)
         omega = state.angular_velocity
         if features.rotation:
-            omega = centred_difference_velocity(omega, torque, params.inv_inertia, params.dt, alpha)
+            # blocked rotations: a traced factor 0 on the moment and the damping leaves ω exactly as it
+            # was (torques are still computed); factor 1 is exactly the free update (x * 1 = x)
+            free = 1.0 - params.rotation_blocked
+            omega = centred_difference_velocity(omega, free * torque, params.inv_inertia, params.dt, free * alpha)
 
         box, strain_rate = state.box, state.strain_rate
         if features.deforming:
@@ -72,20 +78,23 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
                                 r_contact, skin)
 
         def do_rebuild(args):
-            nbrs, history = args
+            nbrs, history, rolling = args
             new = neighbor_fns.update(position, nbrs, box=box) if space.periodic else \
                 neighbor_fns.update(position, nbrs)
-            return new, remap_pair_history(nbrs.idx, history, new.idx, position.shape[0]), position, box
+            remap = lambda h: remap_pair_history(nbrs.idx, h, new.idx, position.shape[0])
+            return new, remap(history), (remap(rolling) if features.rolling else rolling), position, box
 
         def keep(args):
-            nbrs, history = args
-            return nbrs, history, state.reference_position, state.reference_box
+            nbrs, history, rolling = args
+            return nbrs, history, rolling, state.reference_position, state.reference_box
 
-        nbrs, history, ref_pos, ref_box = lax.cond(rebuild, do_rebuild, keep, (state.neighbors, c.pair_history))
+        nbrs, history, rolling, ref_pos, ref_box = lax.cond(rebuild, do_rebuild, keep,
+                                                            (state.neighbors, c.pair_history, c.pair_rolling))
         return State(position=position, velocity=velocity, angular_velocity=omega, box=box,
                      strain_rate=strain_rate, neighbors=nbrs, pair_history=history,
                      wall_history=c.wall_history, reference_position=ref_pos, reference_box=ref_box,
                      step=state.step + 1, time=state.time + params.dt,
-                     rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype))
+                     rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype),
+                     pair_rolling=rolling, wall_rolling=c.wall_rolling)
 
     return step

@@ -25,6 +25,22 @@ life of the contact (and remapped by partner id when the neighbor list is rebuil
 projected onto the current contact plane each step (keeping its length), and
 rescaled onto the Coulomb cone when the contact slides — the TRUBAL/PFC
 incremental scheme. The elastic tangential displacement is F_t / k_t.
+
+Rolling resistance (optional, ``Features.rolling``): the elastic–plastic spring
+rolling model of Iwashita & Oda (1998), in the form of Ai, Chen, Rotter & Ooi (2011,
+Powder Technol. 206:269, "type C", EPSD) without its viscous part::
+
+    Δθ_r = (ω_i − ω_j)_⊥ Δt                  the part normal to n (2D: the scalar ω_i − ω_j)
+    k_r  = 2.25 k_n μ_r² R*²                 (Ai et al. 2011; LIGGGHTS ``rolling_friction epsd``)
+    M_r ← rotate(M_r) − k_r Δθ_r,   then   |M_r| ≤ μ_r R* F_n   (rescaled when it exceeds it)
+
+k_n is the current normal tangent stiffness dF_el/dδ (k for the linear law, 2E*√(R*δ)
+for Hertz; LIGGGHTS' Hertz ``kn`` is the secant 4/3 E*√(R*δ), 2/3 of it), the 2.25
+Ai et al.'s 3D prefactor, used in 2D too (our 2D particles are spheres). M_r, the
+moment on i (−M_r on j; a wall has R* = R and ω_j = 0), is the contact's rolling
+history, kept, rotated with the contact plane and remapped like F_t. The viscous
+rolling dashpot of EPSD is left out, as in LIGGGHTS ``epsd2`` (whose stiffness is
+k_t R*² instead).
 """
 from __future__ import annotations
 
@@ -126,3 +142,35 @@ def tangential_force(ft_old, normal, v_contact, dt, k_t, mu, fn, active):
     scale = jnp.where(sliding, limit / jnp.where(size > 0, size, 1.0), 1.0)
     ft = jnp.where(active[..., None], trial * scale[..., None], 0.0)
     return ft, sliding & active
+
+
+def rolling_stiffness(mu_r, r_star, k_n):
+    """k_r = 2.25 k_n μ_r² R*² (N m/rad), Ai et al. 2011 (EPSD); ``k_n`` = dF_el/dδ (N/m)."""
+    return 2.25 * k_n * mu_r * mu_r * r_star * r_star
+
+
+def rolling_moment(mr_old, normal, omega_rel, dt, k_r, limit, active):
+    """Incremental elastic–plastic rolling spring for one contact (Ai et al. 2011, type C).
+
+    Args:
+        mr_old: ``(a,)`` rolling moment on i at the previous step (history); a = 1 in 2D, 3 in 3D.
+        normal: ``(dim,)`` unit normal i → j.
+        omega_rel: ``(a,)`` ω_i − ω_j (ω_i for a wall).
+        dt: time step (s).
+        k_r: rolling stiffness (N m/rad), :func:`rolling_stiffness`.
+        limit: the full-mobilisation moment μ_r R* F_n (N m).
+        active: whether the contact exists; the history is reset otherwise.
+
+    Returns:
+        ``(a,)`` new rolling moment on i, also the new history. In 3D the part of ω_i − ω_j
+        along n (twisting) is left out and the old moment is turned onto the current contact
+        plane keeping its length (as the tangential spring is); in 2D both are scalars
+        about z, normal to every contact normal.
+    """
+    if normal.shape[-1] == 3:
+        omega_rel = omega_rel - jnp.sum(omega_rel * normal, axis=-1, keepdims=True) * normal
+        mr_old = project_and_keep_norm(mr_old, normal)
+    trial = mr_old - (k_r * dt)[..., None] * omega_rel
+    size = safe_norm(trial)
+    scale = jnp.where(size > limit, limit / jnp.where(size > 0, size, 1.0), 1.0)
+    return jnp.where(active[..., None], trial * scale[..., None], 0.0)

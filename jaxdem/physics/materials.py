@@ -8,8 +8,9 @@ Effective values of a pair of materials 1, 2 (Johnson 1985, §4.2 and §7.2):
 
 A rigid wall has E = G = ∞ (its terms vanish) and infinite radius and mass, so a
 sphere–wall contact has R* = R and m* = m. Friction of a pair is the smaller of the
-two coefficients, restitution the smaller of the two requested values (documented
-choices; YADE mixes friction the same way).
+two coefficients, and so is its rolling friction μ_r, restitution the smaller of the
+two requested values (documented choices; YADE mixes friction the same way). A rigid
+wall takes the sphere's friction and rolling friction.
 
 All tables are traced ``jax.Array`` values: friction or restitution can be
 differentiated and swept without recompiling.
@@ -32,6 +33,7 @@ class MaterialTable:
     density: jnp.ndarray
     friction: jnp.ndarray
     restitution: jnp.ndarray
+    rolling_friction: jnp.ndarray
 
 
 @dataclasses.dataclass
@@ -40,7 +42,8 @@ class PairTable:
 
     ``n_targets`` is ``n_species`` for sphere–sphere pairs and ``n_walls`` for
     sphere–wall pairs. ``damping`` is the dimensionless β of
-    :mod:`jaxdem.physics.restitution`; ``stiffness_ratio`` is k_t / (dF_n/dδ).
+    :mod:`jaxdem.physics.restitution`; ``stiffness_ratio`` is k_t / (dF_n/dδ);
+    ``rolling_friction`` is μ_r of the rolling model (read only with ``Features.rolling``).
     """
 
     effective_young: jnp.ndarray
@@ -48,6 +51,7 @@ class PairTable:
     friction: jnp.ndarray
     damping: jnp.ndarray
     stiffness_ratio: jnp.ndarray
+    rolling_friction: jnp.ndarray
 
 
 def _inverse_sum(a, b):
@@ -73,8 +77,9 @@ def mix_pairs(mat: MaterialTable, exponent: float, stiffness_ratio=None) -> Pair
     g_star = _inverse_sum(cg[:, None], cg[None, :])
     mu = jnp.minimum(mat.friction[:, None], mat.friction[None, :])
     rest = jnp.minimum(mat.restitution[:, None], mat.restitution[None, :])
+    mu_r = jnp.minimum(mat.rolling_friction[:, None], mat.rolling_friction[None, :])
     ratio = 4.0 * g_star / e_star if stiffness_ratio is None else jnp.full_like(e_star, stiffness_ratio)
-    return PairTable(e_star, g_star, mu, damping_ratio_from_restitution(rest, exponent), ratio)
+    return PairTable(e_star, g_star, mu, damping_ratio_from_restitution(rest, exponent), ratio, mu_r)
 
 
 def mix_walls(mat: MaterialTable, wall_material: jnp.ndarray, exponent: float, stiffness_ratio=None) -> PairTable:
@@ -93,8 +98,10 @@ def mix_walls(mat: MaterialTable, wall_material: jnp.ndarray, exponent: float, s
     mu_w = jnp.where(rigid[None, :], mat.friction[:, None], jnp.minimum(mat.friction[:, None], mat.friction[w][None, :]))
     e_w = jnp.where(rigid[None, :], mat.restitution[:, None],
                     jnp.minimum(mat.restitution[:, None], mat.restitution[w][None, :]))
+    mu_r_w = jnp.where(rigid[None, :], mat.rolling_friction[:, None],
+                       jnp.minimum(mat.rolling_friction[:, None], mat.rolling_friction[w][None, :]))
     ratio = 4.0 * g_star / e_star if stiffness_ratio is None else jnp.full_like(e_star, stiffness_ratio)
-    return PairTable(e_star, g_star, mu_w, damping_ratio_from_restitution(e_w, exponent), ratio)
+    return PairTable(e_star, g_star, mu_w, damping_ratio_from_restitution(e_w, exponent), ratio, mu_r_w)
 
 
 def effective(a, b):

@@ -519,6 +519,10 @@ class Material(Table):
         f"reaches: {_ceil(MIN_RESTITUTION['linear'])} with contact.model = \"linear\", "
         f"{_ceil(MIN_RESTITUTION['hertz_mindlin'])} with \"hertz_mindlin\"; exactly 1 with "
         "contact.dashpot = false.", 1.0)
+    rolling_friction: Annotated[float, Real(">= 0")] = key(
+        "Rolling friction coefficient mu_r of the elastic-plastic rolling spring: the rolling moment is "
+        "capped at mu_r R* F_n, its stiffness is 2.25 k_n mu_r^2 R*^2 (Ai et al. 2011); a pair takes the smaller "
+        "of its two values. Needs contact.rolling = true unless 0.", 0.0)
 
     def rules(self, ctx):
         nu, e, g = self.poisson_ratio, self.young_modulus, self.shear_modulus
@@ -549,11 +553,24 @@ class Contact(Table):
     tangential: BOOL = key("Compile in the tangential spring and Coulomb slider.", True)
     dashpot: BOOL = key("Compile in the normal dashpot (viscous damping of the normal force that gives the "
                         "requested restitution). With false, every material's restitution must be 1.", True)
+    rolling: BOOL = key("Compile in rolling resistance: an elastic-plastic rolling spring per contact "
+                        "(Iwashita & Oda 1998; Ai et al. 2011, type C, without its dashpot) with the "
+                        "materials' rolling_friction. Needs contact.rotation and contact.tangential; runs on "
+                        "the jax.numpy pair pass (run.pair_kernel = 'auto' or 'xla').", False)
+    rotation_blocked: BOOL = key("Block particle rotations: angular velocities keep their initial values "
+                                 "(contact moments are still computed). A traced value: blocked and free "
+                                 "runs share one compiled step. Needs contact.rotation and contact.tangential.",
+                                 False)
 
     def rules(self, ctx):
         if self.normal_stiffness is not None and self.model != "linear":
             raise Invalid("normal_stiffness", f"only allowed with contact.model = \"linear\" "
                           f"(model is \"{self.model}\")", self.normal_stiffness)
+        for name in ("rolling", "rotation_blocked"):
+            if getattr(self, name):
+                for needed in ("rotation", "tangential"):
+                    if not getattr(self, needed):
+                        raise Invalid(name, f"needs contact.{needed} = true (contact.{needed} is false)", True)
 
 
 PARTICLE_ARRAYS = ("radius", "position", "velocity", "angular_velocity")
@@ -728,7 +745,9 @@ class Run(Table):
     chunk_steps: Annotated[int, Int(">= 1")] = key("Steps per compiled chunk between host interactions.", 2000)
     pair_kernel: Annotated[str, Text(choices=("auto", "fused", "xla"))] = key(
         "Sphere-sphere pass: 'fused' (one compiled CPU loop, numba), 'xla' (jax.numpy, any device), or 'auto' "
-        "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients.", "auto")
+        "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients. The fused pass does "
+        "not implement rolling resistance: with contact.rolling = true, 'auto' is 'xla' and 'fused' an error.",
+        "auto")
     progress: BOOL = key("Show a progress bar.", True)
     checkpoint_every: Annotated[int, Int(">= 0")] = key("Steps between checkpoints (0 = off).", 0)
     ke_limit: Annotated[float, Real(">= 0")] = key(
@@ -1008,6 +1027,13 @@ class Config(Table):
             if not self.contact.dashpot and m.restitution < 1.0:
                 raise Invalid(key_, "must be 1 with contact.dashpot = false (no normal dashpot is compiled in "
                               "to dissipate the impact energy)", m.restitution)
+            if not self.contact.rolling and m.rolling_friction > 0.0:
+                raise Invalid(join(join("materials", name), "rolling_friction"),
+                              "must be 0 with contact.rolling = false (rolling resistance is not compiled in)",
+                              m.rolling_friction)
+        if self.contact.rolling and self.run.pair_kernel == "fused":
+            raise Invalid("run.pair_kernel", "the fused pair pass does not implement rolling resistance "
+                          "(contact.rolling = true): use 'auto' or 'xla'", self.run.pair_kernel)
 
     def _material_names(self):
         mats = self.materials
