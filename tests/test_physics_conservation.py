@@ -53,8 +53,10 @@ def test_energy_and_momentum_conserved_in_periodic_packing(dim):
     k = 2 * e_star * np.sqrt(r.min() / 2 * d_max)
     dt = 0.01 / np.sqrt(k / (mass.min() / 2))
     sc = make_scene(dim=dim, position=x, radius=r, species=[0] * N, materials=glass(), species_names=["glass"],
-                    velocity=v, dt=dt, box_rows=rows, skin_ratio=0.05)  # thin skin: frequent rebuilds
-    assert not (sc.features.tangential or sc.features.normal_damping or sc.features.global_damping)
+                    velocity=v, dt=dt, box_rows=rows, skin_ratio=0.05,  # thin skin: frequent rebuilds
+                    tangential=False, dashpot=False)
+    # undamped: α = 0 (global damping is compiled in, the identity at α = 0)
+    assert not (sc.features.tangential or sc.features.normal_damping) and float(sc.params.damping) == 0.0
     n = 3000
     _, rec = run_single(sc, n)
     pos, vel = rec["position"], rec["velocity"]

@@ -56,7 +56,8 @@ def packing_config(n, dim, phi, seed, friction, *, model="hertz_mindlin", precis
     v = speed * np.random.default_rng(seed).normal(size=x.shape)
     raw = {"dim": dim, "precision": precision,
            "materials": {"glass": {**GLASS_CFG, "friction": friction}},
-           "contact": {"model": model},
+           # frictionless packings switch the tangential law off (a zero friction does not)
+           "contact": {"model": model, **({"tangential": False} if friction == 0 else {})},
            "particles": {"material": "glass", "radius": r.tolist(), "position": x.tolist(), "velocity": v.tolist()},
            "cell": {"box": rows.tolist()},
            "run": {"steps": 1000, "record_every": 50, "progress": False, **run_keys}}
@@ -277,7 +278,7 @@ def elastic_runs():
     for precision in ("float64", "float32"):
         cfg = packing_config(32, 3, 0.66, seed=5, friction=0.0, precision=precision, speed=0.05)
         scene = build_scene(cfg)
-        assert not (scene.features.tangential or scene.features.normal_damping or scene.features.global_damping)
+        assert not scene.features.tangential and float(scene.params.damping) == 0.0
         res = run(scene, ELASTIC_STEPS, 1, progress=False, trajectory_every=1,
                   ke_limit=default_ke_limit(cfg, scene, ELASTIC_STEPS))
         m = np.asarray(scene.params.mass, float)
