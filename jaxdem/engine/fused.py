@@ -36,7 +36,9 @@ written: their history is zero (every rebuild leaves it so, and every pass keeps
 
 It is called from the jitted step through ``jax.ffi.ffi_call`` (a typed XLA FFI
 handler, compiled by Numba to a C function), so it stays inside the ``lax.scan`` with
-no host round trip. Gradients are not lost: :func:`jaxdem.engine.forces._fused_sums`
+no host round trip. The call's operands (order, dtypes, shapes) are listed once, in
+:data:`INPUTS`, :data:`OUTPUTS` and :data:`CONTACT_OUTPUTS`, which the call site, the
+handler and the loops' unpacking all follow. Gradients are not lost: :func:`jaxdem.engine.forces._fused_sums`
 wraps it in a ``custom_jvp`` whose tangent rule is the forward-mode derivative of the ``jax.numpy`` pass, so
 ``grad``/``jvp`` give exactly the reference path's derivatives. The two paths agree to
 round-off, which ``tests/test_engine_fused.py`` checks feature by feature.
@@ -46,15 +48,19 @@ Used on the CPU when ``run.pair_kernel`` is ``"auto"`` (the default) or ``"fused
 """
 from __future__ import annotations
 
+import ast
 import ctypes
+import inspect
 import math
+import textwrap
+from typing import NamedTuple
 
 import numpy as np
 
 import jax
 import jax.numpy as jnp
 
-from jaxdem.measure.contacts import ContactSet
+from jaxdem.geometry.contact_set import ContactSet
 from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
@@ -102,6 +108,76 @@ def packed_width(dim: int) -> int:
     return _PACKED_WIDTH[dim]
 
 _TARGET = "jaxdem_fused_pairs_{}_{}"
+
+
+class Operand(NamedTuple):
+    """One array of the FFI call: ``name`` is the name :func:`both_passes` unpacks it into,
+    ``dtype`` is ``"int32"`` or ``"real"`` (the scene's floating type), ``shape`` is written in
+    the sizes of :func:`_sizes` (names) and plain numbers."""
+
+    name: str
+    dtype: str
+    shape: tuple
+
+
+#: The kernel's operands, written once. Their order is the order XLA passes the buffers in:
+#: :func:`fused_pair_sums` builds the call's operands and result types from these tables (and
+#: checks every operand's shape against them while tracing), the compiled handler is written
+#: from them (:func:`handler_source`: buffer k of the call frame as the array of entry k, its
+#: dtype from here, its shape from XLA's buffer) and hands the arrays on in this order to
+#: :func:`both_passes`, whose unpacking of them is checked against the names when this
+#: module loads (:func:`check_operand_tables`).
+INPUTS = (
+    Operand("chunks", "int32", (1,)),                 # pieces each loop is cut into (threads)
+    Operand("idx", "int32", (2, "capacity")),         # the pair list: i, j per slot (n in padding)
+    Operand("pos", "real", ("n", "dim")),             # fractional in a periodic cell
+    Operand("vel", "real", ("n", "dim")),
+    Operand("omega", "real", ("n", "angular")),
+    Operand("box", "real", ("dim", "dim")),
+    Operand("lgrad", "real", ("dim", "dim")),         # the cell's velocity gradient L
+    Operand("radius", "real", ("n",)),
+    Operand("mass", "real", ("n",)),
+    Operand("species", "int32", ("n",)),
+    Operand("e_star", "real", ("species2",)),         # the pair table, row-major (S × S)
+    Operand("damping", "real", ("species2",)),
+    Operand("friction", "real", ("species2",)),
+    Operand("kratio", "real", ("species2",)),
+    Operand("scalars", "real", (2,)),                 # linear stiffness, dt
+    Operand("history", "real", ("capacity", "dim")),  # overwritten by ft_out (an alias)
+    Operand("slots", "int32", ("n", "width")),        # the slot map
+)
+#: Results of every call.
+OUTPUTS = (
+    Operand("ft_out", "real", ("capacity", "dim")),   # the new tangential forces (history)
+    Operand("force", "real", ("n", "dim")),
+    Operand("torque", "real", ("n", "angular")),
+    Operand("packed", "real", ("capacity", "packed")),   # loop 1 → loop 2 (scratch)
+    Operand("virial", "real", ("dim2",)),
+)
+#: Results of a call with :data:`FLAG_CONTACTS` (the per-slot contact set), after
+#: :data:`OUTPUTS`; without it the kernel gets empty arrays in their place.
+CONTACT_OUTPUTS = (
+    Operand("branch", "real", ("capacity", "dim")),
+    Operand("normal", "real", ("capacity", "dim")),
+    Operand("fn_out", "real", ("capacity",)),
+    Operand("over_out", "real", ("capacity",)),
+)
+#: Input and output that share one buffer: the new tangential forces overwrite the history.
+ALIASES = {[op.name for op in INPUTS].index("history"): [op.name for op in OUTPUTS].index("ft_out")}
+
+
+def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int) -> dict:
+    """The sizes operand shapes are written in."""
+    return dict(n=n, dim=dim, angular=1 if dim == 2 else 3, capacity=capacity, width=width,
+                species2=n_species * n_species, packed=packed_width(dim), dim2=dim * dim)
+
+
+def _shape(op: Operand, sizes: dict) -> tuple:
+    return tuple(sizes[s] if isinstance(s, str) else s for s in op.shape)
+
+
+def _dtype_of(op: Operand, real):
+    return jnp.int32 if op.dtype == "int32" else real
 
 
 def available() -> bool:
@@ -376,15 +452,20 @@ if HAVE_NUMBA:
                 torque[q, 0] = mz
 
     @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def both_passes(flags, chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                    friction, kratio, lin_k, dt, history, slots, ft_out, packed, virial, force, torque,
-                    branch, normal, fn_out, over_out):
-        """Both loops over ``chunks`` pieces each, run on Numba's threads. The pieces of loop 1
+    def both_passes(flags, operands):
+        """Both loops over ``chunks[0]`` pieces each, run on Numba's threads. The pieces of loop 1
         share out the real pairs (the head of the list) in whole blocks, so the virial's
         block sums, added up in block order at the end, do not depend on ``chunks``; with the
         contact set, piece k also zeroes a k-th of its padding. ``flags`` must be a
-        compile-time constant: each feature set is its own compiled loop."""
+        compile-time constant: each feature set is its own compiled loop. ``operands`` are the
+        arrays of :data:`INPUTS`, :data:`OUTPUTS` and :data:`CONTACT_OUTPUTS`, in order (a
+        tuple: Numba's ``literally`` does not reach a call with ``*args``); the names they are
+        unpacked into are checked against the tables when this module loads."""
         literally(flags)
+        (chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
+         scalars, history, slots, ft_out, force, torque, packed, virial, branch, normal, fn_out, over_out) = operands
+        lin_k, dt = scalars[0], scalars[1]
+        pieces = chunks[0]
         want_virial = (flags & FLAG_VIRIAL) != 0
         n = pos.shape[0]
         d = pos.shape[1]
@@ -392,20 +473,20 @@ if HAVE_NUMBA:
         n_pad = idx.shape[1] - n_pairs
         n_blocks = (n_pairs + BLOCK - 1) // BLOCK
         blocks = np.zeros((n_blocks if want_virial else 1, d * d), pos.dtype)
-        for k in prange(chunks):   # chunk k: a k-th of the pairs (whole blocks) and of the padding
+        for k in prange(pieces):   # chunk k: a k-th of the pairs (whole blocks) and of the padding
             _wide_vectors()
-            lo = ((k * n_blocks) // chunks) * BLOCK
-            hi = min(((k + 1) * n_blocks) // chunks * BLOCK, n_pairs)
+            lo = ((k * n_blocks) // pieces) * BLOCK
+            hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
             slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
                       friction, kratio, lin_k, dt, history, ft_out[lo:hi], packed[lo:hi], blocks,
                       branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
             if (flags & FLAG_CONTACTS) != 0:
-                lo, hi = n_pairs + (k * n_pad) // chunks, n_pairs + ((k + 1) * n_pad) // chunks
+                lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
                 zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
         moments = (flags & FLAG_TANGENTIAL) != 0 and (flags & FLAG_ROTATION) != 0
-        for k in prange(chunks):   # loop 2 compiles once for all feature sets
-            lo = (k * n) // chunks
-            hi = ((k + 1) * n) // chunks
+        for k in prange(pieces):   # loop 2 compiles once for all feature sets
+            lo = (k * n) // pieces
+            hi = ((k + 1) * n) // pieces
             particle_pass(lo, hi, idx.shape[1], moments, slots, radius, packed, force[lo:hi], torque[lo:hi])
         for c in range(d * d):
             virial[c] = 0.0
@@ -434,59 +515,96 @@ if HAVE_NUMBA:
     def _words(address, count):
         return carray(_pointer(address), (count,), dtype=np.int64)
 
+    @njit(cache=True)
+    def _vector(buffer, dtype):
+        """The ``XLA_FFI_Buffer`` at address ``buffer`` as a 1-d array, sized as it says."""
+        words = _words(buffer, 6)      # struct_size, extension_start, dtype, data, rank, dims
+        dims = carray(_pointer(words[5]), (1,), dtype=np.int64)
+        return carray(_pointer(words[3]), (dims[0],), dtype=dtype)
+
+    @njit(cache=True)
+    def _matrix(buffer, dtype):
+        """The ``XLA_FFI_Buffer`` at address ``buffer`` as a 2-d array, shaped as it says."""
+        words = _words(buffer, 6)
+        dims = carray(_pointer(words[5]), (2,), dtype=np.int64)
+        return carray(_pointer(words[3]), (dims[0], dims[1]), dtype=dtype)
+
+    @njit(cache=True)
+    def _empty_vector(buffer, dtype):
+        """An empty 1-d array (in the place of a result the call does not have; never touched)."""
+        return carray(_pointer(_words(buffer, 6)[3]), (0,), dtype=dtype)
+
+    @njit(cache=True)
+    def _empty_matrix(buffer, dtype):
+        return carray(_pointer(_words(buffer, 6)[3]), (0, 0), dtype=dtype)
+
     @njit(inline="always")
-    def _data(table, k):
-        """Data pointer of buffer ``k`` of an args/rets pointer table."""
-        return _pointer(_words(table[k], 4)[3])
+    def _metadata(frame):
+        """Answer XLA's metadata query (at registration): the FFI version we were written
+        for. Returns whether the call was that query."""
+        ext = frame[1]
+        if ext != 0 and (_words(ext, 3)[1] & 0xFFFFFFFF) == _EXTENSION_METADATA:
+            meta = carray(_pointer(_words(ext, 4)[3]), (10,), dtype=np.int32)
+            meta[6] = 0      # api_version.major_version (XLA_FFI_API_MAJOR)
+            meta[7] = 3      # api_version.minor_version (XLA_FFI_API_MINOR)
+            meta[8] = 0      # traits
+            return True
+        return False
+
+    def handler_source(flags: int) -> str:
+        """The handler's Python source, written from the operand tables: buffer k of the
+        arguments (``a``) or results (``r``) as the array of operand k, all handed on in
+        table order. (Generated, so that the tables stay the one place the operands are
+        listed: a chain of small compiled functions, one per operand, did the same but took
+        some 20 s to compile for each feature set, against 4 s for this one function, as
+        long as the handler written out by hand took.)"""
+        contacts = (flags & FLAG_CONTACTS) != 0
+        results = OUTPUTS + (CONTACT_OUTPUTS if contacts else ())
+        arrays = []
+        for table, ops, offset in (("a", INPUTS, 0), ("r", OUTPUTS, 0), ("r", CONTACT_OUTPUTS, len(OUTPUTS))):
+            for k, op in enumerate(ops):
+                kind = ("_vector", "_matrix")[len(op.shape) - 1]
+                if ops is CONTACT_OUTPUTS and not contacts:
+                    call = f"_empty{kind}(r[0], {op.dtype})"
+                else:
+                    call = f"{kind}({table}[{offset + k}], {op.dtype})"
+                arrays.append(f"        {call},   # {op.name}")
+        return "\n".join(["def handler(frame):",
+                          "    if _metadata(frame):",
+                          "        return _pointer(0)",
+                          f"    a = _words(frame[_ARGS], {len(INPUTS)})   # the buffers' addresses",
+                          f"    r = _words(frame[_RETS], {len(results)})",
+                          f"    both_passes({flags}, ("] + arrays + ["    ))", "    return _pointer(0)", ""])
 
     def _make_handler(real, flags):
-        f = real
-        FLAGS = flags               # a constant of the compiled handler: selects the specialised loops
-        CONTACTS = (flags & FLAG_CONTACTS) != 0
+        """The typed FFI handler for the floating type ``real`` and the feature ``flags`` (a
+        constant of the compiled handler: it selects the specialised loops)."""
+        namespace = dict(_metadata=_metadata, _pointer=_pointer, _words=_words, _vector=_vector, _matrix=_matrix,
+                         _empty_vector=_empty_vector, _empty_matrix=_empty_matrix, both_passes=both_passes,
+                         _ARGS=_ARGS, _RETS=_RETS, int32=np.int32, real=real)
+        exec(compile(handler_source(flags), f"<fused handler {flags}>", "exec"), namespace)
+        return cfunc(types.voidptr(types.CPointer(types.int64)))(namespace["handler"])
 
-        @njit(inline="always")
-        def _metadata(frame):
-            """Answer XLA's metadata query (at registration): the FFI version we were written
-            for. Returns whether the call was that query."""
-            ext = frame[1]
-            if ext != 0 and (_words(ext, 3)[1] & 0xFFFFFFFF) == _EXTENSION_METADATA:
-                meta = carray(_pointer(_words(ext, 4)[3]), (10,), dtype=np.int32)
-                meta[6] = 0      # api_version.major_version (XLA_FFI_API_MAJOR)
-                meta[7] = 3      # api_version.minor_version (XLA_FFI_API_MINOR)
-                meta[8] = 0      # traits
-                return True
-            return False
 
-        @cfunc(types.voidptr(types.CPointer(types.int64)))
-        def handler(frame):
-            if _metadata(frame):
-                return _pointer(0)
-            a = _words(frame[_ARGS], 17)
-            r = _words(frame[_RETS], 9 if CONTACTS else 5)
-            dims = carray(_data(a, 0), (8,), dtype=np.int32)
-            n, d, na, ns, w, n_sp2, chunks = dims[0], dims[1], dims[2], dims[3], dims[4], dims[5], dims[7]   # dims[6]: FLAGS
-            scalars = carray(_data(a, 14), (2,), dtype=f)
-            packed = carray(_data(r, 3), (ns, _PACKED_WIDTH[d]), dtype=f)
-            if CONTACTS:   # the contact set: outputs 5-8; without it, empty views (never touched)
-                branch, normal = carray(_data(r, 5), (ns, d), dtype=f), carray(_data(r, 6), (ns, d), dtype=f)
-                fn, overlap = carray(_data(r, 7), (ns,), dtype=f), carray(_data(r, 8), (ns,), dtype=f)
-            else:
-                branch, normal = carray(_data(r, 3), (0, d), dtype=f), carray(_data(r, 3), (0, d), dtype=f)
-                fn, overlap = carray(_data(r, 3), (0,), dtype=f), carray(_data(r, 3), (0,), dtype=f)
-            both_passes(FLAGS, chunks, carray(_data(a, 1), (2, ns), dtype=np.int32), carray(_data(a, 2), (n, d), dtype=f),
-                        carray(_data(a, 3), (n, d), dtype=f), carray(_data(a, 4), (n, na), dtype=f),
-                        carray(_data(a, 5), (d, d), dtype=f), carray(_data(a, 6), (d, d), dtype=f),
-                        carray(_data(a, 7), (n,), dtype=f), carray(_data(a, 8), (n,), dtype=f),
-                        carray(_data(a, 9), (n,), dtype=np.int32), carray(_data(a, 10), (n_sp2,), dtype=f),
-                        carray(_data(a, 11), (n_sp2,), dtype=f), carray(_data(a, 12), (n_sp2,), dtype=f),
-                        carray(_data(a, 13), (n_sp2,), dtype=f), scalars[0], scalars[1],
-                        carray(_data(a, 15), (ns, d), dtype=f), carray(_data(a, 16), (n, w), dtype=np.int32),
-                        carray(_data(r, 0), (ns, d), dtype=f), packed, carray(_data(r, 4), (d * d,), dtype=f),
-                        carray(_data(r, 1), (n, d), dtype=f), carray(_data(r, 2), (n, na), dtype=f),
-                        branch, normal, fn, overlap)
-            return _pointer(0)
+def kernel_operand_names() -> tuple:
+    """The names :func:`both_passes` unpacks its ``operands`` into, in order (read from its source)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(both_passes.py_func)))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Name) and node.value.id == "operands":
+            return tuple(t.id for t in node.targets[0].elts)
+    raise RuntimeError("both_passes does not unpack its operands")
 
-        return handler
+
+def check_operand_tables() -> None:
+    """Raise unless :func:`both_passes` unpacks exactly the operands of the tables, in their order."""
+    listed = tuple(op.name for op in INPUTS + OUTPUTS + CONTACT_OUTPUTS)
+    if kernel_operand_names() != listed:
+        raise RuntimeError(f"fused.both_passes unpacks {kernel_operand_names()}, but the operand tables "
+                           f"list {listed}")
+
+
+if HAVE_NUMBA:
+    check_operand_tables()
 
 
 _registered: dict = {}
@@ -536,34 +654,40 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     idx = state.neighbors.idx
     slots = state.neighbors.slots
     capacity, width = idx.shape[1], slots.shape[1]
-    a = 1 if dim == 2 else 3
     pt = params.pairs
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
     flags = (flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
              | (FLAG_CONTACTS if contact_set else 0) | (FLAG_VIRIAL if virial else 0))
-    dims = np.array([n, dim, a, capacity, width, pt.effective_young.size, flags, chunks], np.int32)
-    flat = lambda t: jnp.asarray(t, dtype).reshape(-1)
-    scalars = jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)])
-    sd = jax.ShapeDtypeStruct
-    out_types = [sd((capacity, dim), dtype), sd((n, dim), dtype), sd((n, a), dtype),
-                 sd((capacity, packed_width(dim)), dtype), sd((dim * dim,), dtype)]
-    if contact_set:
-        out_types += [sd((capacity, dim), dtype), sd((capacity, dim), dtype), sd((capacity,), dtype),
-                      sd((capacity,), dtype)]
-    # the new tangential forces overwrite the history operand (15 → output 0): each slot reads its
+    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0])
+    flat = lambda t: jnp.asarray(t).reshape(-1)
+    values = dict(
+        chunks=np.array([chunks], np.int32), idx=idx, pos=state.position, vel=state.velocity,
+        omega=state.angular_velocity.reshape(n, sizes["angular"]), box=state.box, lgrad=state.strain_rate,
+        radius=params.radius, mass=params.mass, species=params.species, e_star=flat(pt.effective_young),
+        damping=flat(pt.damping), friction=flat(pt.friction), kratio=flat(pt.stiffness_ratio),
+        scalars=jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)]),
+        history=state.pair_history, slots=slots)
+    if set(values) != {op.name for op in INPUTS}:
+        raise RuntimeError(f"operands {sorted(values)} are not those of fused.INPUTS")
+    operands = []
+    for op in INPUTS:   # in the table's order, with its dtype and shape
+        x = jnp.asarray(values[op.name]).astype(_dtype_of(op, dtype))
+        if x.shape != _shape(op, sizes):
+            raise ValueError(f"fused pair pass: operand {op.name} has shape {x.shape}, "
+                             f"the table says {_shape(op, sizes)}")
+        operands.append(x)
+    results = OUTPUTS + (CONTACT_OUTPUTS if contact_set else ())
+    out_types = tuple(jax.ShapeDtypeStruct(_shape(op, sizes), _dtype_of(op, dtype)) for op in results)
+    # the new tangential forces overwrite the history operand (ALIASES): each slot reads its
     # own history before writing it, and the step consumes only the new one, so XLA neither
     # allocates a fresh buffer nor copies it back into the loop carry (≈ 85 µs a step at 8,000)
-    call = jax.ffi.ffi_call(_target(dtype, flags), tuple(out_types), vmap_method="sequential",
-                            input_output_aliases={15: 0})
-    ft, force, torque, _, w, *contact = call(
-        jnp.asarray(dims), idx.astype(jnp.int32), state.position, state.velocity,
-        state.angular_velocity.reshape(n, a).astype(dtype), state.box.astype(dtype),
-        state.strain_rate.astype(dtype), params.radius.astype(dtype), params.mass.astype(dtype),
-        params.species.astype(jnp.int32), flat(pt.effective_young), flat(pt.damping), flat(pt.friction),
-        flat(pt.stiffness_ratio), scalars, state.pair_history.astype(dtype), slots.astype(jnp.int32))
+    call = jax.ffi.ffi_call(_target(dtype, flags), out_types, vmap_method="sequential",
+                            input_output_aliases=ALIASES)
+    out = dict(zip((op.name for op in results), call(*operands)))
+    ft, force, torque, w = out["ft_out"], out["force"], out["torque"], out["virial"]
     pairs = None
     if contact_set:
-        branch, normal, fn, overlap = contact
+        branch, normal, fn, overlap = (out[op.name] for op in CONTACT_OUTPUTS)
         valid = idx[0] < n
         i, j = jnp.where(valid, idx[0], n), jnp.where(valid, idx[1], n)
         mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
