@@ -1,11 +1,14 @@
 """The fused CPU pair pass (``jaxdem.engine.fused``) against the ``jax.numpy`` pass.
 
-Two code paths for one computation: on random overlapping packings with random
-velocities, spins and tangential histories (so that some contacts slide and some
-stick), every output of the force evaluation must agree to round-off, feature by
-feature (2D/3D, Hertz/linear, dashpots, no friction, no rotation, a deforming cell,
-two species, float32, walls beside the pairs). Derivatives through a run of steps and
-batched (``vmap``) evaluation must agree as well, and ``run.pair_kernel`` is validated.
+Two code paths for one computation. ``tests/test_pair_passes.py`` compares them over a
+pairwise covering of every feature switch on small random clusters; here, on dense random
+overlapping packings with random velocities, spins and tangential histories (so that some
+contacts slide and some stick, many slots per particle, many blocks of the fused loops),
+every output of the force evaluation must agree to round-off, with walls beside the pairs
+too, and the sums a time step asks for (with the virial) as well. Derivatives through a
+run of steps and batched (``vmap``) evaluation must agree, a switched-off feature's inputs
+are never read, the kernel's operand tables are what it unpacks, and ``run.pair_kernel``
+is validated.
 """
 from __future__ import annotations
 
@@ -28,17 +31,16 @@ pytestmark = pytest.mark.skipif(not fused.available(), reason="numba not install
 
 CASES = {
     "3d_hertz": dict(dim=3),
-    "2d_hertz": dict(dim=2),
-    "3d_linear_damped": dict(dim=3, model="linear", restitution=0.5),
     "2d_hertz_damped": dict(dim=2, restitution=0.7),
-    "3d_frictionless": dict(dim=3, friction=0.0, tangential=False),   # compiled out by its switch
-    "3d_no_rotation": dict(dim=3, rotation=False),
     "3d_deforming": dict(dim=3, deforming=True),
     "2d_deforming": dict(dim=2, deforming=True),
-    "3d_two_species": dict(dim=3, two_species=True, restitution=0.8),
     "3d_float32": dict(dim=3, precision="float32"),
     "2d_walls_free_space": dict(dim=2, walls=True),
 }
+#: Dense packings and walls beside the pairs. Every switch against every other (law, dashpot,
+#: tangential, rotation, deforming, periodic, species, dimension, precision, what is asked for)
+#: is tests/test_pair_passes.py's, which replaced this test's one-switch-at-a-time cases.
+FULL_CASES = ("3d_hertz", "2d_hertz_damped", "2d_walls_free_space")
 
 
 def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=True, deforming=False,
@@ -88,7 +90,7 @@ def _both(sc, st):
     return ref, got
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", FULL_CASES)
 def test_fused_pass_matches_reference(case):
     sc, st = _scene(**CASES[case])
     ref, got = _both(sc, st)
@@ -187,17 +189,28 @@ def test_fused_gradients_match_reference():
 
 
 def test_fused_pass_under_vmap():
-    """A batch of two states gives each state's own forces."""
-    sc, st = _scene(dim=2)
+    """A batch of two (parameters, state) members gives each member its own forces, bit for
+    bit those of the member alone; the members differ (another friction and damping, the
+    velocities reversed) by far more than round-off, so a batch that gave every member the
+    first one's results would fail."""
+    sc, st = _scene(dim=2, restitution=0.7)
     f = sc.with_features(fused_pairs=True).features
+    pt = sc.params.pairs
+    p2 = sc.params.set(pairs=pt.set(friction=0.5 * pt.friction, damping=2.0 * pt.damping))
     st2 = st.set(velocity=-st.velocity)
-    batch = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), st, st2)
+    members = ((sc.params, st), (p2, st2))
+    stack = lambda a, b: jnp.stack([a, b])
+    params, batch = (jax.tree_util.tree_map(stack, *parts) for parts in zip(*members))
     ev = functools.partial(evaluate, f, sc.space)
-    out = jax.jit(jax.vmap(ev, (None, 0)))(sc.params, batch)
-    for k, one in enumerate((st, st2)):
-        single = jax.jit(ev)(sc.params, one)
-        np.testing.assert_array_equal(np.asarray(out.force[k]), np.asarray(single.force))
-        np.testing.assert_array_equal(np.asarray(out.pair_history[k]), np.asarray(single.pair_history))
+    out = jax.jit(jax.vmap(ev))(params, batch)
+    single = [jax.jit(ev)(*m) for m in members]
+    for name in ("force", "torque", "pair_history"):
+        for k in range(2):
+            np.testing.assert_array_equal(np.asarray(getattr(out, name)[k]), np.asarray(getattr(single[k], name)))
+        a, b = (np.asarray(getattr(one, name)) for one in single)
+        apart = np.max(np.abs(a - b)) / np.max(np.abs(a))
+        print(f"members differ in {name} by {apart:.2e} of its largest value")
+        assert apart > 1e-3, name
 
 
 def test_pair_kernel_choice():
@@ -213,39 +226,79 @@ def test_pair_kernel_choice():
         validate_config(raw)
 
 
-@pytest.mark.parametrize("off", ["rotation", "tangential", "normal_damping", "deforming"])
-def test_fused_pass_never_reads_what_a_disabled_feature_needs(off):
+def _poisoned(sc, st, off):
+    """``(params, state)`` with ``value`` in what only the feature ``off`` reads, for NaN and 0.
+    Rotation: the angular velocities; tangential springs: the pairs' histories (padded slots
+    hold zeros, the list's invariant), the friction and the stiffness ratios; the dashpot: its
+    damping coefficients; a deforming cell: the velocity gradient."""
+    pairs = (st.neighbors.idx[0] < sc.n)[:, None]
+
+    def fill(value):
+        s, pt = st, sc.params.pairs
+        full = lambda x: jnp.full_like(x, value)
+        if off == "rotation":
+            s = s.set(angular_velocity=full(s.angular_velocity))
+        elif off == "tangential":
+            s = s.set(pair_history=jnp.where(pairs, full(s.pair_history), 0.0))
+            pt = pt.set(friction=full(pt.friction), stiffness_ratio=full(pt.stiffness_ratio))
+        elif off == "normal_damping":
+            pt = pt.set(damping=full(pt.damping))
+        elif off == "deforming":
+            s = s.set(strain_rate=full(s.strain_rate))
+        return sc.params.set(pairs=pt), s
+
+    return fill(jnp.nan), fill(0.0)
+
+
+@pytest.mark.parametrize("off,dim", [("rotation", 3), ("rotation", 2), ("tangential", 3), ("normal_damping", 3),
+                                     ("deforming", 3)])
+def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     """With a feature switched off, NaN in the inputs only that feature reads changes nothing.
 
     The fused pass is one opaque call (its inputs are always passed), so what the jaxpr
     test of ``test_features_compiled.py`` shows for the reference pass is checked here by
-    behaviour: the forces stay finite and equal to those of zeroed inputs."""
-    sc, st = _scene(dim=3, restitution=0.6, deforming=True)
-    f = sc.with_features(fused_pairs=True, **{off: False}).features
-    if off == "rotation":
-        poison = dict(state=st.set(angular_velocity=jnp.full_like(st.angular_velocity, jnp.nan)),
-                      clean=st.set(angular_velocity=jnp.zeros_like(st.angular_velocity)))
-    elif off == "tangential":   # NaN histories on the pairs (padded slots hold zeros, the list's invariant)
-        pairs = (st.neighbors.idx[0] < sc.n)[:, None]
-        poison = dict(state=st.set(pair_history=jnp.where(pairs, jnp.nan, st.pair_history)),
-                      clean=st.set(pair_history=jnp.zeros_like(st.pair_history)))
-    elif off == "deforming":
-        poison = dict(state=st.set(strain_rate=jnp.full_like(st.strain_rate, jnp.nan)),
-                      clean=st.set(strain_rate=jnp.zeros_like(st.strain_rate)))
-    else:
-        poison = dict(state=st, clean=st)
-    params = sc.params
-    clean_params = params
-    if off == "normal_damping":
-        pairs = params.pairs
-        params = params.set(pairs=pairs.set(damping=jnp.full_like(pairs.damping, jnp.nan)))
-        clean_params = clean_params.set(pairs=pairs.set(damping=jnp.zeros_like(pairs.damping)))
+    behaviour: the forces stay finite, equal bit for bit to those with zeros in the same
+    inputs, and equal to the jax.numpy pass with the feature off (which never sees NaN: its
+    code for the feature is not compiled in). The same NaN with the feature on does show."""
+    sc, st = _scene(dim=dim, restitution=0.6, deforming=True)
+    (params, state), (clean_params, clean) = _poisoned(sc, st, off)
+    assert any(np.isnan(np.asarray(x)).any() for x in jax.tree_util.tree_leaves((params, state)))
+    off_features = sc.with_features(**{off: False})
+    f = off_features.with_features(fused_pairs=True).features
     ev = jax.jit(functools.partial(evaluate, f, sc.space))
-    got, ref = ev(params, poison["state"]), ev(clean_params, poison["clean"])
+    got, zeros = ev(params, state), ev(clean_params, clean)
+    ref = jax.jit(functools.partial(evaluate, off_features.features, sc.space))(clean_params, clean)
     for name in ("force", "torque", "pair_history"):
         a = np.asarray(getattr(got, name))
         assert np.all(np.isfinite(a)), name
-        np.testing.assert_array_equal(a, np.asarray(getattr(ref, name)))
+        np.testing.assert_array_equal(a, np.asarray(getattr(zeros, name)))
+        b = np.asarray(getattr(ref, name))
+        rel = np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
+        print(f"{off} off, {dim}D: {name} fused vs jax.numpy {rel:.1e}")
+        assert rel <= 2e-14, name   # measured at most 3.9e-15 (pair_history, rotation off in 2D)
     on = sc.with_features(fused_pairs=True).features   # the same poison with the feature on does show
-    hit = jax.jit(functools.partial(evaluate, on, sc.space))(params, poison["state"])
+    hit = jax.jit(functools.partial(evaluate, on, sc.space))(params, state)
     assert not np.all(np.isfinite(np.asarray(hit.force))), "the poisoned input is not read at all"
+
+
+def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
+    """The fused call's operands are listed once (fused.INPUTS, OUTPUTS, CONTACT_OUTPUTS): the
+    loops unpack exactly those names in that order (checked at import), and a table that
+    disagreed with the kernel, or an operand whose shape disagreed with the table, is refused
+    instead of running with buffers read as the wrong arrays."""
+    names = tuple(op.name for op in fused.INPUTS + fused.OUTPUTS + fused.CONTACT_OUTPUTS)
+    assert fused.kernel_operand_names() == names
+    fused.check_operand_tables()
+    source = fused.handler_source(fused.FLAG_CONTACTS)
+    assert [line.rsplit("# ", 1)[1] for line in source.splitlines() if line.startswith("        _")] == list(names)
+    swapped = list(fused.INPUTS)
+    swapped[2], swapped[3] = swapped[3], swapped[2]   # pos <-> vel: same dtype and shape
+    monkeypatch.setattr(fused, "INPUTS", tuple(swapped))
+    with pytest.raises(RuntimeError, match="unpacks"):
+        fused.check_operand_tables()
+    monkeypatch.undo()
+    sc, st = _scene(dim=2, n=30)
+    wrong = [op._replace(shape=("capacity",)) if op.name == "radius" else op for op in fused.INPUTS]
+    monkeypatch.setattr(fused, "INPUTS", tuple(wrong))
+    with pytest.raises(ValueError, match="operand radius has shape"):
+        fused.fused_pair_sums(sc.features, sc.params, st)
