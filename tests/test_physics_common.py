@@ -8,6 +8,8 @@ are run with ``vmap`` so that each scene structure compiles once.
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,10 +38,16 @@ def e_star_wall(young=GLASS["young_modulus"], nu=GLASS["poisson_ratio"]):
     return young / (1.0 - nu**2)
 
 
+#: Hertz contact time over δ_max / v: 2 ∫₀¹ (1 − x^{5/2})^{−1/2} dx = (4/5) B(2/5, 1/2) = 2.94328…
+#: (Johnson 1985 §11.1 rounds the resulting 2.86827… (m*²/(R* E*² v))^{1/5} to 2.868, which is
+#: 9.4e-5 off: more than the simulated impacts' error).
+HERTZ_TIME = 0.8 * math.gamma(0.4) * math.gamma(0.5) / math.gamma(0.9)
+
+
 def hertz_impact(m_star, r_star, e_star, v):
     """Analytic Hertz impact (Johnson 1985 §11.1): contact time, peak overlap, peak force."""
-    t_c = 2.868 * (m_star**2 / (r_star * e_star**2 * v)) ** 0.2
     d_max = (15.0 * m_star * v**2 / (16.0 * e_star * np.sqrt(r_star))) ** 0.4
+    t_c = HERTZ_TIME * d_max / v
     f_max = 4.0 / 3.0 * e_star * np.sqrt(r_star) * d_max**1.5
     return t_c, d_max, f_max
 
@@ -66,13 +74,24 @@ def recorder(scene, n_records, every=1):
 def run_batch(scene, params_list, state_list, n_records, every=1):
     """Run variants of one scene (same static structure) in one compiled, vmapped scan.
 
-    Returns a dict of numpy arrays with a leading batch axis, and the final states.
+    Returns a dict of numpy arrays with a leading batch axis, and the final states. The
+    members' velocity records must differ from each other by more than round-off (1e-4 of
+    the largest speed): every caller batches variants that behave differently, so equal
+    members would mean the batch lost its parameters (and each member's check would pass on
+    another member's results).
     """
     stack = lambda *xs: jnp.stack(xs)
     params = jax.tree.map(stack, *params_list)
     state = jax.tree.map(stack, *state_list)
     final, rec = jax.jit(jax.vmap(recorder(scene, n_records, every)))(params, state)
-    return final, {k: np.asarray(v) for k, v in rec.items()}
+    rec = {k: np.asarray(v) for k, v in rec.items()}
+    v = rec["velocity"].astype(np.float64)
+    scale = np.max(np.abs(v))
+    for a in range(len(v)):
+        for b in range(a):
+            apart = np.max(np.abs(v[a] - v[b]))
+            assert apart > 1e-4 * scale, f"batch members {b} and {a} differ by {apart / scale:.1e} only"
+    return final, rec
 
 
 def run_single(scene, n_records, every=1, params=None, state=None):

@@ -11,9 +11,8 @@
   its two spheres are opposite and act at one contact point, so their moments cancel
   about any point. (The state after a step holds x(t+1) and v(t+½); m x(t+1) × v(t+½)
   changes only by the moments of the forces at x(t+1), so the discrete invariant is exact.)
-  jaxdem currently applies the tangential force with lever arms R_i and R_j, which do
-  not meet at one point (R_i + R_j = |x_j − x_i| + δ): each contact leaves a moment
-  δ n × F_t, so that check is an expected failure until engine/forces.py is fixed.
+  This holds because the tangential force acts at the lever arms R − δ/2 from each centre,
+  which meet at one point; lever arms R_i and R_j would leave each contact a moment δ n × F_t.
 """
 from __future__ import annotations
 
@@ -28,6 +27,10 @@ from test_physics_common import brute_force_contacts, e_star_pair, glass, hertz_
 
 N = 40
 PHI = {2: 0.86, 3: 0.66}
+#: Allowed, a few times the largest measured (2D and 3D): energy drift 7.6e-7 (leapfrog kinetic
+#: energy) and 2.7e-6 (kinetic energy of the mean of the half-step velocities); momentum 4.9e-16 of
+#: Σ m|v|; angular momentum 9.5e-13 of its scale.
+TOL_DRIFT, TOL_DRIFT_MID, TOL_P, TOL_L = 3e-6, 1e-5, 3e-15, 5e-12
 
 
 def _cross(a, b):
@@ -76,10 +79,13 @@ def test_energy_and_momentum_conserved_in_periodic_packing(dim):
           f"KE/E0 range {ke.min() / e0:.3f}-{ke.max() / e0:.3f}")
     assert rec["rebuilds"][-1] > 0  # the neighbor list was rebuilt on the way
     assert np.ptp(ke) > 0.05 * e0  # energy really moved between kinetic and elastic
-    assert drift < 1e-4 and drift_mid < 1e-4
     p = np.einsum("n,tnd->td", mass, v_half)
     scale = np.sum(mass * np.linalg.norm(v, axis=-1))
-    assert np.max(np.abs(p - p[0])) < 1e-12 * scale
+    print(f"{dim}D: max |dP| / sum m|v| {np.max(np.abs(p - p[0])) / scale:.1e}")
+    # the scheme's energy error is a bounded oscillation, of order (ω Δt)² = 1e-4 at most (ω Δt = 0.01
+    # for the stiffest contact expected); measured far below it (see TOL_DRIFT)
+    assert drift < TOL_DRIFT and drift_mid < TOL_DRIFT_MID
+    assert np.max(np.abs(p - p[0])) < TOL_P * scale
 
 
 def _free_cluster(dim):
@@ -131,7 +137,7 @@ _CLUSTER = {}
 @pytest.mark.parametrize("dim", [2, 3])
 def test_momentum_conserved_in_free_space_with_friction(dim):
     p, p_scale, _, _ = _free_cluster(dim)
-    assert np.max(np.abs(p - p[0])) < 1e-12 * p_scale
+    assert np.max(np.abs(p - p[0])) < TOL_P * p_scale
 
 
 # Lever arms R - delta/2 (engine/forces.py) sum to the centre distance; with R_i, R_j each
@@ -139,4 +145,4 @@ def test_momentum_conserved_in_free_space_with_friction(dim):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_angular_momentum_conserved_in_free_space_with_friction(dim):
     _, _, L, L_scale = _free_cluster(dim)
-    assert np.max(np.abs(L - L[0])) < 1e-10 * L_scale
+    assert np.max(np.abs(L - L[0])) < TOL_L * L_scale

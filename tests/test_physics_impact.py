@@ -20,7 +20,14 @@ from test_physics_common import (crossing_times, e_star_pair, e_star_wall, glass
 
 R = 0.01          # m
 DT = 5.0e-8       # s: a Hertz contact below lasts ~700-1100 steps
+#: Relative error allowed against Hertz theory (with the exact contact-time constant, see
+#: test_physics_common.HERTZ_TIME), a few times the largest measured (2D and 3D, pair and wall, at
+#: ~800-930 steps per contact): contact time 7.9e-7, peak overlap 5.8e-7, peak force 8.7e-7 (the
+#: largest sampled m Δv/Δt, a step's mean force).
+HERTZ_TOLERANCE = 3e-6
 RESTITUTIONS = (0.1, 0.3, 0.5, 0.7, 0.9, 1.0)
+#: Allowed restitution error in units of β ω Δt (see test_requested_restitution).
+ERROR_PER_BETA_OMEGA_DT = {"hertz_mindlin": 1.0, "linear": 2.5}
 
 
 X0, Y0 = 0.1, 0.1  # the pair sits at y = +Y0 around x = X0, the wall sphere at y = -Y0: far apart
@@ -86,13 +93,15 @@ def test_hertz_impact_matches_theory(dim):
         for q in ("contact_time", "peak_overlap", "peak_force"):
             rel = measured[q] / expected[q] - 1
             print(f"{dim}D {target} {q}: expected {expected[q]:.6e} measured {measured[q]:.6e} rel {rel:+.2e}")
-            assert abs(rel) < 0.01, (target, q, measured[q], expected[q])
+            assert abs(rel) < HERTZ_TOLERANCE, (target, q, measured[q], expected[q])
     # the motion stays on the lines of centres (and in the x-y plane in 2D)
     x = rec["position"]
     assert np.all(x[:, :2, 1] == Y0) and np.all(x[:, 2, 1] == -Y0) and np.all(x[..., 2:] == 0.0)
     # elastic: the rebound speeds equal the approach speeds
     v_end = rec["velocity"][-1, :, 0]
-    assert abs((v_end[1] - v_end[0]) / 10.0 - 1.0) < 1e-3 and abs(v_end[2] / 10.0 - 1.0) < 1e-3
+    rebound = ((v_end[1] - v_end[0]) / 10.0 - 1.0, v_end[2] / 10.0 - 1.0)
+    print(f"{dim}D rebound speed / approach speed - 1: pair {rebound[0]:+.1e}, wall {rebound[1]:+.1e}")
+    assert max(map(abs, rebound)) < 2e-7   # measured at most 4.3e-8 (wall)
 
 
 def test_hertz_impact_runner_contacts_record():
@@ -107,11 +116,16 @@ def test_hertz_impact_runner_contacts_record():
     for name, count, t_c in (("pair", h["contacts"], t_pair), ("wall", h["wall_contacts"], t_wall)):
         in_contact = count > 0
         measured = in_contact.sum() * DT  # one row per step: resolution DT < t_c / 600
-        print(f"runner {name}: contact time {measured:.6e} expected {t_c:.6e} rel {measured / t_c - 1:+.2e}")
+        print(f"runner {name}: contact time {measured:.6e} expected {t_c:.6e} rel {measured / t_c - 1:+.2e}, "
+              f"resolution DT / t_c {DT / t_c:.1e}")
         assert not in_contact[0] and not in_contact[-1] and count.max() == 1
-        assert abs(measured / t_c - 1) < 0.01, (name, measured, t_c)
+        # counting the steps in contact gives the contact time to within one step (DT / t_c = 1.1e-3
+        # and 1.2e-3; measured 0.76 and 0.21 of a step)
+        assert abs(measured - t_c) < DT, (name, measured, t_c)
     # the record of the peak pair overlap (max_overlap_ratio = delta / min diameter)
-    assert abs(h["max_overlap_ratio"].max() * 2 * R / d_pair - 1) < 0.01
+    overlap = h["max_overlap_ratio"].max() * 2 * R / d_pair - 1
+    print(f"runner: recorded peak pair overlap rel {overlap:+.1e}")
+    assert abs(overlap) < 2e-6   # measured -3.6e-7 (the step-sampled peak, as above)
 
 
 def _restitution_batch(model, speeds, dim=3):
@@ -145,13 +159,19 @@ def _restitution_batch(model, speeds, dim=3):
     every = 20
     n = int(2.0 * t_long / dt / every) + 2
     _, rec = run_batch(base, params_list, state_list, n, every)
-    return cases, rec
+    return cases, rec, np.pi * dt / t_long
 
 
 @pytest.mark.parametrize("model", ["hertz_mindlin", "linear"])
 def test_requested_restitution(model):
+    """The measured restitution is the requested one up to the dashpot's first-order error: it sees
+    v(t − Δt/2), an error of about β ω Δt (ω Δt = π Δt / t_c of the pair's longest contact). Measured
+    over e = 0.1-0.9: at most 0.31 β ω Δt (Hertz; 1.7e-3 at e = 0.1) and 0.86 β ω Δt (linear; 4.2e-3
+    at e = 0.1); allowed 1 and 2.5 β ω Δt (Hertz 5.5e-3 to 1.5e-4, linear 1.2e-2 capped at the
+    former 1e-2, to 3.4e-4), plus 5e-6 for the elastic impacts (measured at most 9.0e-7)."""
     speeds = (1.0, 10.0)  # Hertz with Tsuji's dashpot: e must not depend on the impact speed
-    cases, rec = _restitution_batch(model, speeds)
+    cases, rec, omega_dt = _restitution_batch(model, speeds)
+    p = 1.0 if model == "linear" else 1.5
     for k, (e, v) in enumerate(cases):
         vel = rec["velocity"][k, :, :, 0]
         # The contacts are over: no force (velocities bitwise constant) over the last quarter of
@@ -162,12 +182,15 @@ def test_requested_restitution(model):
                                         (vel[-1, 1] - vel[-1, 0], vel[-1, 2])):
             assert (gap < 0).any() and v_after > 0, "no complete impact"
             measured = v_after / v  # = -v_rel_after / v_rel_before
-            print(f"{model} {target} e={e} v={v}: measured {measured:.5f} rel {measured / e - 1:+.2e}")
-            assert abs(measured / e - 1) < 0.01, (model, target, e, v, measured)
+            allowed = min(1e-2, ERROR_PER_BETA_OMEGA_DT[model] * float(damping_ratio_from_restitution(e, p))
+                          * omega_dt) + 5e-6
+            print(f"{model} {target} e={e} v={v}: measured {measured:.5f} rel {measured / e - 1:+.2e} "
+                  f"(allowed {allowed:.1e})")
+            assert abs(measured / e - 1) < allowed, (model, target, e, v, measured)
 
 
 def test_float32_matches_float64():
-    """The same impacts in float32: elastic ones agree with float64 within 1e-3; a damped
+    """The same impacts in float32: elastic ones agree with float64 within 5e-4; a damped
     float32 scene (dashpot tables in float32 too) gives the requested restitution."""
     r64, _ = measured_impact(3, "float64")
     speed = 10.0
@@ -187,8 +210,8 @@ def test_float32_matches_float64():
         for q, b in (("contact_time", t_out - t_in), ("peak_force", force.max())):
             a = r64[target][0][q]
             print(f"float32 vs float64 {target} {q}: {a:.6e} {b:.6e} rel {b / a - 1:+.2e}")
-            assert abs(b / a - 1) < 1e-3, (target, q, a, b)
+            assert abs(b / a - 1) < 5e-4, (target, q, a, b)   # measured at most 1.6e-4 (pair contact time)
     v_end = v[1, -1, :, 0]
     for target, v_after in (("pair", v_end[1] - v_end[0]), ("wall", v_end[2])):
-        print(f"float32 e=0.5 {target}: measured {v_after / speed:.5f}")
-        assert abs(v_after / speed / 0.5 - 1) < 0.01
+        print(f"float32 e=0.5 {target}: measured {v_after / speed:.5f} rel {v_after / speed / 0.5 - 1:+.1e}")
+        assert abs(v_after / speed / 0.5 - 1) < 1.5e-3   # measured at most 3.6e-4 (pair)

@@ -134,10 +134,14 @@ def test_step_matches_hand_computation(dim):
     for b, (name, v0) in enumerate(zip(cases, vs)):
         hand = hand_steps(x0, v0, w0, gravity, STEPS)
         for s, (x_h, v_h, w_h, slip) in enumerate(hand):
-            np.testing.assert_allclose(rec["velocity"][b, s], v_h, rtol=1e-11, atol=1e-13 * np.abs(v_h).max())
-            np.testing.assert_allclose(rec["angular_velocity"][b, s], w_h, rtol=1e-11,
-                                       atol=1e-13 * np.abs(w_h).max())
-            np.testing.assert_allclose(rec["position"][b, s], x_h, rtol=1e-13, atol=1e-16)
+            worst = {q: np.max(np.abs(rec[q][b, s] - h) / np.maximum(np.abs(h), 1e-300))
+                     for q, h in (("velocity", v_h), ("angular_velocity", w_h), ("position", x_h))}
+            print(dim, name, "step", s, "relative difference from the hand computation:",
+                  ", ".join(f"{q} {v:.1e}" for q, v in worst.items()))
+            # round-off only: measured at most 6.7e-16 (velocity), 3.5e-16 (spin), 3.4e-16 (position)
+            np.testing.assert_allclose(rec["velocity"][b, s], v_h, rtol=3e-15, atol=0)
+            np.testing.assert_allclose(rec["angular_velocity"][b, s], w_h, rtol=3e-15, atol=0)
+            np.testing.assert_allclose(rec["position"][b, s], x_h, rtol=2e-15, atol=0)
         # the two cases really are a sticking and a sliding contact
         ratio = [h[3] for h in hand]
         print(dim, name, "|F_t| / mu F_n per step:", np.round(ratio, 4))

@@ -260,16 +260,19 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
 @pytest.mark.parametrize("fractions", [(0.7, 0.85), (0.2, 0.4)], ids=["prefix", "whole"])
 def test_prefix_evaluation_gives_the_forces_of_the_whole_list(monkeypatch, fractions):
     """Running the contact law on a prefix of the slots (large lists) changes forces, moments and
-    history by round-off only (XLA fuses arrays of another length differently). With the
-    threshold lowered to this small scene, evaluate's lax.switch picks the 0.7 prefix (the
-    list's pairs fill ~2/3 of it) or, when every prefix is too short, the whole list, and both
-    agree with the plain whole-list evaluation."""
+    history by round-off only (XLA fuses arrays of another length differently). The prefix is
+    the jax.numpy pass's (the fused loops skip the padding by themselves and ignore it), so the
+    scene runs that pass. With the threshold lowered to this small scene, evaluate's lax.switch
+    must take the 0.7 prefix (the list's pairs fill ~2/3 of it) or, when every prefix is too
+    short, the whole list: the branch taken reports its slot count from inside the switch, and
+    both agree with the plain whole-list evaluation."""
     import jaxdem.engine.forces as forces
     rows, x, r = relaxed_packing(300, 3, 0.62, seed=41, iters=200)
     rng = np.random.default_rng(42)
     sc = make_scene(dim=3, position=x, radius=r, species=[0] * len(r), materials=glass(friction=0.5),
                     species_names=["glass"], velocity=rng.normal(0.0, 0.05, x.shape),
-                    angular_velocity=rng.normal(0.0, 50.0, x.shape), dt=2e-7, box_rows=rows)
+                    angular_velocity=rng.normal(0.0, 50.0, x.shape), dt=2e-7, box_rows=rows, pair_kernel="xla")
+    assert not sc.features.fused_pairs
     state = run(sc, 200, record_every=200, progress=False).scene.state  # tangential history built up
     n, cap = len(r), state.neighbors.idx.shape[1]
     count = int(np.sum(np.asarray(state.neighbors.idx[0]) < n))
@@ -277,13 +280,29 @@ def test_prefix_evaluation_gives_the_forces_of_the_whole_list(monkeypatch, fract
     whole = jax.jit(lambda p, s: evaluate(sc.features, sc.space, p, s))(sc.params, state)
     monkeypatch.setattr(forces, "PREFIX_MIN_SLOTS", 1)
     monkeypatch.setattr(forces, "PREFIX_FRACTIONS", fractions)
-    assert len(forces.prefix_sizes(cap)) == 3
+    sizes = forces.prefix_sizes(cap)
+    assert len(sizes) == 3 and sizes[-1] == cap
+    taken = []
+    reference_sums = forces._reference_sums
+
+    def reporting(features, space, contact_set, virial, params, state, size=None):
+        jax.debug.callback(functools.partial(taken.append, size))   # runs only in the branch taken
+        return reference_sums(features, space, contact_set, virial, params, state, size)
+
+    monkeypatch.setattr(forces, "_reference_sums", reporting)
     part = jax.jit(lambda p, s: evaluate(sc.features, sc.space, p, s))(sc.params, state)
+    jax.effects_barrier()
+    expected = sizes[0] if fractions == (0.7, 0.85) else cap
+    assert taken == [expected], (taken, sizes, count)
+    assert (expected < cap) == (fractions == (0.7, 0.85))
     np.testing.assert_array_equal(np.asarray(whole.pairs.i), np.asarray(part.pairs.i))
     np.testing.assert_array_equal(np.asarray(whole.pairs.active), np.asarray(part.pairs.active))
-    for a, b in [(whole.force, part.force), (whole.torque, part.torque), (whole.pair_history, part.pair_history),
-                 (whole.pairs.normal_force, part.pairs.normal_force)]:
+    for name, a, b in [("force", whole.force, part.force), ("torque", whole.torque, part.torque),
+                       ("pair_history", whole.pair_history, part.pair_history),
+                       ("normal_force", whole.pairs.normal_force, part.pairs.normal_force)]:
         # the same arithmetic, fused differently for another array length: round-off only
         a, b = np.asarray(a), np.asarray(b)
-        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.max(np.abs(a)))
+        rel = np.max(np.abs(a - b)) / np.max(np.abs(a))
+        print(f"{fractions}: {name} prefix vs whole list {rel:.1e}")
+        assert rel < 2e-14, name   # measured at most 3.2e-15 (force; the rest bit for bit)
     assert float(jnp.max(jnp.abs(whole.torque))) > 0
