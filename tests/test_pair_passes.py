@@ -9,7 +9,7 @@ without tangential springs is not a case (``make_scene`` never builds it: there 
 moment to turn a sphere), so the pairs that need it are not required.
 
 Each case is a small random scene: 40 spheres of random radii and species placed one
-by one in contact with an earlier one, overlaps random up to 1 % of the smaller radius
+by one in contact with an earlier one, overlaps random in 0.1–1 % of the smaller radius
 (in a sheared periodic cell, contacts cross its faces), with random velocities, spins,
 a random tangential history on every pair and, in a deforming cell, a random velocity
 gradient; at these speeds some dashpots pull a contact's force to zero, and some

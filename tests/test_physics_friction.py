@@ -344,7 +344,14 @@ def test_sphere_pair_gross_sliding(pair_oblique, name):
     # the contact frame: J_t = μ J_n, and for the elastic contact at every step
     j_n, j_t = np.sum(c["fn"][touching]), np.sum(c["ft"][touching])
     # (forces from velocity differences: compared with the peak force, at whose scale they are exact)
-    per_step = np.max(np.abs(c["ft"][touching] - MU * c["fn"][touching])) / (MU * np.max(c["fn"]))
+    off_limit = np.abs(c["ft"][touching] - MU * c["fn"][touching]) / (MU * np.max(c["fn"]))
+    per_step = np.max(off_limit)
+    # at the Coulomb limit from some step on to the end of the contact (the first for e = 1; after
+    # the dashpot's short stick, 19 of 876 steps, for e = 0.5): measured off it by at most 7.3e-13 there
+    first = int(np.argmax(off_limit < 3e-12))
+    print(f"{run['dim']}D {name}: at the limit from step {first} of {touching.sum()} on, then off it by at most "
+          f"{np.max(off_limit[first:]):.1e}")
+    assert np.all(off_limit[first:] < 3e-12) and first < 0.05 * touching.sum()
     u, spin, slip = _relative_motion(run, c)
     du_n, du_t = (u[-1] - u[0]) @ n_hat, (u[-1] - u[0]) @ t_hat
     dw = spin[-1] - spin[0]
