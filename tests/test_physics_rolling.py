@@ -12,7 +12,7 @@ its dashpot, :func:`jaxdem.physics.contact.rolling_moment`), in 2D and 3D:
   sphere on a rigid wall (R* = R); the twisting part of ω_i − ω_j is left out, and an old
   moment is turned onto the current contact plane;
 - (c) μ_r = 0 with rolling compiled in gives bitwise the trajectory of the step without it
-  (a small frictional packing on a floor, 300 steps);
+  (a small frictional lattice on a floor, 300 steps);
 - (d) forward-mode derivatives in μ_r: of the rolling sphere's speed, against a central
   difference and against dv/dμ_r = −(5/7) g t, and of the imposed-rotation moments,
   against their analytic derivatives (2 M/μ_r while elastic, M/μ_r at the cap);
@@ -23,9 +23,10 @@ Blocked rotations (``contact.rotation_blocked``, the traced ``Params.rotation_bl
 a blocked packing keeps ω exactly 0 while the free one spins, blocked equals free when no
 moment acts, and one compiled function serves both values.
 
-Every case is one scene of three soft spheres and a floor per dimension (same shapes, so
-its neighbor list is allocated with the eager kernels compiled once), its arrangement set
-through the state and its materials through the traced parameters. Errors measured
+Every case is one scene of 2^dim soft spheres and a floor per dimension (same shapes, so its
+neighbor list is allocated with the eager kernels compiled once, and two compiled runs, with
+rolling and without, serve every test), its arrangement set through the state and its
+materials through the traced parameters. Errors measured
 (float64) are in docs/validation.md, "Rolling resistance".
 """
 from __future__ import annotations
@@ -49,44 +50,53 @@ E_WALL = SOFT["young_modulus"] / (1.0 - SOFT["poisson_ratio"] ** 2)   # E* spher
 E_PAIR = E_WALL / 2.0                                                 # E* of two spheres
 MASS = 4.0 / 3.0 * np.pi * R**3 * SOFT["density"]
 REST = (MASS * G / (4.0 / 3.0 * E_WALL * np.sqrt(R))) ** (2.0 / 3.0)   # overlap of a sphere resting on the floor
-STEPS = 300
+STEPS, EVERY = 300, 10   # a shared run: 300 steps, recorded every 10
 
 
-def pyramid(dim):
-    """Three spheres on the floor (z = 0 up), two side by side and one on top, a thousandth of a
-    diameter into each other, stirred: a small frictional packing."""
-    x = np.zeros((3, dim))
-    x[0, 0], x[1, 0] = -0.999 * R, 0.999 * R
-    x[:2, -1] = R - REST
-    x[2, -1] = R - REST + 2 * 0.999 * R * np.sin(np.pi / 3)
-    v = 0.005 * np.random.default_rng(dim).standard_normal((3, dim))
+def lattice(dim):
+    """2^dim spheres on a square (cubic) lattice standing on the floor (z = 0, up = the last axis), a
+    thousandth of a diameter into each other, stirred: a small frictional packing. Sphere 1 stands on
+    sphere 0."""
+    grid = np.stack(np.meshgrid(*([np.arange(2)] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    x = grid * 2 * 0.999 * R
+    x[:, -1] += R - REST
+    v = 0.005 * np.random.default_rng(dim).standard_normal(x.shape)
     return x, v
 
 
-def trio(dim, rolling=True, blocked=False):
-    """The scene of every test: three spheres of materials a (μ_r 0.2), b (μ_r 0.1), a on a rigid
-    floor, under gravity, built as the :func:`pyramid` (so that its neighbor list holds all three pairs)."""
+N_PAIRS = {2: 4, 3: 12}      # lattice neighbours
+N_ON_FLOOR = {2: 2, 3: 4}
+
+
+def cluster(dim, rolling=True, blocked=False):
+    """The scene of every test: 2^dim spheres of material a (μ_r 0.2) but sphere 1, of b (μ_r 0.1), on
+    a rigid floor, under gravity, built as the :func:`lattice` (its neighbor list holds the lattice
+    pairs; the 3D lattice is also one whose slot sums XLA:CPU rounds differently if the rolling
+    moments join them, which test (c) must see)."""
     mats = {"a": Material(**SOFT, friction=0.5, restitution=0.3, rolling_friction=0.2),
             "b": Material(**SOFT, friction=0.5, restitution=0.3, rolling_friction=0.1)}
-    x, v = pyramid(dim)
-    return make_scene(dim=dim, position=x, radius=[R] * 3, species=[0, 1, 0], materials=mats,
+    x, v = lattice(dim)
+    species = np.zeros(len(x), np.int32)
+    species[1] = 1
+    return make_scene(dim=dim, position=x, radius=[R] * len(x), species=species, materials=mats,
                       species_names=["a", "b"], velocity=v, walls=[Wall(tuple([0.0] * dim),
                                                                          tuple([0.0] * (dim - 1) + [1.0]))],
                       gravity=[0.0] * (dim - 1) + [-G], rolling=rolling, rotation_blocked=blocked,
                       pair_kernel="xla", dt_factor=0.2)
 
 
-def _runner(scene, steps):
-    """Jitted ``(params, state) -> (final state, per-step records)`` of ``steps`` steps."""
+def _runner(scene, steps=STEPS, every=EVERY):
+    """Jitted ``(params, state) -> (final state, records every ``every`` steps)`` of ``steps`` steps,
+    a ``fori_loop`` of steps per record as in :mod:`jaxdem.engine.runner`."""
     step = scene.step_fn()
 
     def run(params, state):
         def body(s, _):
-            s = step(params, s)
+            s = lax.fori_loop(0, every, lambda _, x: step(params, x), s)
             return s, dict(position=s.position, velocity=s.velocity, angular_velocity=s.angular_velocity,
                            pair_history=s.pair_history, wall_history=s.wall_history, time=s.time,
                            pair_rolling=s.pair_rolling, wall_rolling=s.wall_rolling)
-        return lax.scan(body, state, None, length=steps)
+        return lax.scan(body, state, None, length=steps // every)
 
     return jax.jit(run)
 
@@ -110,9 +120,9 @@ def _np(tree):
 
 @pytest.fixture(scope="module", params=[2, 3], ids=["2d", "3d"])
 def scenes(request):
-    """Per dimension: the trio with rolling compiled in and without, each with its compiled run."""
-    on, off = trio(request.param), trio(request.param, rolling=False)
-    return dict(dim=request.param, on=on, off=off, run_on=_runner(on, STEPS), run_off=_runner(off, STEPS))
+    """Per dimension: the cluster with rolling compiled in and without, each with its compiled run."""
+    on, off = cluster(request.param), cluster(request.param, rolling=False)
+    return dict(dim=request.param, on=on, off=off, run_on=_runner(on), run_off=_runner(off))
 
 
 # ----------------------------------------------------------------------------- (a) rolling sphere, (d)
@@ -121,13 +131,14 @@ V0, MU_R = 0.1, 0.1
 
 
 def _rolling_start(scene):
-    """Sphere 0 rolling along x without slipping at its resting overlap; spheres 1 and 2 at rest on the
+    """Sphere 0 rolling along x without slipping at its resting overlap; the others at rest on the
     floor far away."""
-    dim = scene.dim
-    x = np.zeros((3, dim))
-    x[:, 0] = [0.0, 20 * R, 30 * R]
+    dim, n = scene.dim, scene.n
+    x = np.zeros((n, dim))
+    x[:, 0] = 20 * R + 10 * R * np.arange(n)
+    x[0, 0] = 0.0
     x[:, -1] = R - REST
-    v = np.zeros((3, dim))
+    v = np.zeros((n, dim))
     v[0, 0] = V0
     w = np.zeros(scene.state.angular_velocity.shape)
     if dim == 2:
@@ -151,12 +162,13 @@ def test_rolling_sphere_decelerates_at_five_sevenths_mu_r_g(scenes):
     late = slice(len(t) // 5, None)   # long after the rolling spring reached its cap (a few steps)
     a = np.polyfit(t[late], v[late], 1)[0]
     a_theory = -5.0 / 7.0 * MU_R * G
-    # the tangential spring, loaded from zero at the start, rings undamped about its mean 5/7 μ_r m g
-    assert abs(a / a_theory - 1.0) < 1e-3, (a, a_theory)
+    # the tangential spring, loaded from zero at the start, rings undamped about its mean 5/7 μ_r m g:
+    # the fitted slope is 1.0e-4 off (2D and 3D alike), the contact point slides at 4e-3 v0 at most
+    assert abs(a / a_theory - 1.0) < 3e-4, (a, a_theory)
     slip = np.abs(v[late] + w[late] * R)
     assert slip.max() < 1e-2 * V0, slip.max()   # it rolls: the contact point does not slide
     mr = np.asarray(state.wall_rolling[0, 0])
-    np.testing.assert_allclose(np.linalg.norm(mr), MU_R * R * MASS * G, rtol=2e-3)   # at the cap, F_n ≈ m g
+    np.testing.assert_allclose(np.linalg.norm(mr), MU_R * R * MASS * G, rtol=1e-9)   # at the cap, F_n = m g
     assert (mr[0] > 0) if dim == 2 else (mr[1] < 0)   # against the spin
     np.testing.assert_allclose(rec["position"][-1, 1:], x0[1:], rtol=0, atol=1e-3 * R)   # the others stay put
 
@@ -178,9 +190,9 @@ def test_derivative_of_the_rolling_sphere_in_mu_r(scenes):
     _, d_v = speed_and_derivative(jnp.asarray(MU_R))
     fd = (float(speed_and_derivative(jnp.asarray(MU_R + h))[0])
           - float(speed_and_derivative(jnp.asarray(MU_R - h))[0])) / (2 * h)
-    assert float(d_v) == pytest.approx(fd, rel=1e-7)
-    # the tangential spring rings with an amplitude ∝ μ_r: off −5/7 g t by about 1 % after 300 steps
-    assert float(d_v) == pytest.approx(-5.0 / 7.0 * G * STEPS * float(scene.params.dt), rel=3e-2)
+    assert float(d_v) == pytest.approx(fd, rel=1e-8)   # measured 1.9e-11
+    # the tangential spring rings with an amplitude ∝ μ_r: 8.7e-3 off −5/7 g t after 300 steps
+    assert float(d_v) == pytest.approx(-5.0 / 7.0 * G * STEPS * float(scene.params.dt), rel=2e-2)
 
 
 # ----------------------------------------------------------------------------- (b) imposed rotation
@@ -190,18 +202,20 @@ DELTA = 5.0e-6   # fixed overlap (m)
 
 def test_rolling_moment_slope_is_k_r_and_cap_is_mu_r_r_star_f_n(scenes):
     """Spheres 0 (μ_r 0.2) and 1 (μ_r 0.1) pressed together along x high above the floor, sphere 2
-    (μ_r 0.2) pressed into the floor; μ = 0, so that the only moments are rolling ones."""
+    (μ_r 0.2) pressed into the floor, the others far from everything; μ = 0, so that the only
+    moments are rolling ones."""
     dim, scene = scenes["dim"], scenes["on"]
-    x = np.zeros((3, dim))
-    x[:2, -1] = 10 * R
-    x[1, 0] = 2 * R - DELTA
+    x = np.zeros((scene.n, dim))
+    x[:, 0] = 20 * R + 10 * R * np.arange(scene.n)
+    x[:, -1] = 10 * R
+    x[0, 0], x[1, 0] = 0.0, 2 * R - DELTA
     x[2, 0], x[2, -1] = -10 * R, R - DELTA
     nu, young = SOFT["poisson_ratio"], SOFT["young_modulus"]
     dt = float(scene.params.dt)
     a = 1 if dim == 2 else 3
     # ω (3D: with twisting parts along the normals), scaled below so that each cap is reached after 30.3 steps
-    w = np.array([[1.0], [-0.5], [0.7]]) if dim == 2 else np.array([[0.3, 1.0, -0.4], [0.5, -0.5, 0.2],
-                                                                      [0.6, 1.0, 0.9]])
+    w = np.zeros((scene.n, a))
+    w[:3] = [[1.0], [-0.5], [0.7]] if dim == 2 else [[0.3, 1.0, -0.4], [0.5, -0.5, 0.2], [0.6, 1.0, 0.9]]
     cases = {}
     for name, e_star, r_star, mu_r, normal, rel, delta in (
             # the overlaps as the geometry computes them from the positions (DELTA itself differs in the 13th digit)
@@ -256,8 +270,8 @@ def test_rolling_moment_slope_is_k_r_and_cap_is_mu_r_r_star_f_n(scenes):
         np.testing.assert_allclose(moments[~elastic], np.broadcast_to(-cap * dtheta / np.linalg.norm(dtheta),
                                                                       moments[~elastic].shape), rtol=1e-13)
         # k_r ∝ μ_r² while elastic, the cap ∝ μ_r once saturated
-        np.testing.assert_allclose(d_moments[elastic], 2.0 * moments[elastic], rtol=1e-12, atol=1e-15 * cap)
-        np.testing.assert_allclose(d_moments[~elastic], moments[~elastic], rtol=1e-12, atol=1e-15 * cap)
+        np.testing.assert_allclose(d_moments[elastic], 2.0 * moments[elastic], rtol=1e-13, atol=1e-15 * cap)
+        np.testing.assert_allclose(d_moments[~elastic], moments[~elastic], rtol=1e-13, atol=1e-15 * cap)
         fd = (up[name] - down[name]) / (2 * h)
         np.testing.assert_allclose(d_moments, fd, rtol=1e-8, atol=1e-8 * cap, err_msg=name)
 
@@ -275,7 +289,13 @@ def test_rolling_moment_turns_with_the_contact_plane():
 
 
 def test_zero_rolling_friction_is_bitwise_the_step_without_rolling(scenes):
-    on, off = scenes["on"], scenes["off"]
+    """300 steps recorded every 10, as the runner does. Bitwise equality of two different compiled
+    programs is what XLA:CPU gives here, not what it promises: it fuses, and so contracts into FMAs,
+    according to the whole program, and recording every step in 3D makes even two runs of the step
+    without rolling that record different fields differ in the last bit after 50 steps. The rolling
+    moments are therefore arrays of their own (the tangential law reads the same history array with
+    and without rolling) summed by a gather of their own."""
+    dim, on, off = scenes["dim"], scenes["on"], scenes["off"]
     assert on.features.rolling and not off.features.rolling
     _, a = _np(scenes["run_on"](_params(on.params, mu_r=0.0), on.state))
     _, b = _np(scenes["run_off"](off.params, off.state))
@@ -284,10 +304,10 @@ def test_zero_rolling_friction_is_bitwise_the_step_without_rolling(scenes):
     assert b["pair_rolling"] is None and b["wall_rolling"] is None   # no rolling leaves at all
     np.testing.assert_array_equal(a["pair_rolling"], 0.0)
     np.testing.assert_array_equal(a["wall_rolling"], 0.0)
-    # not a void comparison: the three pairs and both floor contacts loaded (the top sphere spreads the
-    # bottom ones apart, their contact opens), spheres spinning
-    assert np.count_nonzero(b["pair_history"].any(axis=(0, 2))) == 3
-    assert np.count_nonzero(b["wall_history"].any(axis=(0, 3))) == 2
+    # not a void comparison: the lattice pairs' springs loaded (all but one or two), every floor contact,
+    # spheres spinning
+    assert np.count_nonzero(b["pair_history"].any(axis=(0, 2))) >= N_PAIRS[dim] - 2
+    assert np.count_nonzero(b["wall_history"].any(axis=(0, 3))) == N_ON_FLOOR[dim]
     assert np.abs(b["angular_velocity"]).max() > 1.0
 
 
@@ -296,8 +316,8 @@ def test_zero_rolling_friction_is_bitwise_the_step_without_rolling(scenes):
 
 @pytest.fixture(scope="module")
 def loaded(scenes):
-    """The pyramid with rolling (μ_r of the materials) after 300 steps: a pair's and the floor contacts'
-    springs loaded (3D only: the histories are rows per slot whatever the dimension)."""
+    """The lattice with rolling (μ_r of the materials) after 300 steps: springs loaded (3D only: the
+    histories are rows per slot whatever the dimension)."""
     if scenes["dim"] == 2:
         pytest.skip("3D only")
     on = scenes["on"]
@@ -313,12 +333,13 @@ def _by_pair(scene, state):
 
 @pytest.fixture(scope="module")
 def reallocated(loaded):
-    """The loaded pyramid's pairs shuffled among their slots (histories along), so that the new list's
+    """The loaded lattice's pairs shuffled among their slots (histories along), so that the new list's
     order differs, then reallocated: (scene, shuffled state, scene and state after)."""
     from jaxdem.engine.reallocation import reallocate
     from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW
     st = loaded.state
-    perm = np.concatenate([[2, 0, 1], np.arange(3, st.pair_history.shape[0])])
+    n_pairs = int(np.sum(np.asarray(st.neighbors.idx[0]) < loaded.n))
+    perm = np.concatenate([np.random.default_rng(0).permutation(n_pairs), np.arange(n_pairs, st.pair_history.shape[0])])
     shuffled = st.set(neighbors=st.neighbors.set(idx=st.neighbors.idx[:, perm]), pair_history=st.pair_history[perm],
                       pair_rolling=st.pair_rolling[perm])
     grown, state = reallocate(loaded, shuffled, PAIR_LIST_OVERFLOW | 1)
@@ -330,7 +351,8 @@ def test_rolling_history_is_remapped_on_reallocation(reallocated):
     scene, st, _, state = reallocated
     dim = scene.dim
     before, after = _by_pair(scene, st), _by_pair(scene, state)
-    assert len(before) == 3 and any(np.any(v[dim:] != 0) for v in before.values()), "no rolling moment to carry"
+    assert len(before) >= N_PAIRS[dim] and sum(np.any(v[dim:] != 0) for v in before.values()) >= 4, \
+        "no rolling moments to carry"
     assert state.pair_rolling.shape == (state.neighbors.idx.shape[1], 3)
     assert not np.array_equal(np.asarray(state.neighbors.idx), np.asarray(st.neighbors.idx))   # rows had to move
     assert set(after) == set(before)
@@ -355,8 +377,8 @@ def test_rolling_history_is_checkpointed(tmp_path, loaded, scenes):
 
 
 def test_rolling_history_is_checkpointed_after_a_reallocation(tmp_path, reallocated, scenes):
-    """The reallocated list is rebuilt from the stored allocation inputs, the moments in their new
-    slots. (Three spheres cannot grow the list: a grown capacity is not covered here.)"""
+    """After a reallocation that grew the list, the list is rebuilt from the stored allocation inputs
+    and the moments are loaded into their new slots."""
     _checkpoint_round_trip(tmp_path, reallocated[2], scenes["on"])
 
 
@@ -365,16 +387,22 @@ def test_rolling_history_is_checkpointed_after_a_reallocation(tmp_path, realloca
 
 def test_blocked_rotations_stay_zero_on_the_same_compiled_run(scenes):
     off, run = scenes["off"], scenes["run_off"]
-    blocked = trio(scenes["dim"], rolling=False, blocked=True)
+    blocked = cluster(scenes["dim"], rolling=False, blocked=True)
     assert blocked.features == off.features
     assert float(off.params.rotation_blocked) == 0.0 and float(blocked.params.rotation_blocked) == 1.0
     _, free = _np(run(off.params, off.state))
     _, held = _np(run(blocked.params, off.state))   # one state pytree (a scene's list has its own functions)
     assert run._cache_size() == 1, "flipping Params.rotation_blocked compiled the run anew"
     np.testing.assert_array_equal(held["angular_velocity"], 0.0)
-    assert np.count_nonzero(held["pair_history"].any(axis=(0, 2))) == 3, "no moments acted"
+    assert np.count_nonzero(held["pair_history"].any(axis=(0, 2))) >= N_PAIRS[scenes["dim"]] - 2, "no moments"
     assert np.abs(free["angular_velocity"]).max() > 1.0
     assert not np.array_equal(held["position"], free["position"])
+    # spinning at the start, with friction and global damping: blocked, ω keeps its initial value exactly
+    spin = 50.0 * np.random.default_rng(1).standard_normal(off.state.angular_velocity.shape)
+    damped = blocked.params.set(damping=jnp.full_like(blocked.params.damping, 50.0))
+    _, held = _np(run(damped, off.state.set(angular_velocity=jnp.asarray(spin))))
+    np.testing.assert_array_equal(held["angular_velocity"], np.broadcast_to(spin, held["angular_velocity"].shape))
+    assert run._cache_size() == 1
 
 
 def test_blocked_equals_free_without_moments(scenes):

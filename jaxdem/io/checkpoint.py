@@ -255,8 +255,14 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
     params = _restore(scene.params, data["params"], "params", path)
     import jax.numpy as jnp
     st = scene.state
-    template = replace(st, neighbors=nbrs, pair_history=jnp.zeros((nbrs.idx.shape[1],) + st.pair_history.shape[1:],
-                                                                   st.pair_history.dtype))
+    slots = nbrs.idx.shape[1]
+
+    def per_slot(a):
+        """A per-pair-slot history array (``None`` where the feature is compiled out) at the list's capacity."""
+        return None if a is None else jnp.zeros((slots,) + a.shape[1:], a.dtype)
+
+    template = replace(st, neighbors=nbrs, pair_history=per_slot(st.pair_history),
+                       pair_rolling=per_slot(st.pair_rolling))
     state = _restore(template, data["state"], "state", path)
     info = dict(scene.info)
     if alloc is not None:
