@@ -25,6 +25,8 @@ def plot_result(path, outdir=None) -> list[str]:
     outdir.mkdir(parents=True, exist_ok=True)
     stem = path.stem
     files = []
+    if summary.get("ensemble"):
+        return plot_ensemble(r, outdir / stem)
     if "stage" not in h or "stress" not in h:
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.plot(h["time"], h["kinetic_energy"])
@@ -108,3 +110,72 @@ def plot_result(path, outdir=None) -> list[str]:
         plt.close(fig)
         files.append(str(f))
     return files
+
+
+def _shear_curves(history: dict, cfg: dict, member: int):
+    """(axial strain, φ, ε_v) of one member's first shear stage."""
+    kinds = [s["kind"] for s in cfg["stages"]]
+    k = kinds.index("shear")
+    axis = cfg["stages"][k]["axis"]
+    sel = (history["member"] == member) & (history["stage"] == k)
+    return (history["strain"][sel][:, axis, axis], history["mobilised_friction_angle_deg"][sel],
+            history["volumetric_strain"][sel])
+
+
+def plot_ensemble(r: dict, stem) -> list[str]:
+    """An ensemble's figures (the paper's Figs. 6 and 7): ``<stem>_curves.png``, mobilised friction
+    angle and volumetric strain against axial strain, one curve per friction, the first seed,
+    rotations free (solid) and blocked (dashed); ``<stem>_trends.png``, peak and residual angles,
+    dilatancy angle and critical void ratio against the friction (seed means ± standard errors)."""
+    import tomllib
+
+    import matplotlib.pyplot as plt
+    summary, cfg, h = r["summary"], tomllib.loads(r["config"]), r["history"]
+    members = summary["members"]
+    frictions = sorted({m["friction"] for m in members})
+    colors = {mu: plt.cm.viridis(i / max(1, len(frictions) - 1)) for i, mu in enumerate(frictions)}
+    seed0 = min(m["seed"] for m in members)
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for m in members:
+        if m["seed"] != seed0:
+            continue
+        eps, phi, ev = _shear_curves(h, cfg, m["member"])
+        ls = "--" if m["rotation_blocked"] else "-"
+        label = f"μ = {m['friction']:.1f}" + (" blocked" if m["rotation_blocked"] else "")
+        a.plot(100 * eps, phi, ls, color=colors[m["friction"]], lw=1.2, label=label)
+        b.plot(100 * eps, 100 * ev, ls, color=colors[m["friction"]], lw=1.2)
+    a.set_xlabel("axial strain ε₁ (%)"), a.set_ylabel("mobilised friction angle φ (°)")
+    b.set_xlabel("axial strain ε₁ (%)"), b.set_ylabel("volumetric strain ε_v (%, contraction +)")
+    a.legend(fontsize=7, ncol=2)
+    fig.suptitle(f"{cfg['dim']}D, {summary['n_particles']} particles, seed {seed0}: solid free rotations, "
+                 f"dashed blocked (paper Fig. 6)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(f"{stem}_curves.png", dpi=130)
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
+    for blocked, marker in ((False, "o"), (True, "s")):
+        pts = sorted([p for p in summary["by_point"] if bool(p["rotation_blocked"]) == blocked],
+                     key=lambda p: p["friction"])
+        if not pts:
+            continue
+        mu = [p["friction"] for p in pts]
+        tag = "blocked" if blocked else "free"
+        for key, ax, label in (("peak_friction_angle_deg", axes[0], "peak"),
+                               ("residual_friction_angle_deg", axes[0], "residual"),
+                               ("dilatancy_angle_deg", axes[1], None), ("critical_void_ratio", axes[2], None)):
+            y = [np.nan if p[key] is None else p[key] for p in pts]
+            e = [0.0 if p[f"{key}_se"] is None else p[f"{key}_se"] for p in pts]
+            ax.errorbar(mu, y, yerr=e, marker=marker, capsize=3, ls="-" if label != "residual" else ":",
+                        label=f"{label}, {tag}" if label else tag)
+    axes[0].set_ylabel("friction angle (°)"), axes[1].set_ylabel("max dilatancy angle ψ (°)")
+    axes[2].set_ylabel("critical void ratio")
+    for ax in axes:
+        ax.set_xlabel("inter-particle friction μ")
+        ax.legend(fontsize=7)
+    fig.suptitle("seed means ± standard error (paper Fig. 7)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(f"{stem}_trends.png", dpi=130)
+
+    plt.close("all")
+    return [f"{stem}_curves.png", f"{stem}_trends.png"]

@@ -79,7 +79,8 @@ def test_contacts_match_brute_force_in_sheared_cell(dim):
         assert abs(r[i] + r[j] - np.linalg.norm(br) - expected[(i, j)]) < 1e-12 * r[i]
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+# 2D is the case that reallocates (cells too small for the compressed box): 1.5 min, slow
+@pytest.mark.parametrize("dim", [pytest.param(2, marks=pytest.mark.slow), 3])
 def test_contacts_match_brute_force_during_compaction(dim):
     """Shrink a sheared cell by 20 % (linear) under strain-rate control; check every record."""
     phi0 = {2: 0.55, 3: 0.34}[dim]
@@ -257,7 +258,8 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
     np.testing.assert_array_equal(np.asarray(order), np.argsort(big, kind="stable"))
 
 
-@pytest.mark.parametrize("fractions", [(0.7, 0.85), (0.2, 0.4)], ids=["prefix", "whole"])
+@pytest.mark.parametrize("fractions", [(0.7, 0.85), pytest.param((0.2, 0.4), marks=pytest.mark.slow)],
+                         ids=["prefix", "whole"])
 def test_prefix_evaluation_gives_the_forces_of_the_whole_list(monkeypatch, fractions):
     """Running the contact law on a prefix of the slots (large lists) changes forces, moments and
     history by round-off only (XLA fuses arrays of another length differently). The prefix is

@@ -102,6 +102,8 @@ def cluster(tmp_path):
     return cfg_path, read_result(tmp_path / "ref.h5"), tmp_path / "part.h5", tmp_path / "part.ckpt.h5"
 
 
+# slow (about 2 min): the CLI end to end; the resume is bitwise at the API level in test_robust_resume.py
+@pytest.mark.slow
 def test_sigint_then_resume_is_bitwise(cluster):
     cfg_path, expected, out, ckpt = cluster
     # 1. SIGINT

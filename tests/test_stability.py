@@ -234,6 +234,8 @@ def cell_scene():
     return cell_list_scene()
 
 
+# slow (about 1.5 min): reallocation without a lost contact is also checked in test_robust_resume.py
+@pytest.mark.slow
 def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypatch):
     """Compaction at a rate that takes the solid fraction from 0.40 to 0.85 in 1000 steps;
     the first 450 steps force two reallocations (capacity overflow at step 50, cells too
@@ -269,13 +271,25 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
 ELASTIC_STEPS = 2000
 
 
+class _ElasticRuns(dict):
+    """The runs of :func:`elastic_runs`, each made when first asked for."""
+
+    def __missing__(self, precision):
+        self[precision] = _elastic_run(precision)
+        return self[precision]
+
+
 @pytest.fixture(scope="module")
 def elastic_runs():
     """Frictionless elastic periodic packing (32 spheres, no damping, default dt = 0.2 Rayleigh
-    step), every step recorded, both precisions. Energy at integer time t: kinetic
-    ½ m v(t−½)·v(t+½) (the leapfrog estimate) + elastic energy at x(t)."""
+    step), every step recorded, per precision (run when a test first asks for it). Energy at
+    integer time t: kinetic ½ m v(t−½)·v(t+½) (the leapfrog estimate) + elastic energy at x(t)."""
+    return _ElasticRuns()
+
+
+def _elastic_run(precision):
     out = {}
-    for precision in ("float64", "float32"):
+    for precision in (precision,):
         cfg = packing_config(32, 3, 0.66, seed=5, friction=0.0, precision=precision, speed=0.05)
         scene = build_scene(cfg)
         assert not scene.features.tangential and float(scene.params.damping) == 0.0
@@ -289,7 +303,7 @@ def elastic_runs():
         ke = 0.5 * np.einsum("n,tnd,tnd->t", m, v[rows], v[rows + 1])
         pe = np.array([elastic_energy(scene, np.linalg.solve(box, x[k].T).T, box) for k in rows])
         out[precision] = {"e": ke + pe, "x": x[rows], "rebuilds": int(res.history["neighbor_rebuilds"][-1])}
-    return out
+    return out[precision]
 
 
 def test_elastic_packing_energy_drift(elastic_runs):
@@ -304,6 +318,8 @@ def test_elastic_packing_energy_drift(elastic_runs):
     assert abs(trend) < 1e-2
 
 
+# slow (about 1 min of extra float32 runs)
+@pytest.mark.slow
 def test_float32_follows_float64(elastic_runs):
     e64, e32 = elastic_runs["float64"]["e"], elastic_runs["float32"]["e"]
     d32 = np.abs(e32 / e32[0] - 1)

@@ -75,7 +75,12 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
     # 64-bit JAX for a float64 config, for this run only (no process-wide switch)
     with jax.enable_x64(cfg["precision"] == "float64"), catch_signals():
         try:
-            if cfg["experiment"] == "explicit":
+            if cfg.get("ensemble") is not None:
+                if resume is not None:
+                    raise CheckpointError("an ensemble is not checkpointed and cannot be resumed: run it again")
+                from jaxdem.app.ensemble import run_ensemble
+                history, final, traj, summary, extra = run_ensemble(cfg)
+            elif cfg["experiment"] == "explicit":
                 history, final, traj, summary = run_explicit(cfg, checkpoint_path=ckpt, resume=resume)
                 extra = None
             else:

@@ -44,5 +44,10 @@ class Progress:
         self.bar.set_description_str(f"{self.label}: {text}", refresh=False)
         self.bar.update(round(GOAL_UNITS * min(max(fraction, 0.0), 1.0)) - self.bar.n)
 
+    def update_fraction(self, text: str, fraction: float) -> None:
+        """Set the bar of a goal directly: ``text`` beside the label, ``fraction`` of the way."""
+        self.bar.set_description_str(f"{self.label}: {text}", refresh=False)
+        self.bar.update(round(GOAL_UNITS * min(max(fraction, 0.0), 1.0)) - self.bar.n)
+
     def close(self) -> None:
         self.bar.close()

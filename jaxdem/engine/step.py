@@ -13,6 +13,9 @@ Order within a step (Cundall's cycle, reference paper Fig. 2 and eqs. 2–5):
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -39,8 +42,12 @@ def cell_stress(features: Features, params: Params, state: State, contacts):
     return to_compression_positive(contacts.virial / stress_volume(features, params, state.box))
 
 
-def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: float):
-    """Build the pure step function of a scene.
+def make_step_parts(features: Features, space, neighbor_fns, r_contact: float, skin: float):
+    """The step in two parts, ``advance(params, state) -> (state, rebuild)`` (items 1–4 and the
+    rebuild criterion; the state keeps its old neighbor list) and ``refresh(params, state) -> state``
+    (item 5: the list rebuilt at the new positions, the history remapped). A single scene's step
+    (:func:`make_step`) is ``refresh`` under a ``lax.cond`` on ``rebuild``; an ensemble's
+    (:func:`make_batched_step`) refreshes the members that need it when any does.
 
     Args:
         features: static switches (compile-time).
@@ -49,7 +56,7 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
         r_contact, skin: neighbor-list geometry for the rebuild criterion (m).
     """
 
-    def step(params: Params, state: State) -> State:
+    def advance(params: Params, state: State):
         # the sums only (no per-slot contact set), and the virial where the servo needs the stress
         c = evaluate(features, space, params, state, contact_set=False, virial=features.deforming)
         force, torque = c.force, c.torque
@@ -76,25 +83,61 @@ def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: f
 
         rebuild = needs_rebuild(space, position, state.reference_position, box, state.reference_box,
                                 r_contact, skin)
+        new = State(position=position, velocity=velocity, angular_velocity=omega, box=box,
+                    strain_rate=strain_rate, neighbors=state.neighbors, pair_history=c.pair_history,
+                    wall_history=c.wall_history, reference_position=state.reference_position,
+                    reference_box=state.reference_box, step=state.step + 1, time=state.time + params.dt,
+                    rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype),
+                    pair_rolling=c.pair_rolling, wall_rolling=c.wall_rolling)
+        return new, rebuild
 
-        def do_rebuild(args):
-            nbrs, history, rolling = args
-            new = neighbor_fns.update(position, nbrs, box=box) if space.periodic else \
-                neighbor_fns.update(position, nbrs)
-            remap = lambda h: remap_pair_history(nbrs.idx, h, new.idx, position.shape[0])
-            return new, remap(history), (remap(rolling) if features.rolling else rolling), position, box
+    def refresh(params: Params, state: State) -> State:
+        position, box, nbrs = state.position, state.box, state.neighbors
+        new = neighbor_fns.update(position, nbrs, box=box, radius=params.radius) if space.periodic else \
+            neighbor_fns.update(position, nbrs, radius=params.radius)
+        remap = lambda h: remap_pair_history(nbrs.idx, h, new.idx, position.shape[0])
+        return replace(state, neighbors=new, pair_history=remap(state.pair_history),
+                       pair_rolling=remap(state.pair_rolling) if features.rolling else state.pair_rolling,
+                       reference_position=position, reference_box=box)
 
-        def keep(args):
-            nbrs, history, rolling = args
-            return nbrs, history, rolling, state.reference_position, state.reference_box
+    return advance, refresh
 
-        nbrs, history, rolling, ref_pos, ref_box = lax.cond(rebuild, do_rebuild, keep,
-                                                            (state.neighbors, c.pair_history, c.pair_rolling))
-        return State(position=position, velocity=velocity, angular_velocity=omega, box=box,
-                     strain_rate=strain_rate, neighbors=nbrs, pair_history=history,
-                     wall_history=c.wall_history, reference_position=ref_pos, reference_box=ref_box,
-                     step=state.step + 1, time=state.time + params.dt,
-                     rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype),
-                     pair_rolling=rolling, wall_rolling=c.wall_rolling)
+
+def make_step(features: Features, space, neighbor_fns, r_contact: float, skin: float):
+    """The pure step function of a scene, ``step(params, state) -> state`` (arguments as
+    :func:`make_step_parts`)."""
+    advance, refresh = make_step_parts(features, space, neighbor_fns, r_contact, skin)
+
+    def step(params: Params, state: State) -> State:
+        state, rebuild = advance(params, state)
+        return lax.cond(rebuild, lambda s: refresh(params, s), lambda s: s, state)
+
+    return step
+
+
+def tree_select(mask, new, old):
+    """Per member: ``new`` where ``mask`` (shape (M,)), else ``old`` (pytrees with a leading member axis)."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def make_batched_step(features: Features, space, neighbor_fns, r_contact: float, skin: float):
+    """The step of an ensemble: ``step(params, state, active) -> (state, refreshed)`` on a leading
+    member axis (params and state batched, ``active`` (M,) bool; an inactive member keeps its state
+    exactly; ``refreshed``: whether the refresh ran this step).
+
+    Under ``vmap`` the single step's ``lax.cond`` would become a select, every member rebuilding
+    its list every step. Here the advance is vmapped, and one ``lax.cond`` on *any* member needing
+    a rebuild runs the vmapped refresh, whose result only the members that need it take: a member's
+    trajectory is the one its own step gives, and a step costs a rebuild only when some member
+    rebuilds (``State.rebuilds`` counts each member's own)."""
+    advance, refresh = make_step_parts(features, space, neighbor_fns, r_contact, skin)
+    advance_b, refresh_b = jax.vmap(advance), jax.vmap(refresh)
+
+    def step(params: Params, state: State, active):
+        new, rebuild = advance_b(params, state)
+        rebuild = rebuild & active
+        any_rebuild = jnp.any(rebuild)
+        new = lax.cond(any_rebuild, lambda s: tree_select(rebuild, refresh_b(params, s), s), lambda s: s, new)
+        return tree_select(active, new, state), any_rebuild
 
     return step

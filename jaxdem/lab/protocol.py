@@ -113,20 +113,10 @@ class Protocol:
         """Run stage ``index``; with ``resume`` (a snapshot taken in this stage, see
         :meth:`restore`) continue it from there: its params (servo, friction, damping)
         and ``Goal`` are the snapshot's."""
+        goal = self.begin_stage(index, st, resume)
+        if goal is None:
+            return
         kind = STAGE_KINDS[st["kind"]]
-        if resume is None:
-            if "friction" in st:
-                self.scene = with_friction(self.scene, st["friction"])
-            if "damping" in st:
-                self.scene = with_params(self.scene, damping=jnp.asarray(st["damping"], self.scene.dtype))
-            if kind.targets is None:
-                self.stage_info.append({"index": index, "kind": st["kind"], "steps": 0})
-                return
-            self.stage_box0[index] = np.asarray(self.scene.state.box).T
-            control, goal = kind.targets(self.context(self.scene.state.box), st)
-            self.scene = with_params(self.scene, control=control)
-        else:
-            goal = Goal(**{name: jnp.asarray(a) for name, a in resume.arrays["goal"].items()})
         ctx = self.context(np.asarray(goal.box0))
 
         def on_checkpoint(snap):
@@ -141,6 +131,33 @@ class Protocol:
                   progress=self.progress, progress_fn=progress if kind.progress is not None else None,
                   stop=(stage_done, goal), label=f"stage {index} {st['kind']}", ke_limit=self.ke_limit,
                   checkpoint_every=self.checkpoint_every, on_checkpoint=on_checkpoint, resume=resume)
+        self.end_stage(index, st, out)
+
+    def begin_stage(self, index: int, st: dict, resume=None):
+        """Set up stage ``index`` on the scene (friction, damping, servo control) and return
+        its :class:`~jaxdem.lab.goals.Goal`; ``None`` for a stage without steps (its info is
+        recorded here). With ``resume``, the snapshot's goal."""
+        kind = STAGE_KINDS[st["kind"]]
+        if resume is not None:
+            return Goal(**{name: jnp.asarray(a) for name, a in resume.arrays["goal"].items()})
+        if "friction" in st:
+            self.scene = with_friction(self.scene, st["friction"])
+        if "damping" in st:
+            self.scene = with_params(self.scene, damping=jnp.asarray(st["damping"], self.scene.dtype))
+        if st.get("rotation_blocked") is not None:
+            self.scene = with_params(self.scene, rotation_blocked=jnp.asarray(
+                1.0 if st["rotation_blocked"] else 0.0, self.scene.params.rotation_blocked.dtype))
+        if kind.targets is None:
+            self.stage_info.append({"index": index, "kind": st["kind"], "steps": 0})
+            return None
+        self.stage_box0[index] = np.asarray(self.scene.state.box).T
+        control, goal = kind.targets(self.context(self.scene.state.box), st)
+        self.scene = with_params(self.scene, control=control)
+        return goal
+
+    def end_stage(self, index: int, st: dict, out):
+        """Take over the result of stage ``index`` (a :class:`~jaxdem.engine.runner.RunOutput`:
+        its scene, steps, rows, whether the goal was reached)."""
         self.scene = out.scene
         self.steps += out.steps
         self.rows.append(self.stage_rows(index, out.history))

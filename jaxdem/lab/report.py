@@ -6,6 +6,8 @@ residual value is the mean over the last ``output.residual_fraction`` of the axi
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from jaxdem.measure.conventions import mobilised_friction_angle_deg
@@ -35,6 +37,25 @@ def history(rows: list[dict], solids: float, stage_box0: dict) -> dict:
     h["mobilised_friction_angle_deg"] = np.array([float(mobilised_friction_angle_deg(s)) for s in h["stress"]])
     h["cell"] = h.pop("box")
     return h
+
+
+#: Axial-strain window (engineering) over which the dilatancy rate dε_v/dε_1 is fitted.
+DILATANCY_WINDOW = 0.01
+
+
+def dilatancy_angle_deg(strain, ev, window: float = DILATANCY_WINDOW) -> float:
+    """Largest dilatancy angle of a shear: ψ = asin(−r / (2 − r)), r = dε_v/dε_1 (compression
+    positive; dilation r < 0, ψ > 0), the rate fitted by least squares over each ``window`` of
+    axial strain (centred on every record at least half a window from either end)."""
+    strain, ev = np.asarray(strain, float), np.asarray(ev, float)
+    best = -np.inf
+    for x0 in strain:
+        sel = np.abs(strain - x0) <= window / 2
+        if x0 - window / 2 < strain[0] or x0 + window / 2 > strain[-1] or sel.sum() < 3:
+            continue
+        r = np.polyfit(strain[sel], ev[sel], 1)[0]
+        best = max(best, math.degrees(math.asin(np.clip(-r / (2.0 - r), -1.0, 1.0))))
+    return float(best) if np.isfinite(best) else float("nan")
 
 
 def summary(cfg: dict, stage_info: list[dict], h: dict, *, n_particles: int, dt: float, steps: int,
@@ -77,8 +98,13 @@ def summary(cfg: dict, stage_info: list[dict], h: dict, *, n_particles: int, dt:
         "lateral_stress_mean_deviation": float(np.mean(np.abs(
             np.diagonal(h["stress"][rows], axis1=1, axis2=2)[:, lat] / iso_stress - 1.0))
             if iso_stress else float("nan")),
+        "dilatancy_angle_deg": dilatancy_angle_deg(strain, ev),
+        "critical_void_ratio": float(np.mean(h["void_ratio"][rows][late])),
         "max_unbalanced_force_index": float(np.max(ufi)) if ufi.size else float("nan"),
         "mean_unbalanced_force_index": float(np.mean(ufi)) if ufi.size else float("nan"),
         "strain_convention": "engineering, from the start of the shear stage, compression positive",
+        "critical_void_ratio_convention": "mean void ratio over the residual part of the shear",
+        "dilatancy_convention": f"max over the shear of asin(-r/(2-r)), r = d(eps_v)/d(eps_1) fitted over "
+                                f"{DILATANCY_WINDOW:g} of axial strain",
     })
     return s

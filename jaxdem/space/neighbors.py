@@ -168,13 +168,13 @@ class PairListFns:
         self.skin = skin
         self.capacity_multiplier = capacity_multiplier
 
-    def _prune(self, grid_idx, position, box, capacity: int):
+    def _prune(self, grid_idx, position, box, capacity: int, radius=None):
         n = position.shape[0]
         i, j = grid_idx[0], grid_idx[1]
         valid = i < n
         ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
         d = jax.vmap(self.displacement, (0, 0, None))(position[jc], position[ic], box)
-        radius = jnp.asarray(self.radius, position.dtype)
+        radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
         reach = radius[ic] + radius[jc] + self.skin
         keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
         slot = jnp.cumsum(keep) - 1
@@ -210,12 +210,15 @@ class PairListFns:
         slots, _ = slot_map(idx, n, width)
         return PairList(idx, slots, grid, jnp.asarray(False))
 
-    def update(self, position, pairs: PairList, box=None) -> PairList:
+    def update(self, position, pairs: PairList, box=None, radius=None) -> PairList:
+        """The list rebuilt at ``position`` with ``pairs``' shapes. ``radius`` (traced, default the
+        radii the list was made with) prunes the pairs: an ensemble's members share one compiled
+        update but each has its own radii."""
         kw = {} if box is None else {"box": box}
         grid = self.grid_fns.update(position, pairs.grid, **kw)
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
         capacity = pairs.idx.shape[1]
-        idx, count = self._prune(grid.idx, position, box_now, capacity)
+        idx, count = self._prune(grid.idx, position, box_now, capacity, radius)
         n = position.shape[0]
         slots, too_many = slot_map(idx, n, pairs.slots.shape[1])
         return PairList(idx, slots, grid, (count >= capacity) | too_many)  # the last slot must stay padding

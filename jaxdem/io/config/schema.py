@@ -797,6 +797,92 @@ class Output(Table):
         "Last fraction of the axial strain averaged for residual values.", 0.2)
 
 
+class Values(Leaf):
+    """A non-empty list of values of one item type (an :class:`Int`, :class:`Real` or :class:`Text`)."""
+
+    def __init__(self, item: Leaf) -> None:
+        super().__init__(item.range, item.choices)
+        self.item = item
+        self.type_text = f"list of {item.type_text}s"
+
+    def allowed_text(self) -> str:
+        text = self.item.allowed_text()
+        return f"each {text}" if text else ""
+
+    def check(self, value, dim):
+        items = _to_list(value, f"a non-empty list of {self.item.type_text}s")
+        if not items:
+            raise Invalid("", f"must be a non-empty list of {self.item.type_text}s", value)
+        out = []
+        for i, v in enumerate(items):
+            try:
+                out.append(self.item.check(v, dim))
+            except Invalid as err:
+                raise Invalid(f"[{i}]" + err.sub, err.message, *((err.value,) if err.has_value else ())) from None
+        return out
+
+
+class Sweeps(Leaf):
+    """A table of dotted config keys (as ``--set`` takes them), each with a non-empty list of values."""
+
+    type_text = "table of key = [values]"
+
+    def check(self, value, dim):
+        if not isinstance(value, Mapping):
+            raise Invalid("", "must be a table of dotted keys, each a non-empty list of values", value)
+        out = {}
+        for k, v in value.items():
+            if not isinstance(v, (list, tuple)) or not v:
+                raise Invalid(f".{k}", "must be a non-empty list of values (one per member)", v)
+            out[str(k)] = list(v)
+        return out
+
+
+#: Ensemble keys that name a member's value, in the order members are enumerated.
+ENSEMBLE_AXES = ("friction", "rolling_friction", "rotation", "seed")
+
+
+class Ensemble(Table):
+    """Members of an ensemble: one run per combination of the listed values, batched in one program."""
+
+    table: ClassVar[str] = "ensemble"
+
+    friction: Annotated[list, Values(Real(">= 0"))] = key(
+        "Shearing friction coefficients: each member sets it in every stage after the last compaction "
+        "that sets friction (the stage that switches to the shearing friction), the preparation left as it is.")
+    rolling_friction: Annotated[list, Values(Real(">= 0"))] = key(
+        "Rolling friction coefficients mu_r, set in every material (needs contact.rolling = true).")
+    rotation: Annotated[list, Values(Text(choices=("free", "blocked")))] = key(
+        "Particle rotations per member, 'free' or 'blocked': rotation_blocked of the first stage after the "
+        "last compaction (the preparation is shared).")
+    seed: Annotated[list, Values(Int(">= 0"))] = key("Seeds of the members' samples.")
+    set: Annotated[dict, Sweeps()] = key(
+        "Any other traced keys, dotted as --set takes them, each with its list of values: "
+        "[ensemble.set] \"run.damping\" = [1e4, 2e4].")
+    zip: BOOL = key("Pair the lists entry by entry (all of one length) instead of taking every combination.",
+                    False)
+
+    def rules(self, ctx):
+        lists = {k: getattr(self, k) for k in ENSEMBLE_AXES if getattr(self, k) is not None}
+        lists.update({f"set.{k}": v for k, v in (self.set or {}).items()})
+        if not lists:
+            raise Invalid("", "lists no values: give at least one of " + ", ".join(ENSEMBLE_AXES) + " or set")
+        if self.zip:
+            lengths = {k: len(v) for k, v in lists.items()}
+            if len(set(lengths.values())) > 1:
+                raise Invalid("zip", "with zip = true every list must have one length (got "
+                              + ", ".join(f"{k}: {n}" for k, n in lengths.items()) + ")", True)
+        count = 1
+        for v in lists.values():
+            count = len(v) if self.zip else count * len(v)
+        if count > MAX_MEMBERS:
+            raise Invalid("", f"makes {count} members, more than {MAX_MEMBERS}")
+
+
+#: Largest ensemble accepted (members are stacked in memory together).
+MAX_MEMBERS = 4096
+
+
 # --------------------------------------------------------------------------- stages
 
 #: Densest packings of equal discs (hexagonal, π/√12) and spheres (fcc, π/√18): no
@@ -820,6 +906,10 @@ class StageBase(Table):
         "absent: unchanged.")
     damping: Annotated[float, Real(">= 0")] = key(
         "Global damping alpha from this stage on; absent: unchanged.", unit="1/s")
+    rotation_blocked: BOOL = key(
+        "Block (true) or free (false) particle rotations from this stage on (a traced value, as "
+        "contact.rotation_blocked, which holds at the start); absent: unchanged. Needs contact.rotation "
+        "and contact.tangential.")
 
     @classmethod
     def unknown_note(cls, key):
@@ -947,6 +1037,23 @@ _HOLDING = ("equilibrate", "shear", "unload")
 # --------------------------------------------------------------------------- the whole configuration
 
 
+def shearing_stages(stages) -> list[int]:
+    """Indices of the stages after the last compaction (all of them without a compaction)."""
+    kinds = [st["kind"] if isinstance(st, Mapping) else st.kind for st in stages]
+    last = max([i for i, k in enumerate(kinds) if k == "compaction"], default=-1)
+    return list(range(last + 1, len(stages)))
+
+
+def shearing_friction_stages(stages) -> list[int]:
+    """Indices of the stages whose friction an ensemble's ``friction`` replaces: those after the
+    last compaction that set friction."""
+    kinds = [st["kind"] if isinstance(st, Mapping) else st.kind for st in stages]
+    last = max([i for i, k in enumerate(kinds) if k == "compaction"], default=-1)
+    has = [("friction" in st and st["friction"] is not None) if isinstance(st, Mapping)
+           else getattr(st, "friction", None) is not None for st in stages]
+    return [i for i in range(last + 1, len(stages)) if has[i]]
+
+
 _TABLE_DEFAULTS = {"contact": {}, "run": {}, "neighbors": {}, "servo": {}, "output": {}, "walls": [], "stages": []}
 
 
@@ -973,6 +1080,8 @@ class Config(Table):
     servo: Servo = key("Stress servo of the periodic cell.")
     stages: list[Stage] = key("Stages of a lab protocol, run in order: [[stages]].", [])
     output: Output = key("Output and post-processing options.")
+    ensemble: Ensemble = key("Ensemble: members that differ in traced values, run as one batched program "
+                             "(lab experiments).")
 
     @classmethod
     def prepare(cls, data, ctx):
@@ -1015,6 +1124,24 @@ class Config(Table):
         if self.experiment == "explicit" and self.run.duration is None and self.run.steps is None:
             raise Invalid("run.steps", "required key is missing (give run.duration or run.steps)")
         self._stage_rules()
+        self._ensemble_rules()
+
+    def _ensemble_rules(self):
+        if self.ensemble is None:
+            return
+        if self.experiment not in ("biaxial", "triaxial"):
+            raise Invalid("ensemble", f"only lab experiments (biaxial, triaxial) run as ensembles; experiment "
+                          f"is '{self.experiment}'")
+        if self.ensemble.friction is not None and not shearing_friction_stages(self.stages):
+            raise Invalid("ensemble.friction", "no stage after the last compaction sets friction: add "
+                          "friction to the stage that switches to the shearing friction (e.g. an equilibrate "
+                          "or set_friction stage before the shear)")
+        if self.ensemble.rolling_friction is not None and not self.contact.rolling:
+            raise Invalid("ensemble.rolling_friction", "needs contact.rolling = true (rolling resistance is "
+                          "compiled in only then)")
+        if self.ensemble.rotation is not None and not shearing_stages(self.stages):
+            raise Invalid("ensemble.rotation", "no stage follows the last compaction: the members' rotation "
+                          "mode is set from the first stage after it")
 
     def _material_rules(self):
         model = self.contact.model
@@ -1058,6 +1185,9 @@ class Config(Table):
         """Fills the defaults that come from other tables and checks the stages as a sequence."""
         held = None  # target_stress of the last compaction to a stress so far
         for k, st in enumerate(self.stages):
+            if st.rotation_blocked is not None and not (self.contact.rotation and self.contact.tangential):
+                raise Invalid(f"stages[{k}].rotation_blocked", "needs contact.rotation and contact.tangential = "
+                              "true (without them there are no moments to block)", st.rotation_blocked)
             if isinstance(st, RunningStage):
                 if st.strain_rate is None:
                     st.strain_rate = self.servo.max_strain_rate
@@ -1100,5 +1230,5 @@ def _check_material_name(key_: str, name: str, materials: Mapping, allow_rigid: 
 TABLES: dict[str, type[Table]] = {
     "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
     "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
-    **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output,
+    **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output, "ensemble": Ensemble,
 }

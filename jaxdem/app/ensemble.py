@@ -1,0 +1,110 @@
+"""A lab config with ``[ensemble]``: its members run as one batched program; one result file.
+
+The result file follows the single-run layout with a member axis:
+
+* ``/history/*``: every member's rows one after the other, with a ``member`` column;
+* ``/final/*``: stacked, ``position`` (M, N, d), ``cell`` (M, d, d), ...;
+* the ``summary`` attribute: ``members`` (one entry per member: its values ``friction``,
+  ``rolling_friction``, ``rotation_blocked``, ``seed`` and every ``set`` key, and its test's
+  measures: ``peak_friction_angle_deg``, ``residual_friction_angle_deg``,
+  ``dilatancy_angle_deg``, ``critical_void_ratio``, ...), ``by_point`` (members that differ
+  only in their seed: the mean and the standard error of the mean of each measure over the
+  seeds), ``stages`` (per stage: groups run, batch steps, rebuild steps, wall time).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
+from jaxdem.app.scenes import build_lab_scene, final_arrays
+from jaxdem.io.config.ensemble import members as ensemble_members
+from jaxdem.lab.ensemble import EnsembleProtocol
+
+#: Measures of a member's test averaged over seeds in ``by_point``.
+POINT_MEASURES = ("peak_friction_angle_deg", "residual_friction_angle_deg", "dilatancy_angle_deg",
+                  "critical_void_ratio", "initial_void_ratio", "axial_strain_at_peak",
+                  "mean_unbalanced_force_index", "max_unbalanced_force_index")
+
+#: Per-member summary keys copied into ``members``.
+MEMBER_KEYS = POINT_MEASURES + ("isotropic_stress_pa", "initial_coordination_number", "final_void_ratio",
+                                "steps")
+
+
+def by_point(entries: list[dict], value_keys: list[str]) -> list[dict]:
+    """Members grouped by their values other than ``seed``: per group the values, the seeds, and
+    for each measure its mean and standard error over the seeds (``*_se``: sample standard
+    deviation / sqrt(n); None with one seed)."""
+    groups: dict = {}
+    for e in entries:
+        key = tuple((k, e[k]) for k in value_keys if k != "seed")
+        groups.setdefault(key, []).append(e)
+    out = []
+    for key, es in groups.items():
+        point = dict(key)
+        point["seeds"] = [e["seed"] for e in es]
+        point["n"] = len(es)
+        for m in POINT_MEASURES:
+            x = np.asarray([e.get(m, np.nan) for e in es], float)
+            x = x[np.isfinite(x)]
+            point[m] = float(np.mean(x)) if x.size else None
+            point[f"{m}_se"] = float(np.std(x, ddof=1) / np.sqrt(x.size)) if x.size > 1 else None
+        out.append(point)
+    return out
+
+
+def run_ensemble(cfg: dict, *, devices=None):
+    """Run the members of ``cfg["ensemble"]``; returns (history, final, trajectory, summary, extra).
+
+    Under ``jax.distributed`` (several processes) each process runs a contiguous share of the
+    members (``n_all * i // P`` to ``n_all * (i + 1) // P`` for process i of P) on its own devices;
+    ``members`` lists that share (``member`` keeps the index in the whole ensemble)."""
+    import jax
+    started = time.perf_counter()
+    members = ensemble_members(cfg)
+    n_all = len(members)
+    if jax.process_count() > 1:
+        # several processes (jax.distributed): each runs a contiguous share of the members on its devices
+        lo, hi = (n_all * jax.process_index()) // jax.process_count(), (n_all * (jax.process_index() + 1)) // \
+            jax.process_count()
+        members = members[lo:hi]
+    scenes, ke_limits, crits = [], [], []
+    for m in members:
+        scene, crit, _ = check_time_step(m.cfg, build_lab_scene(m.cfg))
+        scenes.append(scene)
+        crits.append(crit)
+        ke_limits.append(default_ke_limit(m.cfg, energy_budget(m.cfg, scene, 0)))
+    ens = EnsembleProtocol([m.cfg for m in members], scenes, progress=cfg["run"]["progress"], ke_limit=ke_limits,
+                           devices=devices)
+    ens.run_all()
+    value_keys = ["friction", "rolling_friction", "rotation_blocked", "seed"] + list((cfg["ensemble"].get("set") or {}))
+    entries, rows, finals = [], [], []
+    for m, proto in zip(members, ens.members):
+        h = proto.history()
+        s = proto.summary(h)
+        entry = {"member": m.index, **{k: m.values.get(k) for k in value_keys}}
+        entry.update({k: s.get(k) for k in MEMBER_KEYS if k in s})
+        entry["stages_reached"] = all(i.get("reached", True) for i in s["stages"])
+        entries.append(entry)
+        rows.append({**h, "member": np.full(len(h["step"]), m.index, np.int32)})
+        finals.append(final_arrays(proto.scene))
+    history = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    final = {k: np.stack([f[k] for f in finals]) for k in finals[0]}
+    wall = time.perf_counter() - started
+    n = scenes[0].n
+    member_steps = sum(p.steps for p in ens.members)
+    summary = {
+        "experiment": cfg["experiment"], "dim": cfg["dim"], "ensemble": True, "n_members": len(members),
+        "n_members_all": n_all, "process": [jax.process_index(), jax.process_count()],
+        "n_particles": n, "precision": cfg["precision"], "zip": bool(cfg["ensemble"].get("zip", False)),
+        "members": entries, "by_point": by_point(entries, value_keys), "stages": ens.stage_stats,
+        "steps": int(sum(s["batch_steps"] for s in ens.stage_stats)), "member_steps": int(member_steps),
+        "critical_dt_s": min(crits), "wall_time_s": wall,
+        # particle-steps of the members' own protocols per second of the batch
+        "particle_steps_per_s": n * member_steps / wall,
+        "complete": all(e["stages_reached"] for e in entries), "interrupted": False,
+    }
+    extra = {"fabric": {f"member{p_i:04d}_rose_{k}_{part}": v[part] for p_i, proto in enumerate(ens.members)
+                        for k, v in proto.roses.items() for part in ("edges", "density")}}
+    return history, final, None, summary, extra

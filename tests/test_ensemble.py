@@ -1,0 +1,233 @@
+"""Ensembles: members batched in one program follow their own protocol exactly as single runs do.
+
+Small 2D periodic scenes (40 discs): three members, (seed 1, μ 0.1), (seed 1, μ 0.5), (seed 2,
+μ 0.5) sheared after a μ-independent preparation, so that the preparation runs as two groups and
+the shear as three. Each member is compared with the single :class:`Protocol` of its config:
+bitwise the same stage ends, rebuilds, records and final state, when the single run uses the
+batch's neighbor-list structure (a list of another capacity changes the rounding of the sums:
+round-off at first, then a chaotic trajectory's own divergence). Sharding over two
+forced host devices is compared with the unsharded batch in a subprocess (the device count is
+fixed when JAX starts).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from jaxdem.app.scenes import build_lab_scene
+from jaxdem.engine.ensemble import Batch, run_batch, unify_lists
+from jaxdem.engine.runner import run
+from jaxdem.io import validate_config
+from jaxdem.lab.ensemble import EnsembleProtocol
+from jaxdem.lab.protocol import Protocol
+
+STAGES = [
+    {"kind": "compaction", "friction": 0.0, "strain_rate": 300.0, "target_void_ratio": 0.3},
+    {"kind": "compaction", "friction": 0.0, "strain_rate": 40.0, "target_stress": 50e3,
+     "unbalanced_force_tol": 0.2, "max_steps": 20000},
+    {"kind": "set_friction", "friction": 0.5},
+    {"kind": "shear", "axis": 1, "strain_rate": 20.0, "axial_strain": 0.02},
+]
+
+
+def member_cfg(seed: int, friction: float, n: int = 40) -> dict:
+    stages = [dict(s) for s in STAGES]
+    stages[2]["friction"] = friction
+    raw = {
+        "dim": 2, "experiment": "biaxial", "seed": seed,
+        "materials": {"q": {"shear_modulus": 29e9, "poisson_ratio": 0.2, "density": 2650.0, "friction": 0.3,
+                            "restitution": 0.5}},
+        "sample": {"n_particles": n, "solid_fraction": 0.52},
+        "run": {"dt_factor": 0.5, "damping": 2e4, "record_every": 100, "chunk_steps": 2000, "progress": False},
+        "servo": {"gain": 20.0, "max_strain_rate": 40.0},
+        "stages": stages,
+    }
+    return validate_config(raw)
+
+
+MEMBERS = [(1, 0.1), (1, 0.5), (2, 0.5)]
+
+
+def member_scenes(cfgs):
+    """The members' samples with neighbor lists of one structure (that of the batch), so that a
+    single run of a member and the batch sum over lists of one length."""
+    return unify_lists([build_lab_scene(c) for c in cfgs])
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfgs = [member_cfg(*m) for m in MEMBERS]
+    scenes = member_scenes(cfgs)
+    single = [Protocol(c, s, progress=False).run_all() for c, s in zip(cfgs, scenes)]
+    ens = EnsembleProtocol(cfgs, scenes, progress=False).run_all()
+    return cfgs, single, ens
+
+
+def test_groups_follow_the_configs(runs):
+    _, _, ens = runs
+    assert [s["groups"] for s in ens.stage_stats] == [2, 2, 3, 3]
+
+
+def test_members_follow_their_own_protocol(runs):
+    """Bitwise: the same stage ends, rebuilds, records and final state as the member's single run."""
+    _, single, ens = runs
+    for k, (a, b) in enumerate(zip(single, ens.members)):
+        assert [i["steps"] for i in a.stage_info] == [i["steps"] for i in b.stage_info], k
+        assert [i.get("reached") for i in a.stage_info] == [i.get("reached") for i in b.stage_info]
+        assert int(a.scene.state.rebuilds) == int(b.scene.state.rebuilds), k
+        ha, hb = a.history(), b.history()
+        assert set(ha) == set(hb)
+        for name in ha:
+            np.testing.assert_array_equal(ha[name], hb[name], err_msg=f"member {k}: {name}")
+        for name in ("position", "velocity", "angular_velocity", "box", "pair_history"):
+            np.testing.assert_array_equal(np.asarray(getattr(a.scene.state, name)),
+                                          np.asarray(getattr(b.scene.state, name)), err_msg=f"member {k}: {name}")
+        sa, sb = a.summary(ha), b.summary(hb)
+        for s in (sa, sb):
+            for st in s.pop("stages"):
+                st.pop("wall_time_s", None)
+        assert json.dumps(sa, sort_keys=True) == json.dumps(sb, sort_keys=True)
+        assert np.isfinite(sa["dilatancy_angle_deg"]) and np.isfinite(sa["critical_void_ratio"])
+    # members differ: the frictions and the seeds act
+    peaks = [m.summary(m.history())["peak_friction_angle_deg"] for m in ens.members]
+    assert len(set(np.round(peaks, 6))) == 3
+
+
+@pytest.mark.slow
+def test_list_capacity_changes_a_run_by_round_off_only():
+    """Why the single runs above share the batch's list structure: the same member with its own
+    (shorter) list differs in the last bits of the sums (XLA rounds reductions of another length
+    differently), by round-off at first."""
+    cfgs = [member_cfg(*m) for m in MEMBERS]
+    own = [build_lab_scene(c) for c in cfgs]
+    shared = unify_lists(own)
+    k = next(k for k in range(len(own)) if own[k].state.neighbors.idx.shape != shared[k].state.neighbors.idx.shape)
+    runs = []
+    for scene in (own[k], shared[k]):   # the first compaction, into contact
+        p = Protocol(cfgs[k], scene, progress=False)
+        p.run_stage(0, cfgs[k]["stages"][0])
+        runs.append(np.asarray(p.history()["stress"]))
+    a, b = runs
+    assert a.shape == b.shape and np.max(np.abs(a)) > 0
+    diff = np.max(np.abs(a - b), axis=(1, 2)) / np.max(np.abs(a))
+    assert np.max(diff[:len(diff) // 2]) < 1e-12, diff
+
+
+def test_rebuilds_run_when_any_member_needs_one(runs):
+    _, single, ens = runs
+    shear = ens.stage_stats[3]
+    # the rebuild ran on some steps, not on every step, and at least as often as the member that
+    # rebuilt most often in the stage
+    assert 0 < shear["refresh_steps"] < shear["batch_steps"]
+    assert shear["refresh_steps"] >= shear["member_rebuilds_mean"]
+
+
+def test_an_inactive_member_keeps_its_state(runs):
+    cfgs, _, ens = runs
+    scene = ens.members[0].scene
+    batch = Batch.of([scene, ens.members[1].scene])
+    out = run_batch(batch, 200, 100, chunk_steps=200, progress=False)
+    moved = out.members[0].scene.state
+    assert int(moved.step) == int(scene.state.step) + 200
+    # a member with no records to take: run_batch with steps of 0 records is not allowed, so
+    # mask one member through its goal: a goal that holds at once stops it after one record
+    from jaxdem.engine.ensemble import stack
+    from jaxdem.lab.goals import GOAL_VOID_RATIO, Goal, stage_done
+    import jax.numpy as jnp
+    m0 = ens.members[0]
+    g = m0.context(np.asarray(scene.state.box).T).goal(GOAL_VOID_RATIO, void_ratio=10.0)
+    g_never = m0.context(np.asarray(scene.state.box).T).goal(GOAL_VOID_RATIO, void_ratio=-1.0)
+    out = run_batch(batch, 400, 100, chunk_steps=400, progress=False, stop=(stage_done, stack([g, g_never])))
+    assert out.members[0].steps == 100 and out.members[0].stopped
+    assert out.members[1].steps == 400 and not out.members[1].stopped
+    assert out.batch_steps == 400
+
+
+SHARDED = textwrap.dedent("""
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_ensemble import member_cfg, member_scenes, MEMBERS
+    from jaxdem.engine.ensemble import Batch, run_batch
+    from jaxdem.lab.goals import GOAL_VOID_RATIO, stage_done
+    from jaxdem.lab.protocol import Protocol
+    from jaxdem.engine.ensemble import stack
+    assert len(jax.devices()) == 2, jax.devices()
+    cfgs = [member_cfg(*m) for m in MEMBERS]
+    protos = [Protocol(c, s, progress=False) for c, s in zip(cfgs, member_scenes(cfgs))]
+    goals = [p.begin_stage(0, c["stages"][0]) for p, c in zip(protos, cfgs)]
+    # members end at different records: member k's void-ratio target is reached later for larger k
+    goals = [g.set(void_ratio=g.void_ratio + 0.25 * (2 - k)) for k, g in enumerate(goals)]
+    out = {{}}
+    for name, devices in (("sharded", jax.devices()), ("one_device", jax.devices()[:1])):
+        res = run_batch(Batch.of([p.scene for p in protos]), 3000, 100, chunk_steps=1000, progress=False,
+                        stop=(stage_done, stack(goals)), devices=devices)
+        out[name] = [dict(steps=r.steps, stress=np.asarray(r.history["stress"]).ravel().tolist(),
+                          position=np.asarray(r.scene.state.position).ravel().tolist()) for r in res.members]
+    print(json.dumps(out))
+""")
+
+
+def test_sharded_over_two_host_devices_equals_one_device():
+    """Three members on two forced host devices (padded to four) against all on one device: the
+    same per-member program, bitwise; the members stop at their own goals."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    code = SHARDED.format(tests=os.path.dirname(__file__))
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert len({m["steps"] for m in out["one_device"]}) == 3, [m["steps"] for m in out["one_device"]]
+    for a, b in zip(out["sharded"], out["one_device"]):
+        assert a["steps"] == b["steps"]
+        assert a["stress"] == b["stress"]
+        assert a["position"] == b["position"]
+
+
+# ----------------------------------------------------------------------------- the [ensemble] table
+def _sweep(**ensemble):
+    from jaxdem.io.config import load_config
+    toml = lambda v: ("{" + ", ".join(f'"{k}" = {json.dumps(x)}' for k, x in v.items()) + "}"
+                      if isinstance(v, dict) else json.dumps(v))
+    sets = [f"ensemble.{k}={toml(v)}" for k, v in ensemble.items()]
+    return load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "friction_sweep_2d.toml"),
+                       ["ensemble.friction=[0.5]", "ensemble.seed=[1]", "ensemble.rotation=[\"free\"]"] + sets)
+
+
+def test_ensemble_members_are_the_product_or_the_zip():
+    from jaxdem.io.config.ensemble import members
+    ms = members(_sweep(friction=[0.1, 0.3], seed=[1, 2, 3]))
+    assert [(m.values["friction"], m.values["seed"]) for m in ms] == [(a, b) for a in (0.1, 0.3) for b in (1, 2, 3)]
+    # friction goes to the stage that switches to the shearing friction, rotation to the first stage after
+    # the last compaction: the preparation is the same for every member of a seed
+    m = members(_sweep(friction=[0.3], rotation=["blocked"]))[0]
+    assert m.cfg["stages"][2]["friction"] == 0.3 and m.cfg["stages"][2]["rotation_blocked"] is True
+    assert m.cfg["stages"][0]["friction"] == 0.035 and "rotation_blocked" not in m.cfg["stages"][0]
+    ms = members(_sweep(friction=[0.1, 0.3], seed=[4, 5], rotation=["free", "blocked"], zip=True))
+    assert [(m.values["friction"], m.values["seed"], m.values["rotation_blocked"]) for m in ms] == \
+        [(0.1, 4, False), (0.3, 5, True)]
+    ms = members(_sweep(set={"run.damping": [1e4, 3e4]}))
+    assert [m.cfg["run"]["damping"] for m in ms] == [1e4, 3e4]
+
+
+@pytest.mark.parametrize("ensemble, key", [
+    ({"friction": [0.1, 0.3], "seed": [1, 2, 3], "zip": True}, "ensemble.zip"),
+    ({"friction": [-0.1]}, "ensemble.friction[0]"),
+    ({"rotation": ["spinning"]}, "ensemble.rotation[0]"),
+    ({"rolling_friction": [0.1]}, "ensemble.rolling_friction"),
+    ({"set": {"run.damping": [-1.0]}}, "ensemble member 0 (friction = 0.5, rotation = \"free\", seed = 1, "
+                                       "run.damping = -1.0): run.damping"),
+])
+def test_bad_ensembles_are_config_errors_naming_the_key(ensemble, key):
+    from jaxdem.io.config import ConfigError
+    from jaxdem.io.config.ensemble import members
+    with pytest.raises(ConfigError) as err:
+        members(_sweep(**ensemble))
+    assert err.value.key == key, str(err.value)
