@@ -644,6 +644,42 @@ def val_stability_drift() -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# the friction study (ensembles)
+
+SWEEP_COLUMNS = [("peak_friction_angle_deg", "φ_peak (°)", 1), ("residual_friction_angle_deg", "φ_res (°)", 1),
+                 ("dilatancy_angle_deg", "ψ_max (°)", 1), ("critical_void_ratio", "e_crit", 3),
+                 ("mean_unbalanced_force_index", "mean UFI", 4), ("max_unbalanced_force_index", "max UFI", 4)]
+
+
+def sweep_table(name: str, by: str = "friction") -> str:
+    """The ``by_point`` table of experiments/results/<name>.h5, with its source line."""
+    s = summary(name)
+    return (sweep_points(s, by) + f"\n\n{s['n_members']} members of {s['n_particles']} particles in one batched "
+            f"program, {s['wall_time_s'] / 60:.0f} min wall; UFI after the first 1 % of axial strain. "
+            f"Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+            f"{versions_line(s['versions'])}).")
+
+
+def sweep_points(s: dict, by: str = "friction") -> str:
+    """The ``by_point`` rows of an ensemble's summary ``s``: seed means ± standard errors."""
+    pts = sorted(s["by_point"], key=lambda p: (bool(p["rotation_blocked"]), p[by]))
+    rows = []
+    for p in pts:
+        cells = [f"{p[by]:g}", "blocked" if p["rotation_blocked"] else "free"]
+        for key, _, d in SWEEP_COLUMNS:
+            v, se = p.get(key), p.get(f"{key}_se")
+            cells.append("–" if v is None else fmt(v, d) + ("" if se is None else " ± " + fmt(se, d)))
+        cells.append(str(p["n"]))
+        rows.append(cells)
+    head = ["μ" if by == "friction" else "μ_r", "rotations"] + [c[1] for c in SWEEP_COLUMNS] + ["seeds"]
+    return table(head, rows)
+
+
+def lab_friction_2d() -> str:
+    return sweep_table("friction_sweep_2d")
+
+
+# ---------------------------------------------------------------------------------------------
 
 BLOCKS = {
     "readme_results": ("README.md", readme_results),
@@ -658,6 +694,7 @@ BLOCKS = {
     "lab_half_rate": ("docs/laboratory.md", lab_half_rate),
     "lab_seeds": ("docs/laboratory.md", lab_seeds),
     "lab_probes": ("docs/laboratory.md", lab_probes),
+    "lab_friction_2d": ("docs/laboratory.md", lab_friction_2d),
     "perf_lab": ("docs/performance.md", perf_lab),
     "perf_rebuilds": ("docs/performance.md", perf_rebuilds),
     "perf_throughput": ("docs/performance.md", perf_throughput),

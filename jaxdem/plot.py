@@ -122,17 +122,23 @@ def _shear_curves(history: dict, cfg: dict, member: int):
             history["volumetric_strain"][sel])
 
 
-def plot_ensemble(r: dict, stem) -> list[str]:
+def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
     """An ensemble's figures (the paper's Figs. 6 and 7): ``<stem>_curves.png``, mobilised friction
     angle and volumetric strain against axial strain, one curve per friction, the first seed,
     rotations free (solid) and blocked (dashed); ``<stem>_trends.png``, peak and residual angles,
-    dilatancy angle and critical void ratio against the friction (seed means ± standard errors)."""
+    dilatancy angle and critical void ratio against the friction (seed means ± standard errors).
+    ``by``: the member value drawn against, ``friction`` or ``rolling_friction`` (default: the one
+    that varies, friction when both do)."""
     import tomllib
 
     import matplotlib.pyplot as plt
     summary, cfg, h = r["summary"], tomllib.loads(r["config"]), r["history"]
     members = summary["members"]
-    frictions = sorted({m["friction"] for m in members})
+    if by is None:
+        by = "rolling_friction" if len({m["friction"] for m in members}) == 1 and \
+            len({m["rolling_friction"] for m in members}) > 1 else "friction"
+    sym = "μ" if by == "friction" else "μ_r"
+    frictions = sorted({m[by] for m in members})
     colors = {mu: plt.cm.viridis(i / max(1, len(frictions) - 1)) for i, mu in enumerate(frictions)}
     seed0 = min(m["seed"] for m in members)
 
@@ -142,9 +148,9 @@ def plot_ensemble(r: dict, stem) -> list[str]:
             continue
         eps, phi, ev = _shear_curves(h, cfg, m["member"])
         ls = "--" if m["rotation_blocked"] else "-"
-        label = f"μ = {m['friction']:.1f}" + (" blocked" if m["rotation_blocked"] else "")
-        a.plot(100 * eps, phi, ls, color=colors[m["friction"]], lw=1.2, label=label)
-        b.plot(100 * eps, 100 * ev, ls, color=colors[m["friction"]], lw=1.2)
+        label = f"{sym} = {m[by]:g}" + (" blocked" if m["rotation_blocked"] else "")
+        a.plot(100 * eps, phi, ls, color=colors[m[by]], lw=1.2, label=label)
+        b.plot(100 * eps, 100 * ev, ls, color=colors[m[by]], lw=1.2)
     a.set_xlabel("axial strain ε₁ (%)"), a.set_ylabel("mobilised friction angle φ (°)")
     b.set_xlabel("axial strain ε₁ (%)"), b.set_ylabel("volumetric strain ε_v (%, contraction +)")
     a.legend(fontsize=7, ncol=2)
@@ -156,10 +162,10 @@ def plot_ensemble(r: dict, stem) -> list[str]:
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
     for blocked, marker in ((False, "o"), (True, "s")):
         pts = sorted([p for p in summary["by_point"] if bool(p["rotation_blocked"]) == blocked],
-                     key=lambda p: p["friction"])
+                     key=lambda p: p[by])
         if not pts:
             continue
-        mu = [p["friction"] for p in pts]
+        mu = [p[by] for p in pts]
         tag = "blocked" if blocked else "free"
         for key, ax, label in (("peak_friction_angle_deg", axes[0], "peak"),
                                ("residual_friction_angle_deg", axes[0], "residual"),
@@ -171,7 +177,7 @@ def plot_ensemble(r: dict, stem) -> list[str]:
     axes[0].set_ylabel("friction angle (°)"), axes[1].set_ylabel("max dilatancy angle ψ (°)")
     axes[2].set_ylabel("critical void ratio")
     for ax in axes:
-        ax.set_xlabel("inter-particle friction μ")
+        ax.set_xlabel("inter-particle friction μ" if by == "friction" else "rolling friction μ_r")
         ax.legend(fontsize=7)
     fig.suptitle("seed means ± standard error (paper Fig. 7)", fontsize=10)
     fig.tight_layout()

@@ -1,7 +1,7 @@
 """Ensembles: members batched in one program follow their own protocol exactly as single runs do.
 
 Small 2D periodic scenes (40 discs): three members, (seed 1, μ 0.1), (seed 1, μ 0.5), (seed 2,
-μ 0.5) sheared after a μ-independent preparation, so that the preparation runs as two groups and
+μ 0.5, rotations blocked) sheared after a μ-independent preparation, so that the preparation runs as two groups and
 the shear as three. Each member is compared with the single :class:`Protocol` of its config:
 bitwise the same stage ends, rebuilds, records and final state, when the single run uses the
 batch's neighbor-list structure (a list of another capacity changes the rounding of the sums:
@@ -36,9 +36,10 @@ STAGES = [
 ]
 
 
-def member_cfg(seed: int, friction: float, n: int = 40) -> dict:
+def member_cfg(seed: int, friction: float, blocked: bool = False, n: int = 40) -> dict:
     stages = [dict(s) for s in STAGES]
     stages[2]["friction"] = friction
+    stages[2]["rotation_blocked"] = blocked
     raw = {
         "dim": 2, "experiment": "biaxial", "seed": seed,
         "materials": {"q": {"shear_modulus": 29e9, "poisson_ratio": 0.2, "density": 2650.0, "friction": 0.3,
@@ -51,7 +52,7 @@ def member_cfg(seed: int, friction: float, n: int = 40) -> dict:
     return validate_config(raw)
 
 
-MEMBERS = [(1, 0.1), (1, 0.5), (2, 0.5)]
+MEMBERS = [(1, 0.1), (1, 0.5), (2, 0.5, True)]
 
 
 def member_scenes(cfgs):
@@ -165,10 +166,10 @@ SHARDED = textwrap.dedent("""
     protos = [Protocol(c, s, progress=False) for c, s in zip(cfgs, member_scenes(cfgs))]
     goals = [p.begin_stage(0, c["stages"][0]) for p, c in zip(protos, cfgs)]
     # members end at different records: member k's void-ratio target is reached later for larger k
-    goals = [g.set(void_ratio=g.void_ratio + 0.25 * (2 - k)) for k, g in enumerate(goals)]
+    goals = [g.set(void_ratio=g.void_ratio + (0.5, 0.3, 0.0)[k]) for k, g in enumerate(goals)]
     out = {{}}
     for name, devices in (("sharded", jax.devices()), ("one_device", jax.devices()[:1])):
-        res = run_batch(Batch.of([p.scene for p in protos]), 3000, 100, chunk_steps=1000, progress=False,
+        res = run_batch(Batch.of([p.scene for p in protos]), 4000, 100, chunk_steps=1000, progress=False,
                         stop=(stage_done, stack(goals)), devices=devices)
         out[name] = [dict(steps=r.steps, stress=np.asarray(r.history["stress"]).ravel().tolist(),
                           position=np.asarray(r.scene.state.position).ravel().tolist()) for r in res.members]
@@ -213,6 +214,12 @@ def test_ensemble_members_are_the_product_or_the_zip():
     ms = members(_sweep(friction=[0.1, 0.3], seed=[4, 5], rotation=["free", "blocked"], zip=True))
     assert [(m.values["friction"], m.values["seed"], m.values["rotation_blocked"]) for m in ms] == \
         [(0.1, 4, False), (0.3, 5, True)]
+    from jaxdem.io.config import load_config
+    ms = members(load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "rolling_sweep_2d.toml"),
+                             ["ensemble.rolling_friction=[0.0, 0.1]", "ensemble.seed=[1]"]))
+    assert [m.cfg["stages"][2]["rolling_friction"] for m in ms] == [0.0, 0.1]
+    assert all(mat["rolling_friction"] == 0.0 for m in ms for mat in m.cfg["materials"].values())
+    assert [m.values["friction"] for m in ms] == [0.5, 0.5]   # in effect at the shear, not varied
     ms = members(_sweep(set={"run.damping": [1e4, 3e4]}))
     assert [m.cfg["run"]["damping"] for m in ms] == [1e4, 3e4]
 
@@ -221,7 +228,7 @@ def test_ensemble_members_are_the_product_or_the_zip():
     ({"friction": [0.1, 0.3], "seed": [1, 2, 3], "zip": True}, "ensemble.zip"),
     ({"friction": [-0.1]}, "ensemble.friction[0]"),
     ({"rotation": ["spinning"]}, "ensemble.rotation[0]"),
-    ({"rolling_friction": [0.1]}, "ensemble.rolling_friction"),
+    ({"rolling_friction": [0.1]}, "ensemble.rolling_friction"),   # contact.rolling is false
     ({"set": {"run.damping": [-1.0]}}, "ensemble member 0 (friction = 0.5, rotation = \"free\", seed = 1, "
                                        "run.damping = -1.0): run.damping"),
 ])

@@ -7,7 +7,9 @@ compiled chunk advances them all. The chunk is :mod:`jaxdem.engine.runner`'s, pe
 * each member has its own traced stop goal and its own number of records to take; a
   member whose goal holds (or whose records are done) is *inactive*: it keeps its state
   exactly (a select), while the others go on, so every member follows its own protocol
-  as a single run would. The chunk ends when no member is active;
+  as a single run would. The chunk ends when no member is active. Between chunks the
+  batch is cut down to the members still running (padded to a power of two, one
+  compilation per size), so that a straggler does not keep every finished member computing;
 * the step is :func:`jaxdem.engine.step.make_batched_step`: the neighbor lists of the
   members that need a rebuild are rebuilt in a ``lax.cond`` on *any* member needing one,
   not on every step (a ``lax.cond`` under ``vmap`` becomes a select, which would rebuild
@@ -249,13 +251,6 @@ def _compiled_chunk(batch: Batch, capacity, record_every, stop_fn, args, devices
     return _CACHE[key], _time.perf_counter() - t0
 
 
-def _pad(tree, members: int, total: int):
-    """``tree`` (leading member axis) padded to ``total`` members with copies of its last one."""
-    if total == members:
-        return tree
-    return jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], total - members, axis=0)]), tree)
-
-
 def _place(tree, devices):
     if len(devices) == 1:
         return jax.device_put(tree, devices[0])
@@ -317,20 +312,26 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
     try:
         while True:
             left = np.where(done, 0, np.minimum(per_chunk, n_total - records))
-            if not left.any():
+            active = np.nonzero(left)[0]
+            if not active.size:
                 break
-            n_arg = jnp.asarray(np.concatenate([left, np.zeros(padded - members, int)]), jnp.int32)
-            args = _place((_pad(params, members, padded), _pad(state, members, padded),
-                           _pad(goal, members, padded), n_arg), devices)
+            # the running members only, padded (with copies taking no records) to a power of two and a
+            # multiple of the device count: members that are done cost nothing, at one compilation per size
+            size = min(padded, len(devices) * math.ceil(2 ** math.ceil(math.log2(active.size)) / len(devices)))
+            sel = np.concatenate([active, np.full(size - active.size, active[0])])
+            n_arg = np.zeros(size, np.int32)
+            n_arg[:active.size] = left[active]
+            take = lambda tree: jax.tree.map(lambda a: a[sel], tree)
+            args = _place((take(params), take(state), take(goal), jnp.asarray(n_arg)), devices)
             fn, tc = _compiled_chunk(batch, per_chunk, record_every, stop_fn, args, devices)
             compile_time += tc
             new_state, new_done, rows, m, lost, refreshed = jax.device_get(fn(*args))
             refresh += int(np.sum(refreshed))
-            state = jax.tree.map(lambda a: jnp.asarray(a[:members]), new_state)
+            state = jax.tree.map(lambda a, b: a.at[active].set(jnp.asarray(b[:active.size])), state, new_state)
             grow = []
-            for k in range(members):
-                mk = int(m[k])
-                rk = {name: np.asarray(v[k])[:mk] for name, v in rows.items()}
+            for j, k in enumerate(active):
+                mk = int(m[j])
+                rk = {name: np.asarray(v[j])[:mk] for name, v in rows.items()}
                 fail = first_failure(scenes[k], rk, ke_limit[k] if isinstance(ke_limit, (list, tuple)) else ke_limit)
                 codes = rk["_nbr_error"] & LOSSY_BITS
                 j_nbr = int(np.argmax(codes != 0)) if (codes != 0).any() else None
@@ -338,11 +339,11 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
                     _, msg, d = fail
                     raise SimulationError(f"ensemble member {k}: {msg}", step=d["step"], particle=d["particle"],
                                           quantity=d["quantity"], value=d["value"])
-                keep = mk - 1 if bool(lost[k]) else mk
+                keep = mk - 1 if bool(lost[j]) else mk
                 parts[k].append({name: v[:keep] for name, v in rk.items() if not name.startswith("_")})
                 records[k] += keep
-                done[k] = bool(new_done[k])
-                if bool(lost[k]):
+                done[k] = bool(new_done[j])
+                if bool(lost[j]):
                     grow.append((k, int(codes[j_nbr])))
             if grow:
                 reallocs += 1

@@ -43,6 +43,14 @@ def with_friction(scene, mu):
     return with_params(scene, pairs=pairs, walls=walls)
 
 
+def with_rolling_friction(scene, mu_r):
+    """Same scene, every pair's (and wall's) rolling friction set to ``mu_r`` (traced)."""
+    p = scene.params
+    pairs = dataclasses.replace(p.pairs, rolling_friction=jnp.full_like(p.pairs.rolling_friction, mu_r))
+    walls = dataclasses.replace(p.walls, rolling_friction=jnp.full_like(p.walls.rolling_friction, mu_r))
+    return with_params(scene, pairs=pairs, walls=walls)
+
+
 def with_params(scene, **changes):
     """Same scene with some traced parameters changed."""
     return replace(scene, params=dataclasses.replace(scene.params, **changes))
@@ -144,6 +152,8 @@ class Protocol:
             self.scene = with_friction(self.scene, st["friction"])
         if "damping" in st:
             self.scene = with_params(self.scene, damping=jnp.asarray(st["damping"], self.scene.dtype))
+        if st.get("rolling_friction") is not None:
+            self.scene = with_rolling_friction(self.scene, st["rolling_friction"])
         if st.get("rotation_blocked") is not None:
             self.scene = with_params(self.scene, rotation_blocked=jnp.asarray(
                 1.0 if st["rotation_blocked"] else 0.0, self.scene.params.rotation_blocked.dtype))

@@ -5,7 +5,7 @@ applied as ``--set`` overrides would be, validated like any config:
 
 ``friction``          every stage after the last compaction that sets friction
                       (:func:`.schema.shearing_friction_stages`);
-``rolling_friction``  ``materials.<name>.rolling_friction`` of every material;
+``rolling_friction``  ``rolling_friction`` of the first stage after the last compaction;
 ``rotation``          ``rotation_blocked`` (``"blocked"`` = true) of the first stage after the
                       last compaction (:func:`.schema.shearing_stages`): the preparation is
                       the same for blocked and free members;
@@ -41,7 +41,7 @@ def _overrides(base: dict, name: str, value) -> list[str]:
     if name == "friction":
         return [f"stages[{i}].friction={lit}" for i in shearing_friction_stages(base["stages"])]
     if name == "rolling_friction":
-        return [f"materials.{m}.rolling_friction={lit}" for m in base["materials"]]
+        return [f"stages[{shearing_stages(base['stages'])[0]}].rolling_friction={lit}"]
     if name == "rotation":
         first = shearing_stages(base["stages"])[0]
         return [f"stages[{first}].rotation_blocked={'true' if value == 'blocked' else 'false'}"]
@@ -60,6 +60,23 @@ def _literal(value) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_literal(v) for v in value) + "]"
     return str(value)
+
+
+def in_effect_at_shear(cfg: dict) -> dict:
+    """``friction``, ``rolling_friction`` and ``rotation_blocked`` in effect when the first shear stage
+    starts (the last stage before it that set one, else the materials' and the contact table's;
+    ``None`` for a material value that differs between materials)."""
+    mats = list(cfg["materials"].values())
+    one = lambda key: mats[0].get(key, 0.0) if len({m.get(key, 0.0) for m in mats}) == 1 else None
+    out = {"friction": one("friction"), "rolling_friction": one("rolling_friction"),
+           "rotation_blocked": bool(cfg["contact"].get("rotation_blocked", False))}
+    for st in cfg["stages"]:
+        if st["kind"] == "shear":
+            break
+        for key in out:
+            if st.get(key) is not None:
+                out[key] = st[key]
+    return out
 
 
 def members(cfg: dict) -> list[Member]:
@@ -89,7 +106,8 @@ def members(cfg: dict) -> list[Member]:
         for name, value in zip(names, combo):
             values["rotation_blocked" if name == "rotation" else name] = \
                 (value == "blocked") if name == "rotation" else value
-        if values["rotation_blocked"] is None:
-            values["rotation_blocked"] = bool(member_cfg["contact"].get("rotation_blocked", False))
+        for name, value in in_effect_at_shear(member_cfg).items():
+            if values[name] is None:
+                values[name] = value
         out.append(Member(index, values, member_cfg))
     return out

@@ -851,7 +851,8 @@ class Ensemble(Table):
         "Shearing friction coefficients: each member sets it in every stage after the last compaction "
         "that sets friction (the stage that switches to the shearing friction), the preparation left as it is.")
     rolling_friction: Annotated[list, Values(Real(">= 0"))] = key(
-        "Rolling friction coefficients mu_r, set in every material (needs contact.rolling = true).")
+        "Rolling friction coefficients mu_r: rolling_friction of the first stage after the last compaction "
+        "(the preparation keeps the materials' own; needs contact.rolling = true).")
     rotation: Annotated[list, Values(Text(choices=("free", "blocked")))] = key(
         "Particle rotations per member, 'free' or 'blocked': rotation_blocked of the first stage after the "
         "last compaction (the preparation is shared).")
@@ -906,6 +907,9 @@ class StageBase(Table):
         "absent: unchanged.")
     damping: Annotated[float, Real(">= 0")] = key(
         "Global damping alpha from this stage on; absent: unchanged.", unit="1/s")
+    rolling_friction: Annotated[float, Real(">= 0")] = key(
+        "Rolling friction coefficient mu_r of every material (and wall) from this stage on (needs "
+        "contact.rolling = true); absent: unchanged.")
     rotation_blocked: BOOL = key(
         "Block (true) or free (false) particle rotations from this stage on (a traced value, as "
         "contact.rotation_blocked, which holds at the start); absent: unchanged. Needs contact.rotation "
@@ -1139,9 +1143,10 @@ class Config(Table):
         if self.ensemble.rolling_friction is not None and not self.contact.rolling:
             raise Invalid("ensemble.rolling_friction", "needs contact.rolling = true (rolling resistance is "
                           "compiled in only then)")
-        if self.ensemble.rotation is not None and not shearing_stages(self.stages):
-            raise Invalid("ensemble.rotation", "no stage follows the last compaction: the members' rotation "
-                          "mode is set from the first stage after it")
+        for name in ("rotation", "rolling_friction"):
+            if getattr(self.ensemble, name) is not None and not shearing_stages(self.stages):
+                raise Invalid(f"ensemble.{name}", "no stage follows the last compaction: the members' value is "
+                              "set on the first stage after it")
 
     def _material_rules(self):
         model = self.contact.model
@@ -1185,6 +1190,9 @@ class Config(Table):
         """Fills the defaults that come from other tables and checks the stages as a sequence."""
         held = None  # target_stress of the last compaction to a stress so far
         for k, st in enumerate(self.stages):
+            if st.rolling_friction is not None and not self.contact.rolling:
+                raise Invalid(f"stages[{k}].rolling_friction", "needs contact.rolling = true (rolling resistance "
+                              "is not compiled in)", st.rolling_friction)
             if st.rotation_blocked is not None and not (self.contact.rotation and self.contact.tangential):
                 raise Invalid(f"stages[{k}].rotation_blocked", "needs contact.rotation and contact.tangential = "
                               "true (without them there are no moments to block)", st.rotation_blocked)
