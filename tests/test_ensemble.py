@@ -238,3 +238,19 @@ def test_bad_ensembles_are_config_errors_naming_the_key(ensemble, key):
     with pytest.raises(ConfigError) as err:
         members(_sweep(**ensemble))
     assert err.value.key == key, str(err.value)
+
+
+def test_an_interrupted_ensemble_stops_at_a_chunk_boundary(runs):
+    """SIGINT/SIGTERM (caught by catch_signals) stop an ensemble before its next chunk: it raises
+    RunInterrupted with the signal's exit code and writes nothing (it keeps no checkpoint)."""
+    import signal
+    from jaxdem.engine.signals import RunInterrupted, clear_interrupt, request_interrupt
+    _, _, ens = runs
+    batch = Batch.of([m.scene for m in ens.members[:2]])
+    request_interrupt(signal.SIGTERM)
+    try:
+        with pytest.raises(RunInterrupted) as err:
+            run_batch(batch, 200, 100, progress=False)
+    finally:
+        clear_interrupt()
+    assert err.value.exit_code == 143 and "not checkpointed" in str(err.value)

@@ -72,6 +72,8 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
     if resume is not None and not Path(resume).exists():
         raise CheckpointError(f"checkpoint {resume} does not exist")
     t0 = time.perf_counter()
+    # taken at the start: the code that runs is the checkout as it is now, not as it may be when the run ends
+    stack = versions()
     # 64-bit JAX for a float64 config, for this run only (no process-wide switch)
     with jax.enable_x64(cfg["precision"] == "float64"), catch_signals():
         try:
@@ -92,7 +94,7 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
                 h, f, t, s = partial[:4]
                 groups = partial[4] if len(partial) > 4 else None  # a lab protocol's fabric
                 s["total_wall_time_s"] = time.perf_counter() - t0
-                s["versions"] = versions()
+                s["versions"] = stack
                 err.partial_summary = s
                 if out is not None:
                     write_result(out, history=h, final=f, config_toml=dump_toml(cfg), summary=s, trajectory=t,
@@ -101,7 +103,7 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
                     err.result = str(out)
             raise
     summary["total_wall_time_s"] = time.perf_counter() - t0
-    summary["versions"] = versions()
+    summary["versions"] = stack
     if out is not None:
         write_result(out, history=history, final=final, config_toml=dump_toml(cfg), summary=summary,
                      trajectory=traj, extra=extra)

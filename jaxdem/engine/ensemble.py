@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses as std_dataclasses
 import math
+import signal
 import time as _time
 from dataclasses import dataclass, replace
 
@@ -45,6 +46,7 @@ from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.runner import RunOutput
 from jaxdem.engine.scene import Scene
+from jaxdem.engine.signals import RunInterrupted, interrupt_requested
 from jaxdem.engine.step import make_batched_step
 from jaxdem.space.neighbors import LOSSY_BITS, PairList, describe_error, quiet_scatter_warning, remap_pair_history
 
@@ -288,6 +290,8 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
 
     Raises:
         SimulationError: a runtime guard fired in a member (named), or a list could not grow.
+        RunInterrupted: SIGINT/SIGTERM (:func:`jaxdem.engine.signals.catch_signals`), honoured at the
+            next chunk boundary; an ensemble is not checkpointed.
     """
     devices = list(jax.local_devices() if devices is None else devices)
     record_every = max(1, min(record_every, steps))
@@ -311,6 +315,11 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
     params, state = batch.params, batch.state
     try:
         while True:
+            signum = interrupt_requested()
+            if signum is not None:
+                # an ensemble keeps no checkpoint: it stops at the chunk boundary, nothing written
+                raise RunInterrupted(f"ensemble interrupted by {signal.Signals(signum).name} in {label} "
+                                     f"(not checkpointed: run it again)", signum)
             left = np.where(done, 0, np.minimum(per_chunk, n_total - records))
             active = np.nonzero(left)[0]
             if not active.size:
