@@ -210,6 +210,8 @@ def readme_results() -> str:
              "its summary JSON, printed on stdout (not a committed result)", "—",
              "`jaxdem run configs/quickstart.toml`", "—"]]
     rows += [overview_lab_row(n, summary(n)) for n in LAB]
+    if (RESULTS / "friction_sweep_2d.h5").exists():
+        rows.append(sweep_overview_row("friction_sweep_2d"))
     rows.append(["analytic impacts", "Hertz normal impact, restitution, Mindlin/Coulomb oblique impact against "
                  "their closed forms",
                  f"worst relative error {100 * worst[0.1]:.2f} % at `dt_factor` 0.1, {100 * worst[0.2]:.1f} % at "
@@ -675,6 +677,46 @@ def sweep_points(s: dict, by: str = "friction") -> str:
     return table(head, rows)
 
 
+def sweep_overview_row(name: str) -> list[str]:
+    """The README results row of a friction sweep: the ranges of the seed-mean angles over μ."""
+    s = summary(name)
+    text = []
+    for blocked in (False, True):
+        pts = sorted([p for p in s["by_point"] if bool(p["rotation_blocked"]) == blocked], key=lambda p: p["friction"])
+        if pts:
+            lo, hi = pts[0], pts[-1]
+            text.append(f"{'blocked' if blocked else 'free'}: peak φ {fmt(lo['peak_friction_angle_deg'], 1)}° → "
+                        f"{fmt(hi['peak_friction_angle_deg'], 1)}°, residual {fmt(lo['residual_friction_angle_deg'], 1)}° "
+                        f"→ {fmt(hi['residual_friction_angle_deg'], 1)}° (μ {lo['friction']:g} → {hi['friction']:g})")
+    return ["friction study, 2D", f"paper §3.2, Figs. 6–7: {s['n_members']} members of {s['n_particles']} discs "
+            "(5 μ × rotations free/blocked × 4 seeds), one batched program", "; ".join(text),
+            "peak rises with μ, non-linearly; residual angles come together; blocking rotations raises both",
+            f"`jaxdem run configs/{name.replace('friction_sweep', 'friction_sweep')}.toml`",
+            f"[trends]({RES}/{name}_trends.png)"]
+
+
+def perf_ensemble() -> str:
+    """Per stage of the 2D friction sweep: groups run, steps, and how often the batch rebuilt lists."""
+    s = summary("friction_sweep_2d")
+    rows = []
+    for st in s["stages"]:
+        if not st.get("batch_steps"):
+            continue
+        share_batch = st["refresh_steps"] / st["batch_steps"]
+        share_member = st["member_rebuilds_mean"] / st["member_steps_mean"]
+        rows.append([f"{st['index']} {st['kind']}", str(st["groups"]), f"{st['batch_steps']:,}",
+                     f"{st['member_steps_mean']:,.0f}", f"{st['refresh_steps']:,}", f"{st['member_rebuilds_mean']:,.1f}",
+                     f"{100 * share_batch:.2f} %", f"{100 * share_member:.2f} %", f"{st['wall_time_s']:.0f}",
+                     f"{st['compile_time_s']:.0f}"])
+    return (table(["stage", "runs (groups)", "batch steps", "steps per member (mean)", "steps that rebuilt",
+                   "rebuilds per member (mean)", "rebuild share, batch", "rebuild share, member", "wall (s)",
+                   "compiling (s)"], rows)
+            + f"\n\n{s['n_members']} members of {s['n_particles']} discs, {s['member_steps']:,} member-steps in "
+              f"{s['wall_time_s'] / 60:.1f} min: {sci(s['particle_steps_per_s'])} particle-steps/s of the members' "
+              f"own protocols. Source: `{RES}/friction_sweep_2d.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+              f"{versions_line(s['versions'])}).")
+
+
 def lab_friction_2d() -> str:
     return sweep_table("friction_sweep_2d")
 
@@ -694,7 +736,6 @@ BLOCKS = {
     "lab_half_rate": ("docs/laboratory.md", lab_half_rate),
     "lab_seeds": ("docs/laboratory.md", lab_seeds),
     "lab_probes": ("docs/laboratory.md", lab_probes),
-    "lab_friction_2d": ("docs/laboratory.md", lab_friction_2d),
     "perf_lab": ("docs/performance.md", perf_lab),
     "perf_rebuilds": ("docs/performance.md", perf_rebuilds),
     "perf_throughput": ("docs/performance.md", perf_throughput),

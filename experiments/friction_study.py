@@ -1,7 +1,7 @@
 """The local-friction study (reference paper §3.2, Figs. 6-7) from an ensemble's result file.
 
-    .venv/bin/python -m jaxdem run configs/friction_sweep_2d.toml --out experiments/results/friction_sweep_2d.h5
-    .venv/bin/python experiments/friction_study.py experiments/results/friction_sweep_2d.h5
+    .venv/bin/python -m jaxdem run configs/friction_sweep_2d.toml --out out/friction_sweep_2d.h5
+    .venv/bin/python experiments/friction_study.py out/friction_sweep_2d.h5
 
 Writes beside the result file the figures of :func:`jaxdem.plot.plot_ensemble` (the paper's
 Figs. 6 and 7, as ``jaxdem plot`` does) and ``<name>.md`` (the ``by_point`` table of the summary). Only what the run measured is drawn:

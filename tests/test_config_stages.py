@@ -223,6 +223,8 @@ def test_mutation_values_come_from_the_schema():
             for name, spec in _numeric_keys(STAGE_MODELS[st["kind"]]).items():
                 if not _compatible(st, name):
                     continue
+                if name == "rolling_friction" and not raw.get("contact", {}).get("rolling"):
+                    continue   # a stage's rolling friction needs rolling resistance compiled in
                 for value in _just_inside(spec, raw["dim"]):
                     ok = {**raw, "stages": [dict(s) for s in raw["stages"]]}
                     ok["stages"][k][name] = value

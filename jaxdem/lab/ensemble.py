@@ -61,6 +61,8 @@ class EnsembleProtocol:
         self.cfgs = cfgs
         lims = ke_limit if isinstance(ke_limit, list) else [ke_limit] * len(cfgs)
         self.members = [Protocol(c, s, progress=False, ke_limit=lim) for c, s, lim in zip(cfgs, scenes, lims)]
+        for m in self.members[1:]:   # one compiled evaluation (stress, fabric roses) for all: same features
+            m._evaluate = self.members[0]._evaluate
         self.progress = progress
         self.ke_limit = ke_limit
         self.devices = devices
