@@ -54,6 +54,10 @@ def member_cfg(seed: int, friction: float, blocked: bool = False, n: int = 40) -
 
 MEMBERS = [(1, 0.1), (1, 0.5), (2, 0.5, True)]
 
+#: The tests that share the module's runs go to one xdist worker (``--dist loadgroup``), so the runs
+#: are made once.
+RUNS = pytest.mark.xdist_group("ensemble_runs")
+
 
 def member_scenes(cfgs):
     """The members' samples with neighbor lists of one structure (that of the batch), so that a
@@ -70,11 +74,13 @@ def runs():
     return cfgs, single, ens
 
 
+@RUNS
 def test_groups_follow_the_configs(runs):
     _, _, ens = runs
     assert [s["groups"] for s in ens.stage_stats] == [2, 2, 3, 3]
 
 
+@RUNS
 def test_members_follow_their_own_protocol(runs):
     """Bitwise: the same stage ends, rebuilds, records and final state as the member's single run."""
     _, single, ens = runs
@@ -120,6 +126,7 @@ def test_list_capacity_changes_a_run_by_round_off_only():
     assert np.max(diff[:len(diff) // 2]) < 1e-12, diff
 
 
+@RUNS
 def test_rebuilds_run_when_any_member_needs_one(runs):
     _, single, ens = runs
     shear = ens.stage_stats[3]
@@ -129,6 +136,7 @@ def test_rebuilds_run_when_any_member_needs_one(runs):
     assert shear["refresh_steps"] >= shear["member_rebuilds_mean"]
 
 
+@RUNS
 def test_an_inactive_member_keeps_its_state(runs):
     cfgs, _, ens = runs
     scene = ens.members[0].scene
@@ -240,13 +248,13 @@ def test_bad_ensembles_are_config_errors_naming_the_key(ensemble, key):
     assert err.value.key == key, str(err.value)
 
 
-def test_an_interrupted_ensemble_stops_at_a_chunk_boundary(runs):
+def test_an_interrupted_ensemble_stops_at_a_chunk_boundary():
     """SIGINT/SIGTERM (caught by catch_signals) stop an ensemble before its next chunk: it raises
-    RunInterrupted with the signal's exit code and writes nothing (it keeps no checkpoint)."""
+    RunInterrupted with the signal's exit code and writes nothing (it keeps no checkpoint). (Its own
+    scenes, not the module's runs: under xdist a module fixture runs once per worker that needs it.)"""
     import signal
     from jaxdem.engine.signals import RunInterrupted, clear_interrupt, request_interrupt
-    _, _, ens = runs
-    batch = Batch.of([m.scene for m in ens.members[:2]])
+    batch = Batch.of(member_scenes([member_cfg(*m) for m in MEMBERS[:2]]))
     request_interrupt(signal.SIGTERM)
     try:
         with pytest.raises(RunInterrupted) as err:

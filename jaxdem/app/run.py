@@ -19,7 +19,8 @@ from jaxdem.io.output import json_safe, write_result
 
 
 def source_revision() -> dict:
-    """The git commit of the code that runs and whether its tracked files differ from it
+    """The git commit of the code that runs and whether its tracked files (the results under
+    ``experiments/results`` left out) differ from it
     (``{"commit": None, "dirty": None}`` outside a git checkout)."""
     root = Path(__file__).resolve().parents[2]
 
@@ -28,7 +29,9 @@ def source_revision() -> dict:
                               check=True).stdout.strip()
     try:
         commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        # the result files under experiments/results are outputs: rewriting them (a rerun of the
+        # tables) does not make the code that writes them differ from its commit
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)experiments/results"))
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": commit, "dirty": dirty}
