@@ -166,6 +166,15 @@ def test_laboratory_table_row_matches_the_result_file(name):
                   expected)
 
 
+@pytest.mark.parametrize("name", LAB + [n + "_half_rate" for n in LAB if n.endswith("dense")])
+def test_table_results_record_a_clean_commit(name):
+    """The Table I/II result files were written by committed code: a commit, and no tracked file
+    differing from it."""
+    v = h5_summary(name)["versions"]
+    assert v.get("commit") and len(v["commit"]) == 40, v
+    assert v.get("dirty") is False, f"{name}.h5 was written from a working tree with uncommitted changes"
+
+
 def test_laboratory_has_exactly_the_four_table_rows():
     assert sorted(laboratory_rows()) == sorted(LAB)
 
