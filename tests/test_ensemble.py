@@ -22,7 +22,6 @@ import pytest
 
 from jaxdem.app.scenes import build_lab_scene
 from jaxdem.engine.ensemble import Batch, run_batch, unify_lists
-from jaxdem.engine.runner import run
 from jaxdem.io import validate_config
 from jaxdem.lab.ensemble import EnsembleProtocol
 from jaxdem.lab.protocol import Protocol
@@ -147,8 +146,7 @@ def test_an_inactive_member_keeps_its_state(runs):
     # a member with no records to take: run_batch with steps of 0 records is not allowed, so
     # mask one member through its goal: a goal that holds at once stops it after one record
     from jaxdem.engine.ensemble import stack
-    from jaxdem.lab.goals import GOAL_VOID_RATIO, Goal, stage_done
-    import jax.numpy as jnp
+    from jaxdem.lab.goals import GOAL_VOID_RATIO, stage_done
     m0 = ens.members[0]
     g = m0.context(np.asarray(scene.state.box).T).goal(GOAL_VOID_RATIO, void_ratio=10.0)
     g_never = m0.context(np.asarray(scene.state.box).T).goal(GOAL_VOID_RATIO, void_ratio=-1.0)
