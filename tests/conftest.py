@@ -1,3 +1,24 @@
+import os
+import shutil
+import tempfile
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# One persistent compilation cache per test session, shared by the xdist workers: many tests
+# build scenes whose step programs are the same XLA program (new closures, equal HLO), which
+# jit's in-memory cache cannot see. The controller makes the folder and removes it at the end;
+# the workers inherit its path through the environment.
+_CACHE_ENV = "JAXDEM_TEST_COMPILATION_CACHE"
+_OWNER = _CACHE_ENV not in os.environ
+if _OWNER:
+    os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxdem-test-jit-")
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if _OWNER and not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)

@@ -53,8 +53,9 @@ def member_cfg(seed: int, friction: float, blocked: bool = False, n: int = 40) -
 
 MEMBERS = [(1, 0.1), (1, 0.5), (2, 0.5, True)]
 
-#: The tests that share the module's runs go to one xdist worker (``--dist loadgroup``), so the runs
-#: are made once.
+#: The tests that share the runs go to one xdist worker (``--dist loadgroup``), and the fixture is
+#: session-scoped: a module fixture is torn down whenever the worker's next test is another module's,
+#: and would be made again.
 RUNS = pytest.mark.xdist_group("ensemble_runs")
 
 
@@ -64,7 +65,7 @@ def member_scenes(cfgs):
     return unify_lists([build_lab_scene(c) for c in cfgs])
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def runs():
     cfgs = [member_cfg(*m) for m in MEMBERS]
     scenes = member_scenes(cfgs)
@@ -158,8 +159,13 @@ def test_an_inactive_member_keeps_its_state(runs):
 
 SHARDED = textwrap.dedent("""
     import json, sys
+    import os
     import jax
     jax.config.update("jax_enable_x64", True)
+    if os.environ.get("JAXDEM_TEST_COMPILATION_CACHE"):  # the session's cache (tests/conftest.py)
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAXDEM_TEST_COMPILATION_CACHE"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     import numpy as np
     sys.path.insert(0, {tests!r})
     from test_ensemble import member_cfg, member_scenes, MEMBERS
