@@ -48,6 +48,11 @@ VARIANTS = {
     "3d_rate10_local0.7": ("triaxial_3d_dense", {"run.local_damping": 0.7}),
 }
 
+#: variants that are the Table runs of experiments/reproduce_tables.py (same config, same overrides):
+#: read from there, not run again
+TABLE_RUNS = {"2d_rate20": "biaxial_2d_dense.h5", "2d_rate10": "biaxial_2d_dense_half_rate.h5",
+              "3d_rate10": "triaxial_3d_dense.h5", "3d_rate5": "triaxial_3d_dense_half_rate.h5"}
+
 _CORES: "queue.Queue[int]" = queue.Queue()
 
 
@@ -67,8 +72,8 @@ def run_variant(name: str) -> dict:
         wall = time.time() - t0
     finally:
         _CORES.put(core)
-    if rc != 0:
-        raise SystemExit(f"{name} failed (exit {rc}); see {OUT / (name + '.log')}")
+    if rc != 0:  # the stability guard stopped it: the partial result says where (see summarise)
+        print(f"{name} failed (exit {rc}); see {OUT / (name + '.log')}")
     row = summarise(name)
     row["process_wall_s"] = wall
     return row
@@ -76,20 +81,23 @@ def run_variant(name: str) -> dict:
 
 def summarise(name: str) -> dict | None:
     from jaxdem.io import read_result
-    p = OUT / f"{name}.h5"
+    p = HERE / "results" / TABLE_RUNS[name] if name in TABLE_RUNS else OUT / f"{name}.h5"
     if not p.exists():
         return None
     s = read_result(p)["summary"]
     s = s if isinstance(s, dict) else json.loads(s)
-    shear = [st for st in s["stages"] if st["kind"] == "shear"][0]
     config, sets = VARIANTS[name]
+    if not s.get("complete", True):
+        return {"variant": name, "config": config, "overrides": sets, "dim": s["dim"], "failed": f"in stage {s.get('running_stage')}, {s.get('error', '')}",
+                "file": str(p.relative_to(ROOT))}
+    shear = [st for st in s["stages"] if st["kind"] == "shear"][0]
     return {"variant": name, "config": config, "overrides": sets, "dim": s["dim"],
             "mean_unbalanced_force_index": s["mean_unbalanced_force_index"],
             "max_unbalanced_force_index": s["max_unbalanced_force_index"],
             "peak_friction_angle_deg": s["peak_friction_angle_deg"],
             "residual_friction_angle_deg": s["residual_friction_angle_deg"],
             "initial_void_ratio": s["initial_void_ratio"],
-            "shear_steps": shear["steps"], "shear_wall_s": shear["wall_time_s"],
+            "shear_steps": shear["steps"], "shear_wall_s": shear["wall_time_s"], "file": str(p.relative_to(ROOT)),
             "commit": s["versions"].get("commit"), "dirty": s["versions"].get("dirty")}
 
 
@@ -98,6 +106,9 @@ def table(rows: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ov = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "shipped"
+        if "failed" in r:
+            lines.append(f"| {r['variant']} | {ov} | stopped by the stability guard: {r['failed']} |||||||")
+            continue
         lines.append(f"| {r['variant']} | {ov} | {r['initial_void_ratio']:.3f} "
                      f"| {100 * r['mean_unbalanced_force_index']:.2f} % | {100 * r['max_unbalanced_force_index']:.2f} % "
                      f"| {r['shear_steps']} | {r['shear_wall_s']:.0f} "
@@ -111,7 +122,7 @@ def figure(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, dim in zip(axes, (2, 3)):
-        for r in (r for r in rows if r["dim"] == dim):
+        for r in (r for r in rows if r["dim"] == dim and "failed" not in r):
             kind = "local" if "local" in r["variant"] else "global" if "global" in r["variant"] else "rate"
             ax.scatter(r["shear_steps"], 100 * r["mean_unbalanced_force_index"], marker="o",
                        color={"rate": "C0", "global": "C1", "local": "C2"}[kind])
@@ -137,7 +148,7 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true")
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    names = a.variants or [n for n in VARIANTS if n[:2] in a.only]
+    names = a.variants or [n for n in VARIANTS if n[:2] in a.only and n not in TABLE_RUNS]
     if not a.reuse:
         for c in sorted(os.sched_getaffinity(0))[:a.jobs]:
             _CORES.put(c)

@@ -189,6 +189,7 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@RUNS  # after the runs, on their worker: the scenes it builds are then in the compilation cache
 def test_sharded_over_two_host_devices_equals_one_device():
     """Three members on two forced host devices (padded to four) against all on one device: the
     same per-member program, bitwise; the members stop at their own goals."""

@@ -21,7 +21,12 @@ def _cfg(dim, n=60, stages=()):
     return validate_config(raw)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+#: The 2D tests share the sample (n, seed, solid fraction) and so its compiled programs, found in the
+#: session's compilation cache (tests/conftest.py) when they run one after the other on one worker.
+LAB_2D = pytest.mark.xdist_group("lab_2d")
+
+
+@pytest.mark.parametrize("dim", [pytest.param(2, marks=LAB_2D), 3])
 def test_void_ratio_goal_and_stress_servo_hold(dim):
     target = 200e3
     cfg = _cfg(dim, stages=[
@@ -49,8 +54,9 @@ def test_void_ratio_goal_and_stress_servo_hold(dim):
     assert np.isclose(h["void_ratio"][-1], float(void_ratio_of_box(p.scene.state.box, p.solids)))
 
 
+@LAB_2D
 def test_shear_stage_reaches_axial_strain_and_reports_summary():
-    cfg = _cfg(2, n=80, stages=[
+    cfg = _cfg(2, stages=[
         {"kind": "compaction", "strain_rate": 100.0, "target_void_ratio": 0.45},
         {"kind": "compaction", "strain_rate": 10.0, "target_stress": 300e3, "unbalanced_force_tol": 0.02},
         {"kind": "shear", "axis": 0, "strain_rate": 20.0, "axial_strain": 0.03},

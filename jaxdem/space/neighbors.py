@@ -29,6 +29,7 @@ and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
 from __future__ import annotations
 
 import contextlib
+import functools
 import dataclasses as std_dataclasses
 import math
 import warnings
@@ -155,6 +156,32 @@ class _ValueArray(np.ndarray):
         return hash((self.shape, np.asarray(self).tobytes()))
 
 
+def prune_candidates(displacement, grid_idx, position, box, radius, skin, capacity: int):
+    """The candidate pairs ``grid_idx`` (jax-md's list) within ``radius_i + radius_j + skin``,
+    packed into ``(2, capacity)`` slots (padding ``n``), and their count."""
+    n = position.shape[0]
+    i, j = grid_idx[0], grid_idx[1]
+    valid = i < n
+    ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
+    d = jax.vmap(displacement, (0, 0, None))(position[jc], position[ic], box)
+    reach = radius[ic] + radius[jc] + skin
+    keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
+    slot = jnp.cumsum(keep) - 1
+    # slot `capacity` = dropped; the last slot stays padding even on overflow (see slot_map)
+    slot = jnp.where(keep & (slot < capacity - 1), slot, capacity)
+    idx = jnp.full((2, capacity), n, jnp.int32).at[:, slot].set(grid_idx, mode="drop")
+    count = jnp.sum(keep)
+    return idx, count
+
+
+_prune_jit = jax.jit(prune_candidates, static_argnames=("displacement", "capacity"))
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _max_degree(idx, n: int):
+    return jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])
+
+
 class PairListFns:
     """``allocate``/``update`` of a :class:`PairList`, with jax-md's calling convention.
 
@@ -169,20 +196,8 @@ class PairListFns:
         self.capacity_multiplier = capacity_multiplier
 
     def _prune(self, grid_idx, position, box, capacity: int, radius=None):
-        n = position.shape[0]
-        i, j = grid_idx[0], grid_idx[1]
-        valid = i < n
-        ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
-        d = jax.vmap(self.displacement, (0, 0, None))(position[jc], position[ic], box)
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
-        reach = radius[ic] + radius[jc] + self.skin
-        keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
-        slot = jnp.cumsum(keep) - 1
-        # slot `capacity` = dropped; the last slot stays padding even on overflow (see slot_map)
-        slot = jnp.where(keep & (slot < capacity - 1), slot, capacity)
-        idx = jnp.full((2, capacity), n, jnp.int32).at[:, slot].set(grid_idx, mode="drop")
-        count = jnp.sum(keep)
-        return idx, count
+        return prune_candidates(self.displacement, grid_idx, position, box, radius, self.skin, capacity)
 
     def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
                  min_width: int = 0) -> PairList:
@@ -199,15 +214,17 @@ class PairListFns:
             grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
-        _, count = self._prune(grid.idx, position, count_at, 1)
+        radius = jnp.asarray(self.radius, position.dtype)
+        # host side: each piece one compiled program, not dozens of op-by-op dispatches
+        _, count = _prune_jit(self.displacement, grid.idx, position, count_at, radius, self.skin, 1)
         n = position.shape[0]
         # one slot more than the pairs, always: the last slot stays padding (see slot_map)
         capacity = max(min(max(int(int(count) * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]),
                        int(count) + 1)
-        idx, _ = self._prune(grid.idx, position, count_at, capacity)
-        degree = int(jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])) if n else 0
+        idx, _ = _prune_jit(self.displacement, grid.idx, position, count_at, radius, self.skin, capacity)
+        degree = int(_max_degree(idx, n)) if n else 0
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
-        slots, _ = slot_map(idx, n, width)
+        slots, _ = _slot_map_jit(idx, n, width)
         return PairList(idx, slots, grid, jnp.asarray(False))
 
     def update(self, position, pairs: PairList, box=None, radius=None) -> PairList:
@@ -265,6 +282,9 @@ def slot_map(idx, n: int, width: int):
     slots = jnp.full((n + 1, width), c - 1, jnp.int32).at[sorted_owner, rank].set(code, mode="drop")
     degree = start[1:] - start[:-1]
     return slots[:n], jnp.max(degree, initial=0) > width
+
+
+_slot_map_jit = jax.jit(slot_map, static_argnums=(1, 2))
 
 
 @contextlib.contextmanager
