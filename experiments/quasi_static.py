@@ -34,24 +34,24 @@ OUT = HERE / "results" / "quasi_static"
 
 # name: (config, overrides); the shear is stage 3 in both configs (checked at run time)
 VARIANTS = {
-    "2d_rate20": ("biaxial_2d_dense", {}),
+    "2d_rate20": ("biaxial_2d_dense", {"stages[3].strain_rate": 20.0}),
     "2d_rate10": ("biaxial_2d_dense", {"stages[3].strain_rate": 10.0}),
     "2d_rate5": ("biaxial_2d_dense", {"stages[3].strain_rate": 5.0}),
-    "2d_rate20_global1e5": ("biaxial_2d_dense", {"run.damping": 1.0e5}),
-    "2d_rate20_local0.3": ("biaxial_2d_dense", {"run.local_damping": 0.3}),
-    "2d_rate20_local0.7": ("biaxial_2d_dense", {"run.local_damping": 0.7}),
-    "3d_rate10": ("triaxial_3d_dense", {}),
+    "2d_rate20_global1e5": ("biaxial_2d_dense", {"stages[3].strain_rate": 20.0, "run.damping": 1.0e5}),
+    "2d_rate20_local0.3": ("biaxial_2d_dense", {"stages[3].strain_rate": 20.0, "run.local_damping": 0.3}),
+    "2d_rate20_local0.7": ("biaxial_2d_dense", {"stages[3].strain_rate": 20.0, "run.local_damping": 0.7}),
+    "3d_rate10": ("triaxial_3d_dense", {"stages[3].strain_rate": 10.0}),
     "3d_rate5": ("triaxial_3d_dense", {"stages[3].strain_rate": 5.0}),
     "3d_rate2.5": ("triaxial_3d_dense", {"stages[3].strain_rate": 2.5}),
-    "3d_rate10_global1e5": ("triaxial_3d_dense", {"run.damping": 1.0e5}),
-    "3d_rate10_local0.3": ("triaxial_3d_dense", {"run.local_damping": 0.3}),
-    "3d_rate10_local0.7": ("triaxial_3d_dense", {"run.local_damping": 0.7}),
+    "3d_rate10_global1e5": ("triaxial_3d_dense", {"stages[3].strain_rate": 10.0, "run.damping": 1.0e5}),
+    "3d_rate10_local0.3": ("triaxial_3d_dense", {"stages[3].strain_rate": 10.0, "run.local_damping": 0.3}),
+    "3d_rate10_local0.7": ("triaxial_3d_dense", {"stages[3].strain_rate": 10.0, "run.local_damping": 0.7}),
 }
 
-#: variants that are the Table runs of experiments/reproduce_tables.py (same config, same overrides):
-#: read from there, not run again
-TABLE_RUNS = {"2d_rate20": "biaxial_2d_dense.h5", "2d_rate10": "biaxial_2d_dense_half_rate.h5",
-              "3d_rate10": "triaxial_3d_dense.h5", "3d_rate5": "triaxial_3d_dense_half_rate.h5"}
+#: variants that are Table runs of experiments/reproduce_tables.py (the same config at the same rate):
+#: read from there, not run again. The 2D Table runs at 20 and 10 1/s (before the shipped 2D rate became
+#: 5 1/s) are kept as quasi_static/2d_rate20.h5 and 2d_rate10.h5.
+TABLE_RUNS = {"3d_rate10": "triaxial_3d_dense.h5", "3d_rate5": "triaxial_3d_dense_half_rate.h5"}
 
 _CORES: "queue.Queue[int]" = queue.Queue()
 
