@@ -79,6 +79,12 @@ def run_variant(name: str) -> dict:
     return row
 
 
+def _stage_kind(config: str, index) -> str:
+    import tomllib
+    stages = tomllib.loads((ROOT / "configs" / f"{config}.toml").read_text())["stages"]
+    return stages[index]["kind"] if isinstance(index, int) and index < len(stages) else "?"
+
+
 def summarise(name: str) -> dict | None:
     from jaxdem.io import read_result
     p = HERE / "results" / TABLE_RUNS[name] if name in TABLE_RUNS else OUT / f"{name}.h5"
@@ -88,7 +94,8 @@ def summarise(name: str) -> dict | None:
     s = s if isinstance(s, dict) else json.loads(s)
     config, sets = VARIANTS[name]
     if not s.get("complete", True):
-        return {"variant": name, "config": config, "overrides": sets, "dim": s["dim"], "failed": f"in stage {s.get('running_stage')}, {s.get('error', '')}",
+        return {"variant": name, "config": config, "overrides": sets, "dim": s["dim"], "failed": f"in stage {s.get('running_stage')} ({_stage_kind(config, s.get('running_stage'))}; last good "
+                          f"state {s.get('steps_in_stage')} steps into it), {s.get('error', '')}",
                 "file": str(p.relative_to(ROOT))}
     shear = [st for st in s["stages"] if st["kind"] == "shear"][0]
     return {"variant": name, "config": config, "overrides": sets, "dim": s["dim"],
