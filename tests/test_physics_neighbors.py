@@ -62,12 +62,45 @@ def test_pair_list_runs_over_its_second_ends_in_order(dim, periodic):
         _assert_pairs_sorted_by_j(sc.state.neighbors.idx, n)
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_contacts_match_brute_force_in_sheared_cell(dim):
-    """Random (unrelaxed) centres at solid fraction 0.5: many overlaps, all images."""
+@functools.lru_cache(maxsize=None)
+def sheared_cell_scene(dim: int):
+    """Random (unrelaxed) centres at solid fraction 0.5 in a sheared cell (built once per worker)."""
     rows, x, r = relaxed_packing(N[dim], dim, 0.5, seed=20 + dim, iters=0, box_rows=SHEARED[dim])
     sc = make_scene(dim=dim, position=x, radius=r, species=[0] * len(r), materials=glass(),
                     species_names=["glass"], box_rows=rows)
+    return rows, r, sc
+
+
+#: tests that share sheared_cell_scene(3) run on one worker, so that it is built once
+SHEARED_3D = pytest.mark.xdist_group("sheared_cell_3d")
+
+
+@SHEARED_3D
+def test_allocation_prunes_as_the_traced_update_does():
+    """The allocation's compiled prune and slot map (one program each) give bitwise the lists of the
+    prune that the traced update runs (radii and skin constants there, arguments here), at the
+    allocation's own capacity and at a tighter one."""
+    import jaxdem.space.neighbors as nb
+    _, r, sc = sheared_cell_scene(3)
+    fns, st = sc.neighbor_fns, sc.state
+    grid, cap = st.neighbors.grid, st.neighbors.idx.shape[1]
+    radius = jnp.asarray(fns.radius, st.position.dtype)
+    for capacity in (cap, cap // 2):
+        traced = jax.jit(lambda g, x, b: fns._prune(g, x, b, capacity))(grid.idx, st.position, st.box)
+        compiled = nb._prune_jit(fns.displacement, grid.idx, st.position, st.box, radius, fns.skin, capacity)
+        for a, b in zip(traced, compiled):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    n = len(r)
+    assert int(traced[1]) > cap // 2  # the tighter capacity dropped pairs: both paths drop the same ones
+    width = st.neighbors.slots.shape[1]
+    for a, b in zip(nb.slot_map(st.neighbors.idx, n, width), nb._slot_map_jit(st.neighbors.idx, n, width)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=SHEARED_3D)])
+def test_contacts_match_brute_force_in_sheared_cell(dim):
+    """Random (unrelaxed) centres at solid fraction 0.5: many overlaps, all images."""
+    rows, r, sc = sheared_cell_scene(dim)
     assert sc.setup.use_cell_list
     box = rows.T
     frac = np.asarray(sc.state.position)

@@ -29,8 +29,8 @@ and is remapped by partner id on every rebuild (:func:`remap_pair_history`).
 from __future__ import annotations
 
 import contextlib
-import functools
 import dataclasses as std_dataclasses
+import functools
 import math
 import warnings
 from dataclasses import dataclass
