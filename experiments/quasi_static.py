@@ -156,6 +156,9 @@ def main() -> None:
     a = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     names = a.variants or [n for n in VARIANTS if n[:2] in a.only and n not in TABLE_RUNS]
+    for n in names:  # the overrides address the shear as stages[3]
+        if _stage_kind(VARIANTS[n][0], 3) != "shear":
+            raise SystemExit(f"{n}: stage 3 of configs/{VARIANTS[n][0]}.toml is not the shear stage")
     if not a.reuse:
         for c in sorted(os.sched_getaffinity(0))[:a.jobs]:
             _CORES.put(c)
