@@ -1,7 +1,7 @@
 """jaxdem: a differentiable discrete-element simulator for granular materials, in JAX.
 
 ``import jaxdem`` gives the same operations as the ``jaxdem`` command:
-:func:`load_config`, :func:`run`, :func:`build_scene`.
+:func:`load_config`, :func:`run`, :func:`calibrate`, :func:`evaluate`, :func:`build_scene`.
 """
 __version__ = "0.1.0"
 
@@ -15,6 +15,8 @@ import os as _os
 if "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
-from jaxdem.api import ConfigError, build_scene, load_config, run, validate_config, versions  # noqa: E402
+from jaxdem.api import (ConfigError, build_scene, calibrate, evaluate, load_config, run,  # noqa: E402
+                        validate_config, versions)
 
-__all__ = ["ConfigError", "build_scene", "load_config", "run", "validate_config", "versions", "__version__"]
+__all__ = ["ConfigError", "build_scene", "calibrate", "evaluate", "load_config", "run", "validate_config", "versions",
+           "__version__"]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from jaxdem.io.config import ConfigError, load_config, validate_config
 
-__all__ = ["ConfigError", "build_scene", "load_config", "run", "summary_line", "validate_config", "versions"]
+__all__ = ["ConfigError", "build_scene", "calibrate", "evaluate", "load_config", "run", "summary_line", "validate_config", "versions"]
 
 
 def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, resume=None,
@@ -21,6 +21,24 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
     """Run any experiment from a validated config (or a path); see :func:`jaxdem.app.run.run`."""
     from jaxdem.app.run import run as run_app
     return run_app(cfg, out, overrides, resume=resume, checkpoint=checkpoint)
+
+
+def calibrate(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, verify: bool = True) -> dict:
+    """Calibrate a config's ``[calibration]`` parameters to its ``[target]``
+    (:func:`jaxdem.app.calibrate.calibrate`); returns the summary."""
+    from jaxdem.app.calibrate import calibrate as calibrate_app
+    if not isinstance(cfg, dict):
+        cfg = load_config(cfg, overrides)
+    return calibrate_app(cfg, out, verify=verify)
+
+
+def evaluate(cfg: dict | str | Path, values: dict, out: str | Path | None = None, overrides=()) -> dict:
+    """The calibration objective of a config once at ``values`` (parameter name → value), e.g.
+    ``{"friction": 0.37}``, over its ``calibration.seeds`` (:func:`jaxdem.app.calibrate.evaluate`)."""
+    from jaxdem.app.calibrate import evaluate as evaluate_app, parse_values
+    if not isinstance(cfg, dict):
+        cfg = load_config(cfg, overrides)
+    return evaluate_app(cfg, parse_values(cfg, [f"{k}={v}" for k, v in values.items()]), out)
 
 
 def build_scene(cfg: dict):

@@ -1,4 +1,9 @@
-"""The ``jaxdem`` command: ``run``, ``plot`` and ``config``.
+"""The ``jaxdem`` command: ``run``, ``calibrate``, ``plot`` and ``config``.
+
+``jaxdem calibrate CONFIG [--set KEY=VALUE ...] [--out PATH.h5]`` calibrates the parameters of
+the config's ``[calibration]`` to its ``[target]``; with ``--evaluate NAME=VALUE`` (several
+allowed) it runs the forward objective once at those values instead. Both print the summary
+JSON as the last stdout line.
 
 ``jaxdem config [KEY]`` prints the configuration reference of one key (``run.dt``), one
 table (``run``) or one stage kind (``stages.shear``); without KEY, the list of tables.
@@ -27,6 +32,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", nargs="?", const=True, default=None, metavar="CKPT",
                    help="continue an interrupted run (explicit scene or lab protocol) from a checkpoint (default: "
                         "the one beside --out, <out>.ckpt.h5); the result is bitwise that of an uninterrupted run")
+    cal = sub.add_parser("calibrate", help="calibrate contact parameters to target friction angles")
+    cal.add_argument("config")
+    cal.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config value (dotted key), e.g. target.peak_friction_angle_deg=24")
+    cal.add_argument("--evaluate", action="append", default=None, metavar="NAME=VALUE",
+                     help="run the objective once at these parameter values (e.g. friction=0.37) and print its "
+                          "summary, without calibrating")
+    cal.add_argument("--out", default=None, help="output HDF5 path (default: out/<config name>.h5)")
+    cal.add_argument("--no-verify", action="store_true", help="skip the verification run on fresh seeds")
     pl = sub.add_parser("plot", help="draw the figures of a result file")
     pl.add_argument("result")
     pl.add_argument("--outdir", default=None)
@@ -93,6 +107,8 @@ def main(argv=None) -> int:
                 print(f"figure: {f}", file=sys.stderr)
         print(summary_line(summary))
         return 0
+    if args.command == "calibrate":
+        return _calibrate(args)
     if args.command == "config":
         from jaxdem.io.config import describe
         try:
@@ -108,6 +124,39 @@ def main(argv=None) -> int:
             print(f)
         return 0
     return 2
+
+
+def _calibrate(args) -> int:
+    from pathlib import Path
+    from jaxdem.io.config import ConfigError, load_config
+    try:
+        cfg = load_config(args.config, args.overrides)
+        if cfg.get("calibration") is None:
+            raise ConfigError("calibration", "required by jaxdem calibrate: add a [calibration] table (and [target])")
+        from jaxdem.app.calibrate import parse_values
+        theta = parse_values(cfg, args.evaluate) if args.evaluate is not None else None
+    except ConfigError as err:
+        print(str(err), file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as err:
+        print(f"config error: {args.config}: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
+    from jaxdem.api import summary_line
+    from jaxdem.app import calibrate as app
+    from jaxdem.engine.runner import RunInterrupted, SimulationError, catch_signals
+    try:
+        with catch_signals():
+            summary = app.evaluate(cfg, theta, out) if theta is not None else \
+                app.calibrate(cfg, out, verify=not args.no_verify)
+    except RunInterrupted as err:
+        print(f"{err}; a calibration keeps no checkpoint: nothing was written.", file=sys.stderr)
+        return err.exit_code
+    except SimulationError as err:
+        print(f"simulation failed: {err}", file=sys.stderr)
+        return 1
+    print(summary_line(summary))
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

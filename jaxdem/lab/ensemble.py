@@ -57,16 +57,43 @@ class EnsembleProtocol:
             if ks != kinds[0]:
                 raise ValueError(f"ensemble member {k} has stages {ks}, member 0 {kinds[0]}: members must run "
                                  f"the same stage kinds")
-        self.started = time.perf_counter()
-        self.cfgs = cfgs
         lims = ke_limit if isinstance(ke_limit, list) else [ke_limit] * len(cfgs)
-        self.members = [Protocol(c, s, progress=False, ke_limit=lim) for c, s, lim in zip(cfgs, scenes, lims)]
+        self._take([Protocol(c, s, progress=False, ke_limit=lim) for c, s, lim in zip(cfgs, scenes, lims)],
+                   progress, ke_limit, devices)
+
+    def _take(self, protocols: list[Protocol], progress, ke_limit, devices):
+        self.started = time.perf_counter()
+        self.members = list(protocols)
+        self.cfgs = [m.cfg for m in self.members]
         for m in self.members[1:]:   # one compiled evaluation (stress, fabric roses) for all: same features
             m._evaluate = self.members[0]._evaluate
         self.progress = progress
         self.ke_limit = ke_limit
         self.devices = devices
         self.stage_stats: list[dict] = []
+
+    @classmethod
+    def of(cls, protocols: list[Protocol], progress: bool = True, *, ke_limit=None, devices=None):
+        """An ensemble of protocols that already ran some stages (:meth:`Protocol.fork` of prepared
+        ones): :meth:`run_stages` continues each from its own state."""
+        self = cls.__new__(cls)
+        self._take(protocols, progress, ke_limit, devices)
+        return self
+
+    def run_stages(self, first: int = 0, last: int | None = None):
+        """Run stages ``first`` … ``last - 1`` (default: to the end), with the fabric roses that
+        :meth:`run_all` takes around them."""
+        stages = self.cfgs[0]["stages"]
+        for k in range(first, len(stages) if last is None else last):
+            kind = STAGE_KINDS[stages[k]["kind"]]
+            if kind.rose_before:
+                for m in self.members:
+                    m.rose(kind.rose_before)
+            self.run_stage(k)
+            if kind.rose_after:
+                for m in self.members:
+                    m.rose(kind.rose_after)
+        return self
 
     @property
     def size(self) -> int:
@@ -122,15 +149,7 @@ class EnsembleProtocol:
             "reallocations": out.reallocations})
 
     def run_all(self):
-        for k, st in enumerate(self.cfgs[0]["stages"]):
-            kind = STAGE_KINDS[st["kind"]]
-            if kind.rose_before:
-                for m in self.members:
-                    m.rose(kind.rose_before)
-            self.run_stage(k)
-            if kind.rose_after:
-                for m in self.members:
-                    m.rose(kind.rose_after)
+        self.run_stages()
         if "shear" not in [s["kind"] for s in self.cfgs[0]["stages"]]:
             for m in self.members:
                 m.rose("final")

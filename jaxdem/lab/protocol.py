@@ -94,6 +94,21 @@ class Protocol:
         features, space = self.scene.features, self.scene.space
         self._evaluate = jax.jit(lambda p, st: evaluate(features, space, p, st, virial=True))
 
+    def fork(self, cfg: dict) -> "Protocol":
+        """A protocol that continues from this one's state and bookkeeping under ``cfg`` (the same
+        stages so far; the later ones may differ: a calibration's trial parameters). The scene is
+        shared (JAX arrays are immutable); the bookkeeping is copied, so neither sees the other's
+        later stages."""
+        other = Protocol.__new__(Protocol)
+        other.__dict__.update(self.__dict__)
+        other.cfg = cfg
+        other.started = time.perf_counter()
+        other.rows = list(self.rows)
+        other.stage_box0 = dict(self.stage_box0)
+        other.stage_info = [dict(i) for i in self.stage_info]
+        other.roses = dict(self.roses)
+        return other
+
     @property
     def wall_time_s(self) -> float:
         """Wall time of the protocol so far, over all its sessions (resumes)."""

@@ -884,6 +884,63 @@ class Ensemble(Table):
 MAX_MEMBERS = 4096
 
 
+#: Parameters a calibration may name: traced contact parameters set on the stage that switches
+#: to the shearing values (as the ensemble's keys of the same names).
+CALIBRATION_PARAMETERS = ("friction", "rolling_friction")
+
+
+class Calibration(Table):
+    """Gradient-based calibration (``jaxdem calibrate``): the parameters, the ensemble of packings, the
+    gradient estimator and the optimiser."""
+
+    table: ClassVar[str] = "calibration"
+
+    parameters: Annotated[list, Values(Text(choices=CALIBRATION_PARAMETERS))] = key(
+        "Calibrated parameters, set like the ensemble's keys of the same name on the stages after the last "
+        "compaction (the preparation keeps its own).", required=True)
+    initial: Annotated[list, Values(Real("> 0"))] = key(
+        "Starting values, one per parameter.", required=True)
+    seeds: Annotated[list, Values(Int(">= 0"))] = key(
+        "Seeds of the independently prepared packings the response is averaged over (each prepared once).",
+        [1, 2, 3, 4, 5, 6, 7, 8])
+    estimator: Annotated[str, Text(choices=("crn_differences", "antithetic_smoothing"))] = key(
+        "Gradient estimator: central differences on the same packings (crn_differences, 2 runs per parameter) "
+        "or antithetic Gaussian smoothing (antithetic_smoothing, 2 runs per direction pair).", "crn_differences")
+    step: Annotated[float, Real("> 0")] = key("Finite-difference step h of crn_differences (parameter units).", 0.03)
+    sigma: Annotated[float, Real("> 0")] = key("Smoothing width of antithetic_smoothing (parameter units).", 0.03)
+    pairs: Annotated[int, Int(">= 1")] = key("Antithetic direction pairs per iteration (antithetic_smoothing).", 2)
+    optimizer: Annotated[str, Text(choices=("gauss_newton", "polyak_sgd", "adam"))] = key(
+        "optax optimiser over u = softplus^-1(parameter): gauss_newton (Levenberg-Marquardt step on the "
+        "residuals, from the estimated Jacobian), polyak_sgd (Polyak step size along the gradient) or adam.",
+        "gauss_newton")
+    learning_rate: Annotated[float, Real("> 0")] = key(
+        "Scaling of the Gauss-Newton step (1 = the full step), of the Polyak step (2 = Newton's step on one "
+        "residual) or Adam's learning rate.", 1.0)
+    max_step: Annotated[float, Real("> 0")] = key("Largest change of u = softplus^-1(parameter) per iteration.",
+                                                  1.0)
+    max_iterations: Annotated[int, Int("[1, 1000]")] = key("Iterations at most.", 20)
+    temperature_deg: Annotated[float, Real("> 0")] = key(
+        "Softmax temperature of the peak angle (degrees): the peak is the softmax-weighted mean of the curve.",
+        0.5, unit="deg")
+    tolerance_deg: Annotated[float, Real("> 0")] = key(
+        "A target is met within max(tolerance, se_factor standard errors of the ensemble mean).", 0.3, unit="deg")
+    se_factor: Annotated[float, Real(">= 0")] = key(
+        "Standard errors of the ensemble mean within which a target counts as met: 2 for a measured target, 0 "
+        "for one measured on the same packings (jaxdem calibrate --evaluate), which share their spread.", 2.0)
+
+
+class Target(Table):
+    """What a calibration matches: the ensemble-mean angles of the config's lab test."""
+
+    table: ClassVar[str] = "target"
+
+    peak_friction_angle_deg: Annotated[float, Real("(0, 90)")] = key(
+        "Target peak friction angle (softmax peak of the shear curve).", unit="deg")
+    residual_friction_angle_deg: Annotated[float, Real("(0, 90)")] = key(
+        "Target residual friction angle (mean over the last output.residual_fraction of the axial strain).",
+        unit="deg")
+
+
 # --------------------------------------------------------------------------- stages
 
 #: Densest packings of equal discs (hexagonal, π/√12) and spheres (fcc, π/√18): no
@@ -1086,6 +1143,8 @@ class Config(Table):
     output: Output = key("Output and post-processing options.")
     ensemble: Ensemble = key("Ensemble: members that differ in traced values, run as one batched program "
                              "(lab experiments).")
+    calibration: Calibration = key("Calibration of contact parameters (jaxdem calibrate; lab experiments).")
+    target: Target = key("Targets of a calibration.")
 
     @classmethod
     def prepare(cls, data, ctx):
@@ -1129,6 +1188,39 @@ class Config(Table):
             raise Invalid("run.steps", "required key is missing (give run.duration or run.steps)")
         self._stage_rules()
         self._ensemble_rules()
+        self._calibration_rules()
+
+    def _calibration_rules(self):
+        c = self.calibration
+        if c is None:
+            return
+        if self.experiment not in ("biaxial", "triaxial"):
+            raise Invalid("calibration", f"only lab experiments (biaxial, triaxial) are calibrated; experiment "
+                          f"is '{self.experiment}'")
+        if self.ensemble is not None:
+            raise Invalid("ensemble", "a calibration makes its own ensemble (calibration.seeds and the trial "
+                          "parameters): remove [ensemble]")
+        if len(set(c.parameters)) != len(c.parameters):
+            raise Invalid("calibration.parameters", "names a parameter twice", c.parameters)
+        if len(c.initial) != len(c.parameters):
+            raise Invalid("calibration.initial", f"must give one value per parameter ({len(c.parameters)})",
+                          c.initial)
+        if "shear" not in [st.kind for st in self.stages]:
+            raise Invalid("stages", "a calibration matches a shear's angles: the protocol needs a shear stage")
+        if "friction" in c.parameters and not shearing_friction_stages(self.stages):
+            raise Invalid("calibration.parameters", "friction: no stage after the last compaction sets friction "
+                          "(add friction to the stage that switches to the shearing friction)")
+        if "rolling_friction" in c.parameters and not self.contact.rolling:
+            raise Invalid("calibration.parameters", "rolling_friction needs contact.rolling = true")
+        if self.target is None or not [k for k in ("peak_friction_angle_deg", "residual_friction_angle_deg")
+                                       if getattr(self.target, k) is not None]:
+            raise Invalid("target", "required: give target.peak_friction_angle_deg and/or "
+                          "target.residual_friction_angle_deg")
+        n_targets = sum(getattr(self.target, k) is not None
+                        for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"))
+        if n_targets < len(c.parameters):
+            raise Invalid("target", f"{len(c.parameters)} parameters need at least as many targets "
+                          f"(got {n_targets})")
 
     def _ensemble_rules(self):
         if self.ensemble is None:
@@ -1239,4 +1331,5 @@ TABLES: dict[str, type[Table]] = {
     "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
     "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
     **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output, "ensemble": Ensemble,
+    "calibration": Calibration, "target": Target,
 }

@@ -1,0 +1,196 @@
+"""``jaxdem calibrate``: contact parameters from target friction angles, from a lab config.
+
+A calibration config is a lab config (``experiment = "biaxial"|"triaxial"`` with its stages)
+plus ``[calibration]`` (the parameters, the packings' seeds, the estimator, the optimiser) and
+``[target]`` (the peak and/or residual friction angle). The packings are prepared once
+(:class:`~jaxdem.calibrate.packings.PreparedPackings`); every iteration evaluates the
+estimator's trial points on all of them as one batched ensemble; the loop is
+:func:`~jaxdem.calibrate.loop.calibrate`. At the result a verification run on as many fresh
+seeds (the seeds shifted past the calibration's) says what the parameters give on packings the
+calibration never saw.
+
+The result file: ``/calibration/*`` (one row per iteration: ``theta`` (I, d), ``value`` (I, n),
+``value_se``, ``jacobian`` (I, n, d), ``jacobian_se``, ``loss``, ``forward_equivalents``,
+``wall_time_s``), ``/evaluations/*`` (per evaluation of the ensemble: trial points, wall time,
+the softmax peak's bias), and the summary (``calibrated``, ``iterations``, ``converged``,
+``forward_equivalents``, ``final_peak_friction_angle_deg``,
+``final_residual_friction_angle_deg`` with their standard errors, ``verification``,
+``wall_time_s``).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
+from jaxdem.app.scenes import build_lab_scene
+from jaxdem.calibrate.estimators import estimator
+from jaxdem.calibrate.loop import calibrate as calibrate_loop
+from jaxdem.calibrate.objective import MEASURES
+from jaxdem.calibrate.packings import PreparedPackings
+from jaxdem.io.config import ConfigError, dump_toml
+from jaxdem.io.config.ensemble import members
+from jaxdem.io.config.schema import shearing_stages
+from jaxdem.io.output import write_result
+
+
+def _base(cfg: dict) -> dict:
+    return {k: v for k, v in cfg.items() if k not in ("calibration", "target")}
+
+
+def config_at(cfg: dict):
+    """``cfg_at(seed, values)``: the lab config of one packing at parameter values (set as the
+    ensemble's keys of the same names are)."""
+    base = _base(cfg)
+
+    def cfg_at(seed: int, values: dict) -> dict:
+        ens = {"seed": [int(seed)], **{k: [float(v)] for k, v in values.items()}}
+        return members({**base, "ensemble": ens})[0].cfg
+
+    return cfg_at
+
+
+def scene_of(cfg: dict):
+    scene, _, _ = check_time_step(cfg, build_lab_scene(cfg))
+    return scene, default_ke_limit(cfg, energy_budget(cfg, scene, 0))
+
+
+def packings(cfg: dict, seeds=None, *, progress: bool | None = None) -> PreparedPackings:
+    """The config's packings prepared (``seeds`` default ``calibration.seeds``)."""
+    c = cfg["calibration"]
+    return PreparedPackings(config_at(cfg), scene_of, c["seeds"] if seeds is None else seeds, c["parameters"],
+                            c["initial"], shearing_stages(cfg["stages"])[0], temperature=c["temperature_deg"],
+                            residual_fraction=cfg["output"]["residual_fraction"],
+                            progress=cfg["run"]["progress"] if progress is None else progress)
+
+
+def parse_values(cfg: dict, pairs: list[str]) -> np.ndarray:
+    """``["friction=0.37", ...]`` → the trial point (parameters not named keep ``calibration.initial``).
+
+    Raises:
+        ConfigError: a name that is not a calibrated parameter, or a value that is not a positive number.
+    """
+    c = cfg["calibration"]
+    theta = dict(zip(c["parameters"], map(float, c["initial"])))
+    for p in pairs:
+        name, sep, text = p.partition("=")
+        if not sep or name not in theta:
+            raise ConfigError("--evaluate", f"takes NAME=VALUE with NAME one of calibration.parameters "
+                              f"({', '.join(c['parameters'])})", p)
+        try:
+            v = float(text)
+        except ValueError:
+            raise ConfigError("--evaluate", f"{name}: the value must be a number", text) from None
+        if not np.isfinite(v) or v <= 0:
+            raise ConfigError("--evaluate", f"{name}: must be > 0", v)
+        theta[name] = v
+    return np.array([theta[k] for k in c["parameters"]])
+
+
+def _stats(values: np.ndarray) -> dict:
+    """Ensemble mean and standard error of each measure, from (M, n) per-packing values."""
+    out = {}
+    for j, name in enumerate(MEASURES):
+        x = values[:, j]
+        out[name] = float(np.mean(x))
+        out[f"{name}_se"] = float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else None
+        out[f"{name}_per_packing"] = x.tolist()
+    return out
+
+
+def evaluate(cfg: dict, theta, out: str | Path | None = None) -> dict:
+    """The forward objective once at ``theta``: the ensemble-mean measures and each packing's."""
+    import jax
+    started = time.perf_counter()
+    from jaxdem.app.run import versions
+    stack = versions()
+    with jax.enable_x64(cfg["precision"] == "float64"):
+        model = packings(cfg)
+        values = model.evaluate(np.asarray(theta)[None])[0]
+    c = cfg["calibration"]
+    summary = {"experiment": cfg["experiment"], "dim": cfg["dim"], "calibration": "evaluate",
+               "parameters": dict(zip(c["parameters"], map(float, theta))), "seeds": c["seeds"],
+               **_stats(values), "temperature_deg": c["temperature_deg"],
+               "peak_bias_deg_mean": model.evaluations[-1]["peak_bias_deg_mean"],
+               "stages_reached": model.evaluations[-1]["stages_reached"],
+               "preparation_s": model.preparation_s, "wall_time_s": time.perf_counter() - started,
+               "versions": stack}
+    if out is not None:
+        write_result(out, history={}, final={}, config_toml=dump_toml(cfg), summary=summary,
+                     extra={"evaluation": {"values": values, "theta": np.asarray(theta)}})
+        summary["output"] = str(out)
+    return summary
+
+
+def _progress_line(entry, names, targets, measures_sel) -> str:
+    theta = ", ".join(f"{n} {v:.4f}" for n, v in zip(names, entry.theta))
+    parts = [f"{m.split('_friction')[0]} {entry.value[j]:.2f} ± {entry.value_se[j]:.2f}° (target {targets[m]:.2f})"
+             for j, m in measures_sel]
+    return (f"calibrate: iteration {entry.iteration}: {theta}; " + "; ".join(parts)
+            + f"; {entry.forward_equivalents:.0f} forward runs, {entry.wall_time_s:.0f} s"
+            + ("; converged" if entry.extra.get("converged") else ""))
+
+
+def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) -> dict:
+    """Calibrate the config's parameters to its targets; write the result file; the summary."""
+    import jax
+    from jaxdem.app.run import versions
+    started = time.perf_counter()
+    stack = versions()
+    c, targets_cfg = cfg["calibration"], cfg["target"]
+    targets = {m: targets_cfg[m] for m in MEASURES if targets_cfg.get(m) is not None}
+    tolerances = {m: c["tolerance_deg"] for m in MEASURES}
+    sel = [(MEASURES.index(m), m) for m in MEASURES if m in targets]
+    show = cfg["run"]["progress"]
+    with jax.enable_x64(cfg["precision"] == "float64"):
+        model = packings(cfg)
+        est = estimator(c["estimator"], step=c["step"], sigma=c["sigma"], pairs=c["pairs"], seed=cfg["seed"])
+
+        def on_iterate(entry):
+            if show:
+                print(_progress_line(entry, c["parameters"], targets, sel), file=sys.stderr, flush=True)
+
+        result = calibrate_loop(lambda th: est(model, th), c["parameters"], c["initial"], targets, tolerances,
+                                list(MEASURES), optimizer=c["optimizer"], learning_rate=c["learning_rate"],
+                                max_step=c["max_step"], max_iterations=c["max_iterations"],
+                                se_factor=c["se_factor"], on_iterate=on_iterate)
+        verification = None
+        if verify:
+            fresh = [int(max(c["seeds"])) + 1 + k for k in range(len(c["seeds"]))]
+            check = packings(cfg, fresh)
+            values = check.evaluate(result.theta[None])[0]
+            verification = {"seeds": fresh, **_stats(values), "preparation_s": check.preparation_s,
+                            "wall_time_s": check.evaluations[-1]["wall_time_s"]}
+    final = result.final
+    summary = {
+        "experiment": cfg["experiment"], "dim": cfg["dim"], "calibration": "calibrate",
+        "parameters": c["parameters"], "estimator": c["estimator"], "optimizer": c["optimizer"],
+        "seeds": c["seeds"], "targets": targets,
+        "calibrated": dict(zip(c["parameters"], map(float, result.theta))),
+        "converged": result.converged, "iterations": len(result.iterations),
+        "forward_equivalents": result.forward_equivalents,
+        "final_peak_friction_angle_deg": final.value[0], "final_peak_friction_angle_deg_se": final.value_se[0],
+        "final_residual_friction_angle_deg": final.value[1],
+        "final_residual_friction_angle_deg_se": final.value_se[1],
+        "preparation_s": model.preparation_s, "verification": verification,
+        "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations])),
+        "stages_reached": all(e["stages_reached"] for e in model.evaluations),
+        "wall_time_s": time.perf_counter() - started, "versions": stack,
+    }
+    if out is not None:
+        its = result.iterations
+        log = {"theta": np.array([e.theta for e in its]), "value": np.array([e.value for e in its]),
+               "value_se": np.array([e.value_se for e in its]), "jacobian": np.array([e.jacobian for e in its]),
+               "jacobian_se": np.array([e.jacobian_se for e in its]), "loss": np.array([e.loss for e in its]),
+               "forward_equivalents": np.array([e.forward_equivalents for e in its]),
+               "wall_time_s": np.array([e.wall_time_s for e in its])}
+        evals = {"wall_time_s": np.array([e["wall_time_s"] for e in model.evaluations]),
+                 "members": np.array([e["members"] for e in model.evaluations]),
+                 "peak_bias_deg_mean": np.array([e["peak_bias_deg_mean"] for e in model.evaluations])}
+        write_result(out, history={}, final={}, config_toml=dump_toml(cfg), summary=summary,
+                     extra={"calibration": log, "evaluations": evals})
+        summary["output"] = str(out)
+    return summary

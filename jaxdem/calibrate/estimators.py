@@ -1,0 +1,117 @@
+r"""Estimators of the gradient of an ensemble's expected response, behind one interface.
+
+A *model* maps trial parameters to the responses of M fixed, independently prepared
+packings: ``model.evaluate(thetas)`` with ``thetas`` of shape (K, d) returns an array
+(K, M, n) — every trial point on every packing, n measures (peak and residual angles) — and
+``model.forward_equivalents(K)`` says what that costs in forward runs of the whole ensemble
+(one evaluation of the M packings at one θ). A model whose response is a JAX function may
+also give ``model.jvp(theta, direction)`` → ``(values (M, n), tangents (M, n))``.
+
+What is estimated is d/dθ of E[J(θ)], the mean over preparations, not the derivative of one
+chaotic trajectory (see ``docs/calibration.md``). Every estimator returns an
+:class:`Estimate`: the value J(θ) and the Jacobian dJ/dθ, each with its standard error over
+the M packings.
+
+* :func:`crn_differences` — central differences θ ± h eᵢ on the same packings (common random
+  numbers): 2d evaluations of the ensemble. Their value is the mean of the ± responses, which
+  is J(θ) + O(h²).
+* :func:`antithetic_smoothing` — the gradient of the Gaussian-smoothed response
+  E_ε[J(θ + σε)], from K antithetic pairs θ ± σεₖ shared by the packings: 2K evaluations
+  whatever d (several parameters at the run count of one).
+* :func:`pathwise` — forward-mode derivative of each packing's response (``model.jvp``),
+  with whatever the model does to tame it (truncated propagation,
+  :mod:`jaxdem.calibrate.pathwise`); d JVPs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Estimate:
+    """J(θ) (n,) and dJ/dθ (n, d), each with its standard error over the packings, and the cost."""
+
+    theta: np.ndarray
+    value: np.ndarray
+    value_se: np.ndarray
+    jacobian: np.ndarray
+    jacobian_se: np.ndarray
+    forward_equivalents: float
+    estimator: str
+    extra: dict = field(default_factory=dict)
+
+
+def _mean_se(x, axis=0):
+    x = np.asarray(x, float)
+    m = x.shape[axis]
+    se = np.std(x, axis=axis, ddof=1) / np.sqrt(m) if m > 1 else np.full(np.mean(x, axis=axis).shape, np.nan)
+    return np.mean(x, axis=axis), se
+
+
+def crn_differences(model, theta, step) -> Estimate:
+    """Central differences with step ``step`` (a number or one per parameter) on the model's
+    packings: per packing m, (J_m(θ + h eᵢ) − J_m(θ − h eᵢ)) / 2h; the mean and standard
+    error over the packings."""
+    theta = np.asarray(theta, float)
+    d = theta.size
+    h = np.broadcast_to(np.asarray(step, float), (d,))
+    points = np.concatenate([theta + np.diag(h), theta - np.diag(h)])        # (2d, d)
+    out = np.asarray(model.evaluate(points), float)                           # (2d, M, n)
+    plus, minus = out[:d], out[d:]
+    per_packing = np.moveaxis((plus - minus) / (2 * h[:, None, None]), 0, -1)  # (M, n, d)
+    jac, jac_se = _mean_se(per_packing)
+    value, value_se = _mean_se(out.mean(axis=0))
+    return Estimate(theta, value, value_se, jac, jac_se, model.forward_equivalents(2 * d), "crn_differences",
+                    {"step": h.tolist()})
+
+
+def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generator) -> Estimate:
+    """Gaussian smoothing with antithetic pairs: ε₁ … ε_K ~ N(0, I), per packing
+    (1/K) Σₖ (J_m(θ + σ εₖ) − J_m(θ − σ εₖ)) εₖ / 2σ, the gradient of E_ε J(θ + σ ε) (which
+    differs from J's by O(σ²)); the mean and standard error over the packings (the directions
+    are shared, so the error is the packings' spread at these directions)."""
+    theta = np.asarray(theta, float)
+    d = theta.size
+    s = np.broadcast_to(np.asarray(sigma, float), (d,))
+    eps = rng.standard_normal((pairs, d))
+    points = np.concatenate([theta + s * eps, theta - s * eps])               # (2K, d)
+    out = np.asarray(model.evaluate(points), float)                           # (2K, M, n)
+    diff = (out[:pairs] - out[pairs:]) / 2.0                                  # (K, M, n)
+    per_packing = np.einsum("kmn,kd->mnd", diff, eps / s) / pairs             # (M, n, d)
+    jac, jac_se = _mean_se(per_packing)
+    value, value_se = _mean_se(out.mean(axis=0))
+    return Estimate(theta, value, value_se, jac, jac_se, model.forward_equivalents(2 * pairs),
+                    "antithetic_smoothing", {"sigma": s.tolist(), "directions": eps.tolist()})
+
+
+def pathwise(model, theta) -> Estimate:
+    """Forward-mode derivatives of each packing's response, one JVP per parameter."""
+    theta = np.asarray(theta, float)
+    d = theta.size
+    cols, value = [], None
+    for i in range(d):
+        v, t = model.jvp(theta, np.eye(d)[i])
+        value = np.asarray(v, float) if value is None else value
+        cols.append(np.asarray(t, float))
+    per_packing = np.stack(cols, axis=-1)                                     # (M, n, d)
+    jac, jac_se = _mean_se(per_packing)
+    val, val_se = _mean_se(value)
+    return Estimate(theta, val, val_se, jac, jac_se, model.jvp_equivalents(d), "pathwise")
+
+
+ESTIMATORS = ("crn_differences", "antithetic_smoothing", "pathwise")
+
+
+def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0):
+    """``estimate(model, theta) -> Estimate`` of the estimator ``name`` with its settings (the
+    smoothing's directions drawn from one generator seeded by ``seed``)."""
+    if name == "crn_differences":
+        return lambda model, theta: crn_differences(model, theta, step)
+    if name == "antithetic_smoothing":
+        rng = np.random.default_rng(seed)
+        return lambda model, theta: antithetic_smoothing(model, theta, sigma, pairs, rng)
+    if name == "pathwise":
+        return pathwise
+    raise ValueError(f"unknown estimator {name!r}; one of {', '.join(ESTIMATORS)}")

@@ -1,0 +1,189 @@
+r"""The calibration loop: optax over unconstrained parameters, estimated gradients, a stopping rule.
+
+The parameters θ (friction coefficients: positive) are optimised as u = softplus⁻¹(θ). The
+response J(θ) (the ensemble-mean peak and residual angles) is a JAX function with a custom
+JVP (:func:`estimated_response`): its value and its Jacobian come from an estimator
+(:mod:`jaxdem.calibrate.estimators`), run on the host through ``jax.pure_callback``, so
+``jax.grad`` of any loss built on it is the chain rule applied to the estimated Jacobian and
+optax sees ordinary gradients. The loss is ½ Σₖ ((Jₖ − Tₖ)/sₖ)² over the targets Tₖ, with sₖ
+the target's tolerance.
+
+The default optimiser is a Gauss–Newton (Levenberg–Marquardt) step on the residuals, written as
+an optax transformation (:func:`scale_by_gauss_newton`) and chained with optax's clipping: for
+one target and one parameter it is −(J − T)/J′, Newton's step with the estimated slope, which
+is also the Polyak step scaled by 2 (``optimizer = "polyak_sgd"``, ``optax.scale_by_polyak``);
+with several parameters the Polyak step along the gradient zig-zags where Gauss–Newton does
+not. Adam (``optimizer = "adam"``) is there for losses that are not near zero at the optimum.
+
+Stopping rule (:func:`converged`): every target is met within max(its tolerance, 2 standard
+errors of the ensemble mean) — closer than that the ensemble cannot tell a better θ. A target
+measured on the same packings (``jaxdem calibrate --evaluate``) shares their spread, and the
+factor 2 is then set to 0 (``calibration.se_factor``).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxdem.calibrate.estimators import Estimate
+
+
+def softplus_inverse(theta):
+    theta = np.asarray(theta, float)
+    return np.where(theta > 30.0, theta, np.log(np.expm1(np.maximum(theta, 1e-12))))
+
+
+def converged(value, value_se, target, tolerance, se_factor: float = 2.0) -> bool:
+    """Every target met within max(tolerance, ``se_factor`` × its standard error); NaN never is."""
+    value, se, target, tol = (np.asarray(a, float) for a in (value, value_se, target, tolerance))
+    bound = np.maximum(tol, se_factor * np.nan_to_num(se, nan=0.0))
+    return bool(np.all(np.abs(value - target) <= bound))
+
+
+def estimated_response(estimate_fn, n_measures: int, log: list):
+    """J(θ) as a JAX function whose derivative is ``estimate_fn(theta) -> Estimate``'s Jacobian.
+
+    Each call of the primal (or of its JVP) runs ``estimate_fn`` once on the host and appends
+    the :class:`Estimate` to ``log``."""
+
+    def host(theta):
+        est: Estimate = estimate_fn(np.asarray(theta, float))
+        log.append(est)
+        return np.asarray(est.value, theta.dtype), np.asarray(est.jacobian, theta.dtype)
+
+    def both(theta):
+        shapes = (jax.ShapeDtypeStruct((n_measures,), theta.dtype),
+                  jax.ShapeDtypeStruct((n_measures, theta.shape[0]), theta.dtype))
+        return jax.pure_callback(host, shapes, theta)
+
+    @jax.custom_jvp
+    def response(theta):
+        return both(theta)[0]
+
+    @response.defjvp
+    def _jvp(primals, tangents):
+        (theta,), (dtheta,) = primals, tangents
+        value, jac = both(theta)
+        return value, jac @ dtheta
+
+    return response
+
+
+@dataclass
+class Iterate:
+    """One iteration's log entry."""
+
+    iteration: int
+    theta: list
+    value: list
+    value_se: list
+    jacobian: list
+    jacobian_se: list
+    loss: float
+    forward_equivalents: float
+    wall_time_s: float
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class CalibrationResult:
+    parameters: list
+    theta: np.ndarray
+    converged: bool
+    iterations: list
+    forward_equivalents: float
+    wall_time_s: float
+
+    @property
+    def final(self) -> Iterate:
+        return self.iterations[-1]
+
+
+def scale_by_gauss_newton(damping: float = 1e-3) -> optax.GradientTransformationExtraArgs:
+    """The Levenberg–Marquardt step −(AᵀA + λ diag(AᵀA))⁻¹ Aᵀ r from the residuals ``r`` and their
+    Jacobian ``A`` (extra arguments of ``update``), in place of the gradient Aᵀ r it is given.
+    For one residual and one parameter it is Newton's step −r/A, as the Polyak step scaled by 2."""
+
+    def update(updates, state, params=None, *, residual, jacobian, **extra):
+        a, r = jnp.atleast_2d(jacobian), jnp.atleast_1d(residual)
+        ata = a.T @ a
+        step = -jnp.linalg.solve(ata + damping * jnp.diag(jnp.diag(ata)) + 1e-300, a.T @ r)
+        return step.reshape(jnp.shape(updates)), state
+
+    return optax.GradientTransformationExtraArgs(optax.init_empty_state, update)
+
+
+#: Optimisers of ``calibration.optimizer``.
+OPTIMIZERS = ("gauss_newton", "polyak_sgd", "adam")
+
+
+def make_optimizer(name: str, learning_rate: float, max_step: float):
+    """The optax transformation, its update in u clipped to ``max_step`` per parameter:
+    ``gauss_newton`` (the Levenberg–Marquardt step, scaled by ``learning_rate``), ``polyak_sgd``
+    (the Polyak step size along the gradient, scaled by ``learning_rate``) or ``adam``."""
+    if name == "gauss_newton":
+        base = optax.chain(scale_by_gauss_newton(), optax.scale(learning_rate))
+    elif name == "polyak_sgd":
+        # optax.polyak_sgd(scaling=s) scales the gradient by s before the Polyak step, which then
+        # divides by s² (the norm of the scaled gradient): its step is the Polyak step / s. Composed
+        # here from optax's own parts so that the scaling multiplies it.
+        base = optax.chain(optax.scale_by_polyak(max_learning_rate=1e6, f_min=0.0, eps=1e-12),
+                           optax.scale(-learning_rate))
+    elif name == "adam":
+        base = optax.adam(learning_rate)
+    else:
+        raise ValueError(f"unknown optimizer {name!r}; one of {', '.join(OPTIMIZERS)}")
+    return optax.chain(base, optax.clip(max_step))
+
+
+def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
+              optimizer: str = "gauss_newton", learning_rate: float = 1.0, max_step: float = 1.0,
+              max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+    """Calibrate ``parameters`` (starting at ``initial``) until the response's ``measures``
+    named in ``targets`` meet them (:func:`converged`), or ``max_iterations``.
+
+    ``estimate_fn(theta) -> Estimate`` gives J and dJ/dθ over ``measures`` (in that order).
+    ``on_iterate(Iterate)`` is called after every iteration (progress, logging)."""
+    started = time.perf_counter()
+    names = [m for m in measures if m in targets]
+    sel = np.array([measures.index(m) for m in names])
+    target = jnp.asarray([targets[m] for m in names])
+    scale = jnp.asarray([tolerances[m] for m in names])
+    log: list[Estimate] = []
+    response = estimated_response(estimate_fn, len(measures), log)
+
+    def loss_of_u(u):
+        r = (response(jax.nn.softplus(u))[sel] - target) / scale
+        return 0.5 * jnp.sum(r * r)
+
+    value_and_grad = jax.value_and_grad(loss_of_u)
+    opt = make_optimizer(optimizer, learning_rate, max_step)
+    u = jnp.asarray(softplus_inverse(initial))
+    state = opt.init(u)
+    iterates, cost, done = [], 0.0, False
+    for it in range(max_iterations):
+        loss, g = value_and_grad(u)
+        est = log[-1]
+        cost += est.forward_equivalents
+        done = converged(est.value[sel], est.value_se[sel], np.asarray(target), np.asarray(scale), se_factor)
+        entry = Iterate(it, est.theta.tolist(), est.value.tolist(), est.value_se.tolist(), est.jacobian.tolist(),
+                        est.jacobian_se.tolist(), float(loss), float(cost), time.perf_counter() - started,
+                        dict(est.extra, converged=done))
+        iterates.append(entry)
+        if on_iterate is not None:
+            on_iterate(entry)
+        if done or it == max_iterations - 1:
+            break
+        # the residuals and their Jacobian in u, for the Gauss-Newton step (the others use g = Aᵀ r)
+        residual = (est.value[sel] - np.asarray(target)) / np.asarray(scale)
+        jac_u = est.jacobian[sel] * np.asarray(jax.nn.sigmoid(u))[None, :] / np.asarray(scale)[:, None]
+        updates, state = opt.update(g, state, u, value=loss, residual=jnp.asarray(residual),
+                                    jacobian=jnp.asarray(jac_u))
+        u = optax.apply_updates(u, updates)
+    theta = np.asarray(iterates[-1].theta)
+    return CalibrationResult(list(parameters), theta, done, iterates, cost, time.perf_counter() - started)

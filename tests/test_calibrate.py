@@ -1,0 +1,309 @@
+"""Calibration: each gradient estimator on problems whose derivative is known, the custom-JVP
+plumbing (``jax.grad`` of a loss sees the estimated Jacobian), the stopping rule, the optax loop,
+truncated derivative propagation, a short DEM window against finite differences, and the
+config and command-line errors.
+
+The smooth surrogate has M "packings": J_m(θ) = f(θ) + c_m sin(ω_m θ₀) per measure, a fixed,
+smooth spread per packing (as a packing's response is fixed once it is prepared), so the
+derivative of the ensemble mean is known in closed form.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem.calibrate.estimators import antithetic_smoothing, crn_differences, pathwise
+from jaxdem.calibrate.loop import calibrate, converged, estimated_response, softplus_inverse
+from jaxdem.calibrate.objective import peak_bias, residual, soft_peak
+from jaxdem.calibrate.pathwise import run_blocks, truncate_tangent
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Surrogate:
+    """Two parameters, two measures: J_m = (20 + 15 θ₀ − 8 θ₀² + 3 θ₁ + c_m sin(ω_m θ₀),
+    16 + 4 θ₀ + 10 θ₁ + c_m cos(ω_m θ₁)), for M packings (c_m, ω_m)."""
+
+    def __init__(self, m=8, seed=0):
+        rng = np.random.default_rng(seed)
+        self.c = jnp.asarray(rng.normal(0.0, 0.5, m))
+        self.w = jnp.asarray(rng.uniform(2.0, 6.0, m))
+        self.calls = 0
+
+    def response(self, theta):   # (M, 2)
+        t0, t1 = theta[0], theta[1]
+        peak = 20 + 15 * t0 - 8 * t0**2 + 3 * t1 + self.c * jnp.sin(self.w * t0)
+        res = 16 + 4 * t0 + 10 * t1 + self.c * jnp.cos(self.w * t1)
+        return jnp.stack([peak, res], axis=-1)
+
+    def evaluate(self, thetas):
+        self.calls += 1
+        return np.stack([np.asarray(self.response(jnp.asarray(t))) for t in np.asarray(thetas)])
+
+    def forward_equivalents(self, k):
+        return float(k)
+
+    def jvp(self, theta, direction):
+        return jax.jvp(self.response, (jnp.asarray(theta),), (jnp.asarray(direction),))
+
+    def jvp_equivalents(self, d):
+        return 3.0 * d
+
+    def mean_jacobian(self, theta):
+        return np.asarray(jax.jacfwd(lambda t: jnp.mean(self.response(t), axis=0))(jnp.asarray(theta)))
+
+
+THETA = np.array([0.3, 0.1])
+
+
+def test_crn_differences_are_the_derivative_of_the_ensemble_mean():
+    s = Surrogate()
+    exact = s.mean_jacobian(THETA)
+    for h in (0.02, 0.01):
+        est = crn_differences(s, THETA, h)
+        # central differences: error h²/6 |J'''|; |J'''| <= |c| ω³ here
+        bound = h**2 / 6 * float(np.max(np.abs(s.c) * s.w**3)) + 1e-9
+        np.testing.assert_allclose(est.jacobian, exact, rtol=0, atol=bound)
+        assert est.forward_equivalents == 4 and s.calls == (1 if h == 0.02 else 2)
+        # the packings' spread: in dpeak/dθ₀ and dres/dθ₁, none in the cross terms (the same for all)
+        assert np.all(np.diag(est.jacobian_se) > 0) and est.jacobian_se[0, 1] < 1e-9 and est.jacobian_se[1, 0] < 1e-9
+    mean = np.mean(np.asarray(s.response(jnp.asarray(THETA))), axis=0)
+    np.testing.assert_allclose(crn_differences(s, THETA, 1e-3).value, mean, atol=1e-4)
+
+
+def test_antithetic_smoothing_averages_to_the_smoothed_gradient():
+    s = Surrogate()
+    est = antithetic_smoothing(s, THETA, 0.02, 4000, np.random.default_rng(1))
+    # the smoothed response's gradient differs from the exact one by O(σ²) (σ² |J'''| / 2 here)
+    exact = s.mean_jacobian(THETA)
+    sigma_bias = 0.02**2 / 2 * float(np.max(np.abs(s.c) * s.w**3))
+    # the direction sampling's own error: the estimator's spread over 4000 pairs
+    spread = 4.0 * np.max(np.abs(exact)) / np.sqrt(4000)
+    np.testing.assert_allclose(est.jacobian, exact, rtol=0, atol=sigma_bias + spread)
+    assert est.forward_equivalents == 8000
+    # two parameters from one pair: every column is estimated (not only the direction's projection)
+    one = antithetic_smoothing(s, THETA, 0.02, 1, np.random.default_rng(2))
+    assert one.forward_equivalents == 2 and np.all(one.jacobian != 0)
+
+
+def test_pathwise_is_the_exact_derivative_on_a_smooth_response():
+    s = Surrogate()
+    est = pathwise(s, THETA)
+    np.testing.assert_allclose(est.jacobian, s.mean_jacobian(THETA), rtol=1e-12, atol=1e-12)
+    assert est.forward_equivalents == 6
+
+
+def test_grad_of_a_loss_sees_the_estimated_jacobian():
+    """The custom JVP: jax.grad of ½ Σ (J − T)² equals (J − T)ᵀ dJ/dθ from the estimator, and
+    each differentiation runs the estimator once."""
+    s = Surrogate()
+    log = []
+    response = estimated_response(lambda th: crn_differences(s, th, 0.01), 2, log)
+    target = jnp.asarray([25.0, 20.0])
+    loss = lambda th: 0.5 * jnp.sum((response(th) - target) ** 2)
+    g = jax.grad(loss)(jnp.asarray(THETA))
+    assert len(log) == 1
+    est = log[0]
+    np.testing.assert_allclose(np.asarray(g), (est.value - np.asarray(target)) @ est.jacobian, rtol=1e-12)
+    # the primal alone gives the estimator's value
+    np.testing.assert_allclose(np.asarray(response(jnp.asarray(THETA))), est.value, rtol=1e-12)
+    # jit sees it as a callback (no tracer leaks into the estimator)
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(THETA))), np.asarray(g), rtol=1e-12)
+
+
+def test_stopping_rule():
+    assert converged([24.1], [0.5], [24.0], [0.2])                   # within the tolerance
+    assert converged([24.9], [0.5], [24.0], [0.2])                   # within 2 standard errors
+    assert not converged([24.9], [0.5], [24.0], [0.2], se_factor=0)  # same packings: tolerance only
+    assert not converged([25.2], [0.5], [24.0], [0.2])               # outside both
+    assert not converged([24.0, 30.0], [0.1, 0.1], [24.0, 20.0], [0.2, 0.2])   # every target must be met
+    assert not converged([np.nan], [0.1], [24.0], [0.2])
+    assert converged([24.1], [np.nan], [24.0], [0.2])                # one packing: no SE, the tolerance
+
+
+def _surrogate_calibration(optimizer, rate, its, tol=0.01):
+    s = Surrogate()
+    truth = np.array([0.35, 0.12])
+    target = np.mean(np.asarray(s.response(jnp.asarray(truth))), axis=0)
+    names = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    res = calibrate(lambda th: crn_differences(s, th, 0.01), ["friction", "rolling_friction"], [0.15, 0.05],
+                    dict(zip(names, target)), dict.fromkeys(names, tol), names, optimizer=optimizer,
+                    learning_rate=rate, max_iterations=its, se_factor=0.0)
+    return s, truth, res
+
+
+def test_the_loop_recovers_the_parameters_of_a_target():
+    s, truth, res = _surrogate_calibration("gauss_newton", 1.0, 8)
+    assert res.converged, [e.value for e in res.iterations[-3:]]
+    # J is met within 0.01 degrees; θ then within that over the Jacobian's smallest singular value
+    sv = np.linalg.svd(s.mean_jacobian(res.theta), compute_uv=False).min()
+    np.testing.assert_allclose(res.theta, truth, atol=0.02 / sv)
+    assert res.forward_equivalents == 4 * len(res.iterations)
+    assert all(e.theta[0] > 0 and e.theta[1] > 0 for e in res.iterations)   # softplus keeps them positive
+
+
+def test_polyak_is_newton_on_one_residual():
+    """One parameter, one target: the Polyak step scaled by 2 and the Gauss-Newton step coincide (to
+    the Levenberg-Marquardt damping, 1e-3 of the step)."""
+    s = Surrogate()
+    resp = lambda th: np.mean(np.asarray(s.response(jnp.asarray([th[0], 0.1]))), axis=0)
+    names = ["peak_friction_angle_deg"]
+
+    def est_fn(th):
+        e = crn_differences(s, np.array([th[0], 0.1]), 0.01)
+        return type(e)(np.asarray(th), e.value, e.value_se, e.jacobian[:, :1], e.jacobian_se[:, :1],
+                       e.forward_equivalents, e.estimator)
+
+    runs = [calibrate(est_fn, ["friction"], [0.15], {names[0]: float(resp([0.33])[0])}, {names[0]: 1e-6},
+                      ["peak_friction_angle_deg", "residual_friction_angle_deg"], optimizer=o, learning_rate=lr,
+                      max_iterations=3, se_factor=0.0) for o, lr in (("polyak_sgd", 2.0), ("gauss_newton", 1.0))]
+    np.testing.assert_allclose([e.theta for e in runs[0].iterations], [e.theta for e in runs[1].iterations],
+                               rtol=2e-3)
+    assert abs(runs[1].iterations[-1].theta[0] - 0.33) < 1e-3
+
+
+def test_adam_descends_the_same_loss():
+    """Adam at a constant rate does not settle within 0.01 degrees; it brings the loss down."""
+    _, truth, res = _surrogate_calibration("adam", 0.05, 100)
+    losses = [e.loss for e in res.iterations]
+    assert min(losses[-10:]) < 1e-3 * losses[0]
+    np.testing.assert_allclose(res.iterations[int(np.argmin(losses))].theta, truth, atol=0.05)
+
+
+def test_softplus_inverse():
+    th = np.array([1e-3, 0.3, 5.0, 40.0])
+    np.testing.assert_allclose(np.asarray(jax.nn.softplus(jnp.asarray(softplus_inverse(th)))), th, rtol=1e-12)
+
+
+def test_soft_peak_and_residual():
+    eps = np.linspace(0, 0.05, 51)
+    phi = 25 * np.exp(-((eps - 0.015) / 0.01) ** 2) + 10
+    hard = phi.max()
+    for t in (0.1, 0.5, 2.0):
+        b = float(peak_bias(phi, t))
+        assert -t * np.log(len(phi)) <= b <= 0   # the bound of the module's docstring
+    assert abs(float(soft_peak(phi, 1e-3)) - hard) < 1e-9
+    # smooth in a parameter where the max jumps between records: the derivative exists and is finite
+    d = jax.grad(lambda a: soft_peak(a * jnp.asarray(phi), 0.5))(1.0)
+    assert np.isfinite(float(d)) and abs(float(d) - hard) < 1.0
+    np.testing.assert_allclose(float(residual(eps, phi, 0.2)), phi[eps >= eps.max() * 0.8].mean())
+
+
+def test_truncated_propagation_on_a_linear_recurrence():
+    """x ← a x + θ, block steps per block: the tangent obeys t ← a t + 1 within a block and
+    t ← α t at each block's end; α = 1 is the exact derivative."""
+    a, block, n_blocks = 0.9, 5, 6
+
+    def final(theta, alpha):
+        step = lambda p, x: a * x + p
+        st, rec = run_blocks(step, theta, jnp.asarray(0.0), n_blocks, block, alpha, lambda p, x: x)
+        return st
+
+    def expected(alpha):
+        t = 0.0
+        for _ in range(n_blocks):
+            for _ in range(block):
+                t = a * t + 1.0
+            t *= alpha
+        return t
+
+    for alpha in (1.0, 0.8, 0.0):
+        _, t = jax.jvp(lambda th: final(th, alpha), (jnp.asarray(1.0),), (jnp.asarray(1.0),))
+        np.testing.assert_allclose(float(t), expected(alpha), rtol=1e-12)
+    exact = jax.grad(lambda th: final(th, 1.0))(1.0)
+    np.testing.assert_allclose(float(exact), expected(1.0), rtol=1e-12)
+    # the primal is untouched
+    assert float(final(1.0, 0.5)) == float(final(1.0, 1.0))
+    # integer leaves pass through
+    x, t = jax.jvp(lambda v: truncate_tangent({"x": v, "n": jnp.asarray(3)}, 0.5)["x"], (2.0,), (1.0,))
+    assert float(t) == 0.5
+
+
+def test_pathwise_derivative_of_a_short_dem_window_matches_finite_differences():
+    """A frictional periodic packing shaken from random velocities for 200 steps (not yet
+    chaotic): the forward-mode derivative of its final kinetic energy in μ, with α = 1, equals the
+    central difference to 1e-5 relative; with α = 0.5 it differs and is finite. (The step h = 1e-6:
+    at h = 1e-4 some stick-slip switch or contact falls inside ±h and the difference is off by 3 %;
+    measured at h = 1e-5, 1e-6, 1e-7: within 1e-7 of the pathwise value.)"""
+    from test_physics_common import glass, relaxed_packing
+    from jaxdem.engine import make_scene
+    rows, x, r = relaxed_packing(30, 2, 0.80, seed=5, iters=200)
+    rng = np.random.default_rng(3)
+    sc = make_scene(dim=2, position=x, radius=r, species=[0] * len(r),
+                    materials=glass(friction=0.3, restitution=0.8, young_modulus=1e8),
+                    species_names=["glass"], box_rows=rows, velocity=rng.normal(0, 0.05, x.shape), dt_factor=0.2)
+    step = sc.step_fn()
+
+    def energy(mu, alpha):
+        pairs = sc.params.pairs.set(friction=jnp.full_like(sc.params.pairs.friction, mu))
+        st, _ = run_blocks(step, sc.params.set(pairs=pairs), sc.state, 4, 50, alpha, lambda p, s: 0.0)
+        return 0.5 * jnp.sum(st.velocity**2)
+
+    e = jax.jit(energy)
+    _, d1 = jax.jit(lambda m: jax.jvp(lambda v: energy(v, 1.0), (m,), (1.0,)))(0.3)
+    h = 1e-6
+    fd = (e(0.3 + h, 1.0) - e(0.3 - h, 1.0)) / (2 * h)
+    assert abs(float(fd)) > 1e-3 * float(e(0.3, 1.0)), "friction does not act: the check is void"
+    np.testing.assert_allclose(float(d1), float(fd), rtol=1e-5)
+    _, dh = jax.jit(lambda m: jax.jvp(lambda v: energy(v, 0.5), (m,), (1.0,)))(0.3)
+    assert np.isfinite(float(dh)) and float(dh) != float(d1)
+
+
+# ----------------------------------------------------------------------------- config and command line
+def _cal(*sets):
+    from jaxdem.io.config import load_config
+    return load_config(ROOT / "configs" / "calibrate_friction_2d.toml", list(sets))
+
+
+def test_shipped_calibration_configs_validate():
+    for name in ("calibrate_friction_2d", "calibrate_friction_3d", "calibrate_friction_rolling_2d"):
+        from jaxdem.io.config import load_config
+        cfg = load_config(ROOT / "configs" / f"{name}.toml")
+        assert len(cfg["calibration"]["initial"]) == len(cfg["calibration"]["parameters"])
+
+
+@pytest.mark.parametrize("sets, key", [
+    (["calibration.initial=[0.1, 0.2]"], "calibration.initial"),
+    (["calibration.parameters=[\"rolling_friction\"]"], "calibration.parameters"),     # contact.rolling = false
+    (["calibration.parameters=[\"damping\"]"], "calibration.parameters[0]"),
+    (["calibration.initial=[-0.1]"], "calibration.initial[0]"),
+    (["calibration.estimator=\"newton\""], "calibration.estimator"),
+    (["ensemble.seed=[1]"], "ensemble"),
+])
+def test_bad_calibrations_name_the_key(sets, key):
+    from jaxdem.io.config import ConfigError
+    with pytest.raises(ConfigError) as err:
+        _cal(*sets)
+    assert err.value.key == key, str(err.value)
+
+
+def test_a_calibration_needs_a_target():
+    from jaxdem.io.config import ConfigError, load_config
+    text = (ROOT / "configs" / "calibrate_friction_2d.toml").read_text()
+    text = text[:text.index("[target]")]
+    from jaxdem.io.config import validate_config
+    import tomllib
+    with pytest.raises(ConfigError) as err:
+        validate_config(tomllib.loads(text))
+    assert err.value.key == "target"
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--evaluate", "mu=0.3"], "--evaluate"),
+    (["--evaluate", "friction=abc"], "--evaluate"),
+    (["--evaluate", "friction=-0.3"], "must be > 0"),
+    (["--set", "calibration.seeds=[]"], "calibration.seeds"),
+])
+def test_calibrate_command_rejects_bad_input_before_any_step(tmp_path, args, needle):
+    out = tmp_path / "cal.h5"
+    res = subprocess.run([sys.executable, "-m", "jaxdem", "calibrate", str(ROOT / "configs" / "calibrate_friction_2d.toml"),
+                          *args, "--out", str(out)], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert needle in res.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())
