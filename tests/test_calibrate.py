@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from jaxdem.calibrate.estimators import antithetic_smoothing, crn_differences, pathwise
-from jaxdem.calibrate.loop import calibrate, converged, estimated_response, softplus_inverse
+from jaxdem.calibrate.loop import calibrate, converged, estimated_response, secant, softplus_inverse
 from jaxdem.calibrate.objective import peak_bias, residual, soft_peak
 from jaxdem.calibrate.pathwise import run_blocks, truncate_tangent
 
@@ -176,6 +176,22 @@ def test_adam_descends_the_same_loss():
     np.testing.assert_allclose(res.iterations[int(np.argmin(losses))].theta, truth, atol=0.05)
 
 
+def test_secant_baseline_recovers_one_parameter():
+    s = Surrogate()
+    names = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    mean = lambda th: np.mean(np.asarray(s.response(jnp.asarray([th[0], 0.1]))), axis=0)
+    target = float(mean([0.33])[0])
+    res = secant(lambda th: (mean(th), np.full(2, 0.05)), ["friction"], [0.15], {names[0]: target},
+                 {names[0]: 1e-3}, names, second=0.25, se_factor=0.0)
+    assert res.converged and abs(res.theta[0] - 0.33) < 1e-3
+    assert res.forward_equivalents == len(res.iterations) <= 6
+    # the SE rule: within 2 SE = 0.1 degrees it stops earlier
+    early = secant(lambda th: (mean(th), np.full(2, 0.05)), ["friction"], [0.15], {names[0]: target},
+                   {names[0]: 1e-3}, names, second=0.25)
+    assert len(early.iterations) <= len(res.iterations)
+    assert abs(mean(early.theta)[0] - target) <= 0.1
+
+
 def test_softplus_inverse():
     th = np.array([1e-3, 0.3, 5.0, 40.0])
     np.testing.assert_allclose(np.asarray(jax.nn.softplus(jnp.asarray(softplus_inverse(th)))), th, rtol=1e-12)
@@ -275,6 +291,7 @@ def test_shipped_calibration_configs_validate():
     (["calibration.initial=[-0.1]"], "calibration.initial[0]"),
     (["calibration.estimator=\"newton\""], "calibration.estimator"),
     (["ensemble.seed=[1]"], "ensemble"),
+    (["calibration.optimizer=\"secant\"", "target.residual_friction_angle_deg=18.0"], "calibration.optimizer"),
 ])
 def test_bad_calibrations_name_the_key(sets, key):
     from jaxdem.io.config import ConfigError

@@ -28,7 +28,7 @@ import numpy as np
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene
 from jaxdem.calibrate.estimators import estimator
-from jaxdem.calibrate.loop import calibrate as calibrate_loop
+from jaxdem.calibrate.loop import calibrate as calibrate_loop, secant
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
 from jaxdem.io.config import ConfigError, dump_toml
@@ -147,16 +147,26 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
     show = cfg["run"]["progress"]
     with jax.enable_x64(cfg["precision"] == "float64"):
         model = packings(cfg)
-        est = estimator(c["estimator"], step=c["step"], sigma=c["sigma"], pairs=c["pairs"], seed=cfg["seed"])
+        est = estimator(c["estimator"], step=c["step"], sigma=c["sigma"], pairs=c["pairs"], seed=cfg["seed"],
+                        alpha=c["alpha"])
 
         def on_iterate(entry):
             if show:
                 print(_progress_line(entry, c["parameters"], targets, sel), file=sys.stderr, flush=True)
 
-        result = calibrate_loop(lambda th: est(model, th), c["parameters"], c["initial"], targets, tolerances,
-                                list(MEASURES), optimizer=c["optimizer"], learning_rate=c["learning_rate"],
-                                max_step=c["max_step"], max_iterations=c["max_iterations"],
-                                se_factor=c["se_factor"], on_iterate=on_iterate)
+        if c["optimizer"] == "secant":
+            def mean_of(theta):
+                v = model.evaluate(np.asarray(theta)[None])[0]
+                return v.mean(axis=0), v.std(axis=0, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.full(v.shape[1], np.nan)
+
+            result = secant(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),
+                            second=c["initial"][0] + c["secant_step"], max_iterations=c["max_iterations"],
+                            se_factor=c["se_factor"], on_iterate=on_iterate)
+        else:
+            result = calibrate_loop(lambda th: est(model, th), c["parameters"], c["initial"], targets, tolerances,
+                                    list(MEASURES), optimizer=c["optimizer"], learning_rate=c["learning_rate"],
+                                    max_step=c["max_step"], max_iterations=c["max_iterations"],
+                                    se_factor=c["se_factor"], on_iterate=on_iterate)
         verification = None
         if verify:
             fresh = [int(max(c["seeds"])) + 1 + k for k in range(len(c["seeds"]))]
@@ -167,7 +177,8 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
     final = result.final
     summary = {
         "experiment": cfg["experiment"], "dim": cfg["dim"], "calibration": "calibrate",
-        "parameters": c["parameters"], "estimator": c["estimator"], "optimizer": c["optimizer"],
+        "parameters": c["parameters"], "estimator": None if c["optimizer"] == "secant" else c["estimator"],
+        "optimizer": c["optimizer"],
         "seeds": c["seeds"], "targets": targets,
         "calibrated": dict(zip(c["parameters"], map(float, result.theta))),
         "converged": result.converged, "iterations": len(result.iterations),
@@ -176,8 +187,9 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         "final_residual_friction_angle_deg": final.value[1],
         "final_residual_friction_angle_deg_se": final.value_se[1],
         "preparation_s": model.preparation_s, "verification": verification,
-        "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations])),
-        "stages_reached": all(e["stages_reached"] for e in model.evaluations),
+        "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations
+                                             if "peak_bias_deg_mean" in e] or [np.nan])),
+        "stages_reached": all(e.get("stages_reached", True) for e in model.evaluations),
         "wall_time_s": time.perf_counter() - started, "versions": stack,
     }
     if out is not None:
@@ -187,9 +199,9 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
                "jacobian_se": np.array([e.jacobian_se for e in its]), "loss": np.array([e.loss for e in its]),
                "forward_equivalents": np.array([e.forward_equivalents for e in its]),
                "wall_time_s": np.array([e.wall_time_s for e in its])}
-        evals = {"wall_time_s": np.array([e["wall_time_s"] for e in model.evaluations]),
+        evals = {"wall_time_s": np.array([e.get("wall_time_s", np.nan) for e in model.evaluations]),
                  "members": np.array([e["members"] for e in model.evaluations]),
-                 "peak_bias_deg_mean": np.array([e["peak_bias_deg_mean"] for e in model.evaluations])}
+                 "peak_bias_deg_mean": np.array([e.get("peak_bias_deg_mean", np.nan) for e in model.evaluations])}
         write_result(out, history={}, final={}, config_toml=dump_toml(cfg), summary=summary,
                      extra={"calibration": log, "evaluations": evals})
         summary["output"] = str(out)

@@ -86,25 +86,26 @@ def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generat
                     "antithetic_smoothing", {"sigma": s.tolist(), "directions": eps.tolist()})
 
 
-def pathwise(model, theta) -> Estimate:
-    """Forward-mode derivatives of each packing's response, one JVP per parameter."""
+def pathwise(model, theta, **options) -> Estimate:
+    """Forward-mode derivatives of each packing's response, one JVP per parameter (``options``,
+    e.g. the truncation ``alpha``, go to ``model.jvp``)."""
     theta = np.asarray(theta, float)
     d = theta.size
     cols, value = [], None
     for i in range(d):
-        v, t = model.jvp(theta, np.eye(d)[i])
+        v, t = model.jvp(theta, np.eye(d)[i], **options)
         value = np.asarray(v, float) if value is None else value
         cols.append(np.asarray(t, float))
     per_packing = np.stack(cols, axis=-1)                                     # (M, n, d)
     jac, jac_se = _mean_se(per_packing)
     val, val_se = _mean_se(value)
-    return Estimate(theta, val, val_se, jac, jac_se, model.jvp_equivalents(d), "pathwise")
+    return Estimate(theta, val, val_se, jac, jac_se, model.jvp_equivalents(d), "pathwise", dict(options))
 
 
 ESTIMATORS = ("crn_differences", "antithetic_smoothing", "pathwise")
 
 
-def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0):
+def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0, alpha: float = 0.8):
     """``estimate(model, theta) -> Estimate`` of the estimator ``name`` with its settings (the
     smoothing's directions drawn from one generator seeded by ``seed``)."""
     if name == "crn_differences":
@@ -113,5 +114,5 @@ def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0
         rng = np.random.default_rng(seed)
         return lambda model, theta: antithetic_smoothing(model, theta, sigma, pairs, rng)
     if name == "pathwise":
-        return pathwise
+        return lambda model, theta: pathwise(model, theta, alpha=alpha)
     raise ValueError(f"unknown estimator {name!r}; one of {', '.join(ESTIMATORS)}")

@@ -187,3 +187,41 @@ def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolera
         u = optax.apply_updates(u, updates)
     theta = np.asarray(iterates[-1].theta)
     return CalibrationResult(list(parameters), theta, done, iterates, cost, time.perf_counter() - started)
+
+
+def secant(evaluate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
+           second: float, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+    """The derivative-free baseline: the secant method on the ensemble-mean response, one
+    parameter and one target. ``evaluate_fn(theta) -> (value (n,), value_se (n,))`` is one
+    forward run of the ensemble; the first two points are ``initial`` and ``second``; the same
+    stopping rule as :func:`calibrate`. Every point costs one forward run."""
+    started = time.perf_counter()
+    names = [m for m in measures if m in targets]
+    if len(parameters) != 1 or len(names) != 1:
+        raise ValueError("the secant baseline calibrates one parameter against one target")
+    j, target, tol = measures.index(names[0]), targets[names[0]], tolerances[names[0]]
+    xs, rs, iterates, done = [], [], [], False
+    x = float(np.asarray(initial, float).ravel()[0])
+    for it in range(max_iterations):
+        value, se = (np.asarray(a, float) for a in evaluate_fn(np.array([x])))
+        xs.append(x)
+        rs.append(value[j] - target)
+        done = converged(value[j], se[j], target, tol, se_factor)
+        slope = (rs[-1] - rs[-2]) / (xs[-1] - xs[-2]) if len(xs) > 1 else float("nan")
+        entry = Iterate(it, [x], value.tolist(), se.tolist(), [[slope]] * len(value), [[float("nan")]] * len(value),
+                        float(0.5 * (rs[-1] / tol) ** 2), float(it + 1), time.perf_counter() - started,
+                        {"converged": done})
+        iterates.append(entry)
+        if on_iterate is not None:
+            on_iterate(entry)
+        if done or it == max_iterations - 1:
+            break
+        if len(xs) == 1:
+            x = float(second)
+        else:
+            if slope == 0 or not np.isfinite(slope):
+                break
+            x = max(x - rs[-1] / slope, 1e-6)   # the parameters are positive
+    return CalibrationResult(list(parameters), np.array([xs[-1]]), done, iterates, float(len(iterates)),
+                             time.perf_counter() - started)
+

@@ -12,11 +12,14 @@ packings (common random numbers) and each member follows its protocol exactly as
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from jaxdem.calibrate.objective import MEASURES, measures, peak_bias
+from jaxdem.calibrate.pathwise import run_blocks
 from jaxdem.lab.ensemble import EnsembleProtocol
+from jaxdem.lab.protocol import with_friction, with_rolling_friction
 
 
 class PreparedPackings:
@@ -102,3 +105,81 @@ class PreparedPackings:
                                  "members": len(done), "peak_bias_deg_mean": float(bias.mean()),
                                  "peak_bias_deg_min": float(bias.min()), "stages_reached": bool(reached)})
         return out
+
+    # ----------------------------------------------------------------- pathwise (forward mode)
+    def jvp_equivalents(self, d: int) -> float:
+        """Cost of d truncated JVPs of the shear, in forward runs of the ensemble (measured:
+        about 3 per JVP, the tangent carried beside the state through the jax.numpy pair pass)."""
+        return 3.0 * d
+
+    def jvp(self, theta, direction, *, alpha: float = 0.8):
+        """Each packing's measures at ``theta`` and their truncated forward-mode derivative along
+        ``direction``: arrays (M, n) and (M, n).
+
+        The stages before the shear (the equilibration at θ) run batched and are not
+        differentiated: with the state's tangent scaled by ``alpha`` at every record of the shear
+        (every ``record_every`` steps), what happened more than a few hundred steps before the
+        peak weighs α^(steps/record_every), far below the round-off of the rest. The shear runs
+        batched once (its records give each packing's step count), then from the same start as
+        one ``lax.scan`` per packing (:func:`~jaxdem.calibrate.pathwise.run_blocks`) under
+        ``jax.jvp``, θ traced in the friction table; the scan's primal is the batched shear's
+        measures to round-off (the sums of one member alone are ordered as in the batch)."""
+        import jax
+        import jax.numpy as jnp
+
+        from jaxdem.engine.ensemble import Batch
+        from jaxdem.engine.forces import evaluate
+        from jaxdem.engine.step import cell_stress
+        from jaxdem.measure.conventions import mobilised_friction_angle_deg
+
+        started = time.perf_counter()
+        theta = np.asarray(theta, float)
+        protos = self.members(theta[None])
+        stages = protos[0].cfg["stages"]
+        shear = next(k for k in range(self.split, len(stages)) if stages[k]["kind"] == "shear")
+        ens = EnsembleProtocol.of(protos, progress=self.progress, ke_limit=[p.ke_limit for p in protos],
+                                  devices=self.devices)
+        ens.run_stages(self.split, shear)
+        starts = [m.fork(m.cfg) for m in ens.members]
+        ens.run_stages(shear, shear + 1)            # the numeric shear: each packing's records
+        st = stages[shear]
+        every, axis = st["record_every"], st["axis"]
+        for p in starts:
+            p.begin_stage(shear, st)
+        batch = Batch.of([p.scene for p in starts])
+        scene0 = batch.scene
+        step, features, space = scene0.step_fn(), scene0.features, scene0.space
+        names = list(self.parameters)
+
+        def record(params, state):
+            c = evaluate(features, space, params, state, virial=True)
+            return cell_stress(features, params, state, c), state.box.T
+
+        def response(th, params, state, box0, n_records):
+            sc = replace(scene0, params=params)
+            for i, name in enumerate(names):
+                sc = with_friction(sc, th[i]) if name == "friction" else with_rolling_friction(sc, th[i])
+            _, (stress, boxes) = run_blocks(step, sc.params, state, n_records, every, alpha, record)
+            f = jnp.einsum("rji,jk->rik", boxes, jnp.linalg.inv(box0.T))
+            strain = -(0.5 * (f + jnp.swapaxes(f, 1, 2)) - jnp.eye(f.shape[-1]))[:, axis, axis]
+            ms = measures(strain, mobilised_friction_angle_deg(stress), temperature=self.temperature,
+                          residual_fraction=self.residual_fraction)
+            return jnp.stack([ms[name] for name in MEASURES])
+
+        tangent_of = jax.jit(lambda th, d, params, state, box0, n: jax.jvp(
+            lambda t: response(t, params, state, box0, n), (th,), (d,)), static_argnums=5)
+        values, tangents, primal_gap = [], [], []
+        for k, (start, done) in enumerate(zip(starts, ens.members)):
+            n_records = done.stage_info[-1]["steps"] // every
+            member = batch.member(k)
+            v, t = tangent_of(jnp.asarray(theta), jnp.asarray(direction, float), member.params, member.state,
+                              jnp.asarray(start.stage_box0[shear]), n_records)
+            strain, phi = self.shear_curve(done)
+            ms = measures(strain, phi, temperature=self.temperature, residual_fraction=self.residual_fraction)
+            primal_gap.append(float(np.max(np.abs(np.asarray(v) - np.array([float(ms[m]) for m in MEASURES])))))
+            values.append(np.asarray(v))
+            tangents.append(np.asarray(t))
+        self.evaluations.append({"thetas": [theta.tolist()], "pathwise": True, "alpha": alpha,
+                                 "primal_gap_deg_max": max(primal_gap), "members": len(starts),
+                                 "wall_time_s": time.perf_counter() - started})
+        return np.stack(values), np.stack(tangents)

@@ -903,16 +903,23 @@ class Calibration(Table):
     seeds: Annotated[list, Values(Int(">= 0"))] = key(
         "Seeds of the independently prepared packings the response is averaged over (each prepared once).",
         [1, 2, 3, 4, 5, 6, 7, 8])
-    estimator: Annotated[str, Text(choices=("crn_differences", "antithetic_smoothing"))] = key(
-        "Gradient estimator: central differences on the same packings (crn_differences, 2 runs per parameter) "
-        "or antithetic Gaussian smoothing (antithetic_smoothing, 2 runs per direction pair).", "crn_differences")
+    estimator: Annotated[str, Text(choices=("crn_differences", "antithetic_smoothing", "pathwise"))] = key(
+        "Gradient estimator: central differences on the same packings (crn_differences, 2 runs per parameter), "
+        "antithetic Gaussian smoothing (antithetic_smoothing, 2 runs per direction pair) or the truncated "
+        "forward-mode derivative of the shear (pathwise, about 3 runs per parameter).", "crn_differences")
+    alpha: Annotated[float, Real("[0, 1]")] = key(
+        "pathwise: the state's tangent is scaled by alpha at every record of the shear (1 = the exact, "
+        "chaotic derivative).", 0.8)
     step: Annotated[float, Real("> 0")] = key("Finite-difference step h of crn_differences (parameter units).", 0.03)
     sigma: Annotated[float, Real("> 0")] = key("Smoothing width of antithetic_smoothing (parameter units).", 0.03)
     pairs: Annotated[int, Int(">= 1")] = key("Antithetic direction pairs per iteration (antithetic_smoothing).", 2)
-    optimizer: Annotated[str, Text(choices=("gauss_newton", "polyak_sgd", "adam"))] = key(
+    optimizer: Annotated[str, Text(choices=("gauss_newton", "polyak_sgd", "adam", "secant"))] = key(
         "optax optimiser over u = softplus^-1(parameter): gauss_newton (Levenberg-Marquardt step on the "
-        "residuals, from the estimated Jacobian), polyak_sgd (Polyak step size along the gradient) or adam.",
+        "residuals, from the estimated Jacobian), polyak_sgd (Polyak step size along the gradient) or adam; or "
+        "secant, the derivative-free baseline (one parameter, one target; no gradient estimator).",
         "gauss_newton")
+    secant_step: Annotated[float, Real("> 0")] = key(
+        "optimizer = secant: the second point is the first plus this (parameter units).", 0.1)
     learning_rate: Annotated[float, Real("> 0")] = key(
         "Scaling of the Gauss-Newton step (1 = the full step), of the Polyak step (2 = Newton's step on one "
         "residual) or Adam's learning rate.", 1.0)
@@ -1216,6 +1223,10 @@ class Config(Table):
                                        if getattr(self.target, k) is not None]:
             raise Invalid("target", "required: give target.peak_friction_angle_deg and/or "
                           "target.residual_friction_angle_deg")
+        if c.optimizer == "secant" and (len(c.parameters) != 1 or sum(
+                getattr(self.target, k) is not None for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"))
+                != 1):
+            raise Invalid("calibration.optimizer", "secant calibrates one parameter against one target", c.optimizer)
         n_targets = sum(getattr(self.target, k) is not None
                         for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"))
         if n_targets < len(c.parameters):
