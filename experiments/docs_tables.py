@@ -723,6 +723,38 @@ def lab_friction_2d() -> str:
 
 # ---------------------------------------------------------------------------------------------
 
+# ---------------------------------------------------------------------------------------------
+# calibration
+
+def cal_measured() -> str:
+    """The calibration runs committed under experiments/results/calibration/: what each did and gave."""
+    rows = []
+    for path in sorted((RESULTS / "calibration").glob("*.h5")):
+        name = f"calibration/{path.stem}"
+        s = summary(name)
+        c = "dirty" if s["versions"].get("dirty") else "clean"
+        commit = f"{str(s['versions'].get('commit'))[:10]} ({c})"
+        if s.get("calibration") == "evaluate":
+            what = ", ".join(f"{k} = {v:g}" for k, v in s["parameters"].items())
+            rows.append([f"`{path.name}`", f"evaluate at {what}", str(len(s["seeds"])),
+                         f"peak {s['peak_friction_angle_deg']:.2f} ± {s['peak_friction_angle_deg_se']:.2f}°, residual "
+                         f"{s['residual_friction_angle_deg']:.2f} ± {s['residual_friction_angle_deg_se']:.2f}°",
+                         "1", f"{s['wall_time_s'] / 60:.1f}", commit])
+        else:
+            tg = ", ".join(f"{k.split('_friction')[0]} {v:.2f}°" for k, v in s["targets"].items())
+            got = ", ".join(f"{k} = {v:.4f}" for k, v in s["calibrated"].items())
+            ver = s.get("verification") or {}
+            rows.append([f"`{path.name}`", f"{s['optimizer']}" + (f" + {s['estimator']}" if s.get("estimator") else "")
+                         + f" to {tg}", str(len(s["seeds"])),
+                         f"{got} after {s['iterations']} iterations ({'converged' if s['converged'] else 'not converged'}); "
+                         f"peak {s['final_peak_friction_angle_deg']:.2f} ± {s['final_peak_friction_angle_deg_se']:.2f}°"
+                         + (f"; fresh seeds: peak {ver['peak_friction_angle_deg']:.2f} ± "
+                            f"{ver['peak_friction_angle_deg_se']:.2f}°" if ver else ""),
+                         f"{s['forward_equivalents']:g}", f"{s['wall_time_s'] / 60:.1f}", commit])
+    return table(["result", "run", "packings", "result", "forward runs", "wall (min)", "commit"], rows) + (
+        f"\n\nSource: `{RES}/calibration/*.h5` (wall times on the 2-core machine).")
+
+
 BLOCKS = {
     "readme_results": ("README.md", readme_results),
     "lab_table_2d": ("docs/laboratory.md", lab_table_2d),
@@ -748,6 +780,7 @@ BLOCKS = {
     "val_stability_impact": ("docs/validation.md", val_stability_impact),
     "val_stability_compaction": ("docs/validation.md", val_stability_compaction),
     "val_stability_drift": ("docs/validation.md", val_stability_drift),
+    "cal_measured": ("docs/calibration.md", cal_measured),
 }
 
 

@@ -324,3 +324,27 @@ def test_calibrate_command_rejects_bad_input_before_any_step(tmp_path, args, nee
     assert res.returncode == 2, res.stderr
     assert needle in res.stderr
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+# slow (about 3 min: two small packings prepared, an ensemble run, two truncated JVPs of the shear);
+# the CI siblings are the short DEM window and the truncation's recurrence above
+@pytest.mark.slow
+def test_lab_pathwise_primal_is_the_forward_run_and_truncation_tames_it():
+    """The pathwise estimator of a lab test: its primal equals the batched forward run's measures to
+    round-off; the exact (α = 1) derivative of a 1 % shear is orders of magnitude above the
+    ensemble's central difference, the truncated one (α = 0.8) within an order of it."""
+    from jaxdem.app.calibrate import packings
+    cfg = _cal("sample.n_particles=60", "calibration.seeds=[1, 2]", "stages[3].axial_strain=0.01",
+               "run.progress=false")
+    with jax.enable_x64(True):
+        m = packings(cfg)
+        v = m.evaluate(np.array([[0.3], [0.33], [0.27]]))
+        fd = np.mean((v[1] - v[2])[:, 0]) / 0.06
+        exact = m.jvp(np.array([0.3]), np.array([1.0]), alpha=1.0)
+        gap_exact = m.evaluations[-1]["primal_gap_deg_max"]
+        truncated = m.jvp(np.array([0.3]), np.array([1.0]), alpha=0.8)
+    np.testing.assert_allclose(exact[0][:, 0], v[0][:, 0], atol=1e-4)
+    assert gap_exact < 1e-4 and m.evaluations[-1]["primal_gap_deg_max"] < 1e-4
+    print(f"peak: FD {fd:.1f}/unit mu; pathwise alpha=1 {exact[1][:, 0]}, alpha=0.8 {truncated[1][:, 0]}")
+    assert np.max(np.abs(exact[1][:, 0])) > 100 * abs(fd)
+    assert 0.1 * abs(fd) < abs(np.mean(truncated[1][:, 0])) < 10 * abs(fd)

@@ -166,40 +166,44 @@ SHARDED = textwrap.dedent("""
         jax.config.update("jax_compilation_cache_dir", os.environ["JAXDEM_TEST_COMPILATION_CACHE"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    import numpy as np
     sys.path.insert(0, {tests!r})
-    from test_ensemble import member_cfg, member_scenes, MEMBERS
-    from jaxdem.engine.ensemble import Batch, run_batch
-    from jaxdem.lab.goals import GOAL_VOID_RATIO, stage_done
-    from jaxdem.lab.protocol import Protocol
-    from jaxdem.engine.ensemble import stack
+    from test_ensemble import sharded_case
     assert len(jax.devices()) == 2, jax.devices()
+    print(json.dumps(sharded_case(jax.devices())))
+""")
+
+
+def sharded_case(devices) -> list[dict]:
+    """The three members' first compaction, each to its own void ratio (member k's target reached
+    later for larger k), batched over ``devices``: per member its steps, stress rows and positions."""
+    from jaxdem.engine.ensemble import stack
+    from jaxdem.lab.goals import stage_done
     cfgs = [member_cfg(*m) for m in MEMBERS]
     protos = [Protocol(c, s, progress=False) for c, s in zip(cfgs, member_scenes(cfgs))]
     goals = [p.begin_stage(0, c["stages"][0]) for p, c in zip(protos, cfgs)]
-    # members end at different records: member k's void-ratio target is reached later for larger k
     goals = [g.set(void_ratio=g.void_ratio + (0.5, 0.3, 0.0)[k]) for k, g in enumerate(goals)]
-    out = {{}}
-    for name, devices in (("sharded", jax.devices()), ("one_device", jax.devices()[:1])):
-        res = run_batch(Batch.of([p.scene for p in protos]), 4000, 100, chunk_steps=1000, progress=False,
-                        stop=(stage_done, stack(goals)), devices=devices)
-        out[name] = [dict(steps=r.steps, stress=np.asarray(r.history["stress"]).ravel().tolist(),
-                          position=np.asarray(r.scene.state.position).ravel().tolist()) for r in res.members]
-    print(json.dumps(out))
-""")
+    res = run_batch(Batch.of([p.scene for p in protos]), 4000, 100, chunk_steps=1000, progress=False,
+                    stop=(stage_done, stack(goals)), devices=devices)
+    return [dict(steps=r.steps, stress=np.asarray(r.history["stress"]).ravel().tolist(),
+                 position=np.asarray(r.scene.state.position).ravel().tolist()) for r in res.members]
 
 
 @RUNS  # after the runs, on their worker: the scenes it builds are then in the compilation cache
 def test_sharded_over_two_host_devices_equals_one_device():
-    """Three members on two forced host devices (padded to four) against all on one device: the
-    same per-member program, bitwise; the members stop at their own goals."""
+    """Three members on two forced host devices (padded to four), in a process of its own (the
+    device count is fixed when JAX starts), against all on this process's one device: the same
+    per-member program, bitwise; the members stop at their own goals."""
+    import jax
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     code = SHARDED.format(tests=os.path.dirname(__file__))
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert len({m["steps"] for m in out["one_device"]}) == 3, [m["steps"] for m in out["one_device"]]
-    for a, b in zip(out["sharded"], out["one_device"]):
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    one_device = sharded_case(jax.devices()[:1])     # while the subprocess runs
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    sharded = json.loads(stdout.strip().splitlines()[-1])
+    assert len({m["steps"] for m in one_device}) == 3, [m["steps"] for m in one_device]
+    for a, b in zip(sharded, one_device):
         assert a["steps"] == b["steps"]
         assert a["stress"] == b["stress"]
         assert a["position"] == b["position"]

@@ -108,9 +108,10 @@ class PreparedPackings:
 
     # ----------------------------------------------------------------- pathwise (forward mode)
     def jvp_equivalents(self, d: int) -> float:
-        """Cost of d truncated JVPs of the shear, in forward runs of the ensemble (measured:
-        about 3 per JVP, the tangent carried beside the state through the jax.numpy pair pass)."""
-        return 3.0 * d
+        """Cost of d calls of :meth:`jvp`, in forward runs of the ensemble, as the last call measured:
+        its forward run (1) plus the wall time of its JVP scans over that of its forward shear."""
+        last = next(e for e in reversed(self.evaluations) if e.get("pathwise"))
+        return d * (1.0 + last["jvp_s"] / last["forward_shear_s"])
 
     def jvp(self, theta, direction, *, alpha: float = 0.8):
         """Each packing's measures at ``theta`` and their truncated forward-mode derivative along
@@ -141,7 +142,9 @@ class PreparedPackings:
                                   devices=self.devices)
         ens.run_stages(self.split, shear)
         starts = [m.fork(m.cfg) for m in ens.members]
+        t_shear = time.perf_counter()
         ens.run_stages(shear, shear + 1)            # the numeric shear: each packing's records
+        t_shear = time.perf_counter() - t_shear
         st = stages[shear]
         every, axis = st["record_every"], st["axis"]
         for p in starts:
@@ -169,6 +172,7 @@ class PreparedPackings:
         tangent_of = jax.jit(lambda th, d, params, state, box0, n: jax.jvp(
             lambda t: response(t, params, state, box0, n), (th,), (d,)), static_argnums=5)
         values, tangents, primal_gap = [], [], []
+        t_jvp = time.perf_counter()
         for k, (start, done) in enumerate(zip(starts, ens.members)):
             n_records = done.stage_info[-1]["steps"] // every
             member = batch.member(k)
@@ -179,7 +183,9 @@ class PreparedPackings:
             primal_gap.append(float(np.max(np.abs(np.asarray(v) - np.array([float(ms[m]) for m in MEASURES])))))
             values.append(np.asarray(v))
             tangents.append(np.asarray(t))
+        t_jvp = time.perf_counter() - t_jvp
         self.evaluations.append({"thetas": [theta.tolist()], "pathwise": True, "alpha": alpha,
+                                 "forward_shear_s": t_shear, "jvp_s": t_jvp,
                                  "primal_gap_deg_max": max(primal_gap), "members": len(starts),
                                  "wall_time_s": time.perf_counter() - started})
         return np.stack(values), np.stack(tangents)

@@ -1,0 +1,122 @@
+"""Each gradient estimator of the calibration against a reference central difference on many packings.
+
+    .venv/bin/python experiments/validate_gradients.py                       # mu = 0.1 ... 0.9, M = 32
+    .venv/bin/python experiments/validate_gradients.py --mu 0.2 0.4 --packings 8   # a smaller check
+
+For every friction μ the same M packings (prepared once, ``configs/calibrate_friction_2d.toml``)
+are sheared at every trial point of every estimator in one batched ensemble: the reference
+central differences at h and h/2 (common random numbers), the antithetic smoothing (σ = h,
+``--pairs`` pairs), and the truncated pathwise derivative (α = ``--alpha``). Each estimate of
+d(peak angle)/dμ gets a bootstrap 95 % interval over the packings. An estimator agrees at a μ when
+|estimate − reference| ≤ 15 % of |reference| + 2 standard errors. Writes
+``experiments/results/calibration/validate_gradients.{json,md,png}`` and prints the table.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def bootstrap(per_packing: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap interval of the mean over packings."""
+    rng = np.random.default_rng(seed)
+    means = per_packing[rng.integers(0, len(per_packing), (n, len(per_packing)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/calibrate_friction_2d.toml")
+    ap.add_argument("--mu", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9])
+    ap.add_argument("--packings", type=int, default=32)
+    ap.add_argument("--h", type=float, default=0.04)
+    ap.add_argument("--pairs", type=int, default=2)
+    ap.add_argument("--alpha", type=float, default=0.8)
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--out", default="experiments/results/calibration/validate_gradients")
+    args = ap.parse_args(argv)
+
+    import jax
+    from jaxdem.app.calibrate import packings
+    from jaxdem.app.run import versions
+    from jaxdem.io.config import load_config
+    cfg = load_config(ROOT / args.config, [f"calibration.seeds={list(range(1, args.packings + 1))}",
+                                           "run.progress=false", *args.set])
+    stack = versions()
+    rows = []
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        t0 = time.perf_counter()
+        model = packings(cfg)
+        prep = time.perf_counter() - t0
+        for mu in args.mu:
+            h = args.h
+            eps = rng.standard_normal(args.pairs)
+            points = [mu + h, mu - h, mu + h / 2, mu - h / 2, *(mu + h * eps), *(mu - h * eps)]
+            t0 = time.perf_counter()
+            out = model.evaluate(np.array(points)[:, None])[:, :, 0]            # (K, M): the peak
+            t_eval = time.perf_counter() - t0
+            fd_h = (out[0] - out[1]) / (2 * h)
+            fd_h2 = (out[2] - out[3]) / h
+            k = args.pairs
+            smooth = np.einsum("km,k->m", (out[4:4 + k] - out[4 + k:]) / 2.0, eps / h) / k
+            t0 = time.perf_counter()
+            _, tangent = model.jvp(np.array([mu]), np.array([1.0]), alpha=args.alpha)
+            t_jvp = time.perf_counter() - t0
+            path = tangent[:, 0]
+            ref = fd_h2
+            row = {"mu": mu, "peak_deg": float(np.mean(out[:4])), "eval_s": t_eval, "jvp_s": t_jvp}
+            for name, g in (("fd_h", fd_h), ("fd_h2", fd_h2), ("smoothing", smooth), ("pathwise", path)):
+                se = float(np.std(g, ddof=1) / np.sqrt(len(g)))
+                lo, hi = bootstrap(g)
+                row[name] = {"mean": float(np.mean(g)), "se": se, "ci95": [lo, hi],
+                             "agrees": bool(abs(np.mean(g) - np.mean(ref)) <= 0.15 * abs(np.mean(ref)) + 2 * np.hypot(
+                                 se, np.std(ref, ddof=1) / np.sqrt(len(ref))))}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
+              "config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
+              "alpha": args.alpha, "preparation_s": prep, "rows": rows,
+              "command": "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])}
+    out = ROOT / args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1))
+    lines = ["| μ | peak φ (°) | FD h (°/μ) | FD h/2 (reference) | smoothing | pathwise α = %g |" % args.alpha,
+             "|---|---|---|---|---|---|"]
+    cell = lambda r, k: f"{r[k]['mean']:.1f} ± {r[k]['se']:.1f}" + ("" if r[k]["agrees"] else " ✗")
+    for r in rows:
+        lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | {cell(r, 'fd_h')} | {cell(r, 'fd_h2')} | "
+                     f"{cell(r, 'smoothing')} | {cell(r, 'pathwise')} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    mus = [r["mu"] for r in rows]
+    for k, (name, label) in enumerate((("fd_h2", "FD h/2 (reference)"), ("fd_h", "FD h"),
+                                       ("smoothing", "antithetic smoothing"), ("pathwise", f"pathwise α={args.alpha}"))):
+        m = np.array([r[name]["mean"] for r in rows])
+        ci = np.array([r[name]["ci95"] for r in rows])
+        ax.errorbar(np.array(mus) + 0.008 * (k - 1.5), m, yerr=[m - ci[:, 0], ci[:, 1] - m], fmt="o", capsize=3,
+                    label=label)
+    ax.set_xlabel("friction μ")
+    ax.set_ylabel("d φ_peak / d μ (° per unit μ)")
+    ax.set_title(f"{args.packings} packings, bootstrap 95 % intervals", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+
+
+if __name__ == "__main__":
+    main()
