@@ -35,7 +35,8 @@ def calibrate(cfg: dict | str | Path, out: str | Path | None = None, overrides=(
 def evaluate(cfg: dict | str | Path, values: dict, out: str | Path | None = None, overrides=()) -> dict:
     """The calibration objective of a config once at ``values`` (parameter name → value), e.g.
     ``{"friction": 0.37}``, over its ``calibration.seeds`` (:func:`jaxdem.app.calibrate.evaluate`)."""
-    from jaxdem.app.calibrate import evaluate as evaluate_app, parse_values
+    from jaxdem.app.calibrate import evaluate as evaluate_app
+    from jaxdem.io.config.calibration import parse_values
     if not isinstance(cfg, dict):
         cfg = load_config(cfg, overrides)
     return evaluate_app(cfg, parse_values(cfg, [f"{k}={v}" for k, v in values.items()]), out)

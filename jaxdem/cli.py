@@ -41,6 +41,7 @@ def _parser() -> argparse.ArgumentParser:
                           "summary, without calibrating")
     cal.add_argument("--out", default=None, help="output HDF5 path (default: out/<config name>.h5)")
     cal.add_argument("--no-verify", action="store_true", help="skip the verification run on fresh seeds")
+    cal.add_argument("--no-plot", action="store_true", help="do not draw the iterates' figure")
     pl = sub.add_parser("plot", help="draw the figures of a result file")
     pl.add_argument("result")
     pl.add_argument("--outdir", default=None)
@@ -133,7 +134,7 @@ def _calibrate(args) -> int:
         cfg = load_config(args.config, args.overrides)
         if cfg.get("calibration") is None:
             raise ConfigError("calibration", "required by jaxdem calibrate: add a [calibration] table (and [target])")
-        from jaxdem.app.calibrate import parse_values
+        from jaxdem.io.config.calibration import parse_values
         theta = parse_values(cfg, args.evaluate) if args.evaluate is not None else None
     except ConfigError as err:
         print(str(err), file=sys.stderr)
@@ -155,6 +156,10 @@ def _calibrate(args) -> int:
     except SimulationError as err:
         print(f"simulation failed: {err}", file=sys.stderr)
         return 1
+    if theta is None and not args.no_plot:
+        from jaxdem.plot import plot_result
+        for f in plot_result(out):
+            print(f"figure: {f}", file=sys.stderr)
     print(summary_line(summary))
     return 0
 

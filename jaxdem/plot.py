@@ -27,6 +27,10 @@ def plot_result(path, outdir=None) -> list[str]:
     files = []
     if summary.get("ensemble"):
         return plot_ensemble(r, outdir / stem)
+    if summary.get("calibration") == "calibrate":
+        return plot_calibration(r, outdir / stem)
+    if summary.get("calibration") == "evaluate":
+        return []
     if "stage" not in h or "stress" not in h:
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.plot(h["time"], h["kinetic_energy"])
@@ -185,3 +189,36 @@ def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
 
     plt.close("all")
     return [f"{stem}_curves.png", f"{stem}_trends.png"]
+
+
+def plot_calibration(r: dict, stem) -> list[str]:
+    """A calibration's iterates: each parameter, and each targeted measure ± its standard error
+    with the target, against the forward runs spent (``<stem>_iterates.png``)."""
+    import matplotlib.pyplot as plt
+    summary, log = r["summary"], r["calibration"]
+    cost = np.asarray(log["forward_equivalents"])
+    theta, value, se = (np.asarray(log[k]) for k in ("theta", "value", "value_se"))
+    measures = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    targeted = [(j, m) for j, m in enumerate(measures) if m in summary["targets"]]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for i, name in enumerate(summary["parameters"]):
+        axes[0].plot(cost, theta[:, i], "o-", label=name)
+    axes[0].set_xlabel("forward runs of the ensemble")
+    axes[0].set_ylabel("parameter")
+    axes[0].legend(fontsize=8)
+    for j, m in targeted:
+        line = axes[1].errorbar(cost, value[:, j], yerr=se[:, j], fmt="o-", capsize=3,
+                                label=m.replace("_friction_angle_deg", ""))
+        axes[1].axhline(summary["targets"][m], color=line[0].get_color(), ls="--", lw=1, label="target")
+    axes[1].set_xlabel("forward runs of the ensemble")
+    axes[1].set_ylabel("angle (°) ± SE over the packings")
+    axes[1].legend(fontsize=8)
+    est = summary.get("estimator") or "no estimator"
+    fig.suptitle(f"{summary['optimizer']} ({est}), {len(summary['seeds'])} packings: "
+                 + ", ".join(f"{k} = {v:.4f}" for k, v in summary["calibrated"].items()), fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    f = Path(f"{stem}_iterates.png")
+    fig.savefig(f, dpi=120)
+    plt.close(fig)
+    return [str(f)]
+

@@ -44,7 +44,7 @@ class Surrogate:
 
     def evaluate(self, thetas):
         self.calls += 1
-        return np.stack([np.asarray(self.response(jnp.asarray(t))) for t in np.asarray(thetas)])
+        return np.asarray(jax.vmap(self.response)(jnp.asarray(np.atleast_2d(thetas))))
 
     def forward_equivalents(self, k):
         return float(k)
@@ -190,6 +190,24 @@ def test_secant_baseline_recovers_one_parameter():
                    {names[0]: 1e-3}, names, second=0.25)
     assert len(early.iterations) <= len(res.iterations)
     assert abs(mean(early.theta)[0] - target) <= 0.1
+
+
+def test_a_calibration_result_is_plotted(tmp_path):
+    """The iterates' figure from a result file laid out as jaxdem calibrate writes it."""
+    from jaxdem.io.output import write_result
+    from jaxdem.plot import plot_result
+    s, truth, res = _surrogate_calibration("gauss_newton", 1.0, 8)
+    its = res.iterations
+    log = {k: np.array([getattr(e, k) for e in its]) for k in ("theta", "value", "value_se", "jacobian",
+                                                                  "jacobian_se", "loss", "forward_equivalents")}
+    summary = {"calibration": "calibrate", "parameters": res.parameters, "optimizer": "gauss_newton",
+               "estimator": "crn_differences", "seeds": [1, 2], "calibrated": {"friction": float(res.theta[0]),
+                                                                               "rolling_friction": float(res.theta[1])},
+               "targets": {"peak_friction_angle_deg": 25.0, "residual_friction_angle_deg": 18.0}}
+    out = write_result(tmp_path / "cal.h5", history={}, final={}, config_toml="", summary=summary,
+                       extra={"calibration": log})
+    files = plot_result(out)
+    assert [Path(f).name for f in files] == ["cal_iterates.png"] and Path(files[0]).stat().st_size > 10_000
 
 
 def test_softplus_inverse():

@@ -31,7 +31,7 @@ from jaxdem.calibrate.estimators import estimator
 from jaxdem.calibrate.loop import calibrate as calibrate_loop, secant
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
-from jaxdem.io.config import ConfigError, dump_toml
+from jaxdem.io.config import dump_toml
 from jaxdem.io.config.ensemble import members
 from jaxdem.io.config.schema import shearing_stages
 from jaxdem.io.output import write_result
@@ -65,29 +65,6 @@ def packings(cfg: dict, seeds=None, *, progress: bool | None = None) -> Prepared
                             c["initial"], shearing_stages(cfg["stages"])[0], temperature=c["temperature_deg"],
                             residual_fraction=cfg["output"]["residual_fraction"],
                             progress=cfg["run"]["progress"] if progress is None else progress)
-
-
-def parse_values(cfg: dict, pairs: list[str]) -> np.ndarray:
-    """``["friction=0.37", ...]`` → the trial point (parameters not named keep ``calibration.initial``).
-
-    Raises:
-        ConfigError: a name that is not a calibrated parameter, or a value that is not a positive number.
-    """
-    c = cfg["calibration"]
-    theta = dict(zip(c["parameters"], map(float, c["initial"])))
-    for p in pairs:
-        name, sep, text = p.partition("=")
-        if not sep or name not in theta:
-            raise ConfigError("--evaluate", f"takes NAME=VALUE with NAME one of calibration.parameters "
-                              f"({', '.join(c['parameters'])})", p)
-        try:
-            v = float(text)
-        except ValueError:
-            raise ConfigError("--evaluate", f"{name}: the value must be a number", text) from None
-        if not np.isfinite(v) or v <= 0:
-            raise ConfigError("--evaluate", f"{name}: must be > 0", v)
-        theta[name] = v
-    return np.array([theta[k] for k in c["parameters"]])
 
 
 def _stats(values: np.ndarray) -> dict:
