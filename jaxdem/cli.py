@@ -62,16 +62,11 @@ def _resume_command(args, out, checkpoint) -> str:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from jaxdem.io.config import ConfigError, load_config
+    from jaxdem.io.config import ConfigError
     if args.command == "run":
         from pathlib import Path
-        try:
-            cfg = load_config(args.config, args.overrides)
-        except ConfigError as err:
-            print(str(err), file=sys.stderr)
-            return 2
-        except (OSError, ValueError) as err:
-            print(f"config error: {args.config}: {err}", file=sys.stderr)
+        cfg = _load(args)
+        if cfg is None:
             return 2
         out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
         from jaxdem.api import run, summary_line
@@ -127,21 +122,37 @@ def main(argv=None) -> int:
     return 2
 
 
-def _calibrate(args) -> int:
-    from pathlib import Path
+def _load(args, check=None):
+    """The config of ``args`` (``check(cfg)`` may raise a ConfigError too), or None after printing
+    why not (the caller exits 2: nothing was run or written)."""
     from jaxdem.io.config import ConfigError, load_config
     try:
         cfg = load_config(args.config, args.overrides)
-        if cfg.get("calibration") is None:
-            raise ConfigError("calibration", "required by jaxdem calibrate: add a [calibration] table (and [target])")
-        from jaxdem.io.config.calibration import parse_values
-        theta = parse_values(cfg, args.evaluate) if args.evaluate is not None else None
+        if check is not None:
+            check(cfg)
+        return cfg
     except ConfigError as err:
         print(str(err), file=sys.stderr)
-        return 2
     except (OSError, ValueError) as err:
         print(f"config error: {args.config}: {err}", file=sys.stderr)
+    return None
+
+
+def _calibrate(args) -> int:
+    from pathlib import Path
+    from jaxdem.io.config import ConfigError
+    from jaxdem.io.config.calibration import parse_values
+    point = []
+
+    def check(cfg):
+        if cfg.get("calibration") is None:
+            raise ConfigError("calibration", "required by jaxdem calibrate: add a [calibration] table (and [target])")
+        point.append(parse_values(cfg, args.evaluate) if args.evaluate is not None else None)
+
+    cfg = _load(args, check)
+    if cfg is None:
         return 2
+    theta = point[0]
     out = Path(args.out) if args.out else Path("out") / (Path(args.config).stem + ".h5")
     from jaxdem.api import summary_line
     from jaxdem.app import calibrate as app
