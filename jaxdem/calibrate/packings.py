@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxdem.calibrate.objective import MEASURES, measures, peak_bias
 from jaxdem.calibrate.pathwise import run_blocks
+from jaxdem.lab import report
 from jaxdem.lab.ensemble import EnsembleProtocol
 from jaxdem.lab.protocol import with_friction, with_rolling_friction
 
@@ -163,8 +164,7 @@ class PreparedPackings:
             for i, name in enumerate(names):
                 sc = with_friction(sc, th[i]) if name == "friction" else with_rolling_friction(sc, th[i])
             _, (stress, boxes) = run_blocks(step, sc.params, state, n_records, every, alpha, record)
-            f = jnp.einsum("rji,jk->rik", boxes, jnp.linalg.inv(box0.T))
-            strain = -(0.5 * (f + jnp.swapaxes(f, 1, 2)) - jnp.eye(f.shape[-1]))[:, axis, axis]
+            strain = report.stage_strains(boxes, box0, xp=jnp)[:, axis, axis]
             ms = measures(strain, mobilised_friction_angle_deg(stress), temperature=self.temperature,
                           residual_fraction=self.residual_fraction)
             return jnp.stack([ms[name] for name in MEASURES])

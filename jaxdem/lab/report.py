@@ -13,10 +13,11 @@ import numpy as np
 from jaxdem.measure.conventions import mobilised_friction_angle_deg
 
 
-def stage_strains(box_rows, box0_rows):
-    """Engineering strain tensors (compression positive) of recorded boxes against box0."""
-    f = np.einsum("rij,jk->rik", np.swapaxes(box_rows, 1, 2), np.linalg.inv(box0_rows.T))
-    eps = 0.5 * (f + np.swapaxes(f, 1, 2)) - np.eye(f.shape[-1])
+def stage_strains(box_rows, box0_rows, xp=np):
+    """Engineering strain tensors (compression positive) of recorded boxes against box0
+    (``xp = jax.numpy`` to differentiate them)."""
+    f = xp.einsum("rij,jk->rik", xp.swapaxes(box_rows, 1, 2), xp.linalg.inv(box0_rows.T))
+    eps = 0.5 * (f + xp.swapaxes(f, 1, 2)) - xp.eye(f.shape[-1])
     return -eps
 
 
