@@ -319,11 +319,11 @@ def test_bad_calibrations_name_the_key(sets, key):
 
 
 def test_a_calibration_needs_a_target():
-    from jaxdem.io.config import ConfigError, load_config
+    import tomllib
+
+    from jaxdem.io.config import ConfigError, validate_config
     text = (ROOT / "configs" / "calibrate_friction_2d.toml").read_text()
     text = text[:text.index("[target]")]
-    from jaxdem.io.config import validate_config
-    import tomllib
     with pytest.raises(ConfigError) as err:
         validate_config(tomllib.loads(text))
     assert err.value.key == "target"

@@ -94,13 +94,12 @@ class PreparedPackings:
         done = self.run(thetas)
         k, m = len(thetas), self.n_packings
         out = np.empty((k, m, self.n_measures))
-        bias, steps, reached = np.empty((k, m)), 0, True
+        bias, reached = np.empty((k, m)), True
         for j, proto in enumerate(done):
             strain, phi = self.shear_curve(proto)
             ms = measures(strain, phi, temperature=self.temperature, residual_fraction=self.residual_fraction)
             out[j // m, j % m] = [float(ms[name]) for name in MEASURES]
             bias[j // m, j % m] = float(peak_bias(phi, self.temperature))
-            steps += proto.steps
             reached &= all(i.get("reached", True) for i in proto.stage_info)
         self.evaluations.append({"thetas": thetas.tolist(), "wall_time_s": time.perf_counter() - started,
                                  "members": len(done), "peak_bias_deg_mean": float(bias.mean()),
