@@ -104,7 +104,8 @@ def build(dim: int, n: int, precision: str):
                        thickness=cfg["sample"].get("thickness"), **kw)
     dt = scene.dtype
     ones = jnp.ones(dim, dt)
-    control = Control(ones, 1.0e5 * ones, jnp.zeros(dim, dt), jnp.asarray(20.0, dt), jnp.asarray(1.0, dt))
+    control = Control(ones, 1.0e5 * ones, jnp.zeros(dim, dt), jnp.asarray(20.0, dt), jnp.asarray(1.0, dt),
+                      jnp.zeros((dim, dim), dt))
     scene = replace(scene, params=scene.params.set(control=control))
     base = replace(scene.features, normal_damping=False, n_walls=0, gravity=False, deforming=False,
                    global_damping=False, local_damping=False)

@@ -138,6 +138,8 @@ def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
     import matplotlib.pyplot as plt
     summary, cfg, h = r["summary"], tomllib.loads(r["config"]), r["history"]
     members = summary["members"]
+    if any(m.get("stress_path") for m in members):
+        return plot_paths(r, stem)
     if by is None:
         by = "rolling_friction" if len({m["friction"] for m in members}) == 1 and \
             len({m["rolling_friction"] for m in members}) > 1 else "friction"
@@ -189,6 +191,127 @@ def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
 
     plt.close("all")
     return [f"{stem}_curves.png", f"{stem}_trends.png"]
+
+
+def _fold_lode(theta_deg):
+    """Lode angle (0 to 60) of a direction θ of the deviatoric plane (the criteria are isotropic)."""
+    return np.abs((np.asarray(theta_deg) + 60.0) % 120.0 - 60.0)
+
+
+def _path_rows(h: dict, member: int, stage: int):
+    sel = (h["member"] == member) & (h["stage"] == stage)
+    diag = np.diagonal(h["stress"][sel], axis1=1, axis2=2)
+    return sel, diag
+
+
+def _deviatoric_frame(ax, radius):
+    """Axes projections and labels of a deviatoric-plane plot in units of S_II/I_1."""
+    for k in range(3):
+        t = np.radians(120.0 * k)
+        ax.plot([0, radius * np.cos(t)], [0, radius * np.sin(t)], color="0.6", lw=0.8)
+        ax.text(1.04 * radius * np.cos(t), 1.04 * radius * np.sin(t), f"σ{k + 1}", ha="center", va="center",
+                fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.15 * radius, 1.15 * radius), ax.set_ylim(-1.15 * radius, 1.15 * radius)
+    ax.set_xticks([]), ax.set_yticks([])
+
+
+def plot_paths(r: dict, stem) -> list[str]:
+    """Figures of an ensemble of stress paths (paper Figs. 10-12, 18): ``<stem>_paths.png``, S_II/I_1
+    and the volumetric strain against e_II, one curve per direction (first seed; thin lines the
+    others); ``<stem>_plane.png``, the paths and their limit points (seed means ± standard errors)
+    in the deviatoric plane with the fitted Mohr–Coulomb, Lade–Duncan and CJS criteria, and, when
+    the paths start from a loaded sample, the iso-e_II curves (1, 2, 4, 8 %) of the loading
+    surfaces."""
+    import tomllib
+
+    import matplotlib.pyplot as plt
+
+    from jaxdem.measure.criteria import CRITERIA, criterion_ratio
+    from jaxdem.measure.deviatoric import plane_coordinates
+    summary, h = r["summary"], r["history"]
+    members = [m for m in summary["members"] if m.get("stress_path")]
+    dirs = sorted({round(m["stress_path"]["direction_deg"], 6) for m in members})
+    colors = {d: plt.cm.twilight(i / max(1, len(dirs))) if len(dirs) > 6 else plt.cm.viridis(
+        i / max(1, len(dirs) - 1)) for i, d in enumerate(dirs)}
+    seed0 = min(m["seed"] for m in members)
+
+    def label(m):
+        sp = m["stress_path"]
+        return f"b = {sp['b']:.3g}" if sp["direction_deg"] <= 60.0 + 1e-9 and len(dirs) <= 6 else \
+            f"θ = {sp['direction_deg']:.0f}°"
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for m in members:
+        sp = m["stress_path"]
+        sel, _ = _path_rows(h, m["member"], sp["stage"])
+        first = m["seed"] == seed0
+        c = colors[round(sp["direction_deg"], 6)]
+        kw = dict(color=c, lw=1.3 if first else 0.5, alpha=1.0 if first else 0.5)
+        a.plot(100 * h["deviatoric_strain"][sel], h["s_ii_over_i1"][sel], label=label(m) if first else None, **kw)
+        b.plot(100 * h["deviatoric_strain"][sel], 100 * h["volumetric_strain"][sel], **kw)
+    a.set_xlabel("deviatoric strain e_II (%)"), a.set_ylabel("S_II / I_1")
+    b.set_xlabel("deviatoric strain e_II (%)"), b.set_ylabel("volumetric strain ε_v (%, contraction +)")
+    a.legend(fontsize=7, ncol=2)
+    fig.suptitle(f"{summary['n_particles']} spheres, radial paths at constant mean stress: seed {seed0} bold, "
+                 f"other seeds thin (paper Fig. 11)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(f"{stem}_paths.png", dpi=130)
+    files = [f"{stem}_paths.png"]
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    radius = 0.0
+    for m in members:
+        sp = m["stress_path"]
+        if m["seed"] != seed0:
+            continue
+        sel, diag = _path_rows(h, m["member"], sp["stage"])
+        xy = plane_coordinates(diag) / diag.sum(axis=1)[:, None]
+        radius = max(radius, float(np.max(np.hypot(xy[:, 0], xy[:, 1]))))
+        ax.plot(xy[:, 0], xy[:, 1], color=colors[round(sp["direction_deg"], 6)], lw=0.8)
+    pts = summary.get("limit_points") or []
+    for p in pts:
+        t = np.radians(p["direction_deg"])
+        rr, se = p["s_ii_over_i1"], p["s_ii_over_i1_se"] or 0.0
+        ax.errorbar(rr * np.cos(t), rr * np.sin(t), xerr=abs(se * np.cos(t)), yerr=abs(se * np.sin(t)),
+                    fmt="o", color="k", ms=4, capsize=2, zorder=5)
+    fit = summary.get("criterion_fit") or {}
+    theta = np.linspace(0.0, 360.0, 721)
+    for name, style in zip(CRITERIA, ("--", "-", ":")):
+        if name in fit:
+            rr = np.array([criterion_ratio(name, lode, fit[name]) for lode in _fold_lode(theta)])
+            ax.plot(rr * np.cos(np.radians(theta)), rr * np.sin(np.radians(theta)), style, lw=1.1,
+                    label=f"{name.replace('_', '-')} (rms {100 * fit[name]['rms_relative_error']:.1f} %)")
+            radius = max(radius, float(rr.max()))
+    levels = [0.01, 0.02, 0.04, 0.08]
+    if "shear" in [st.get("kind") for st in tomllib.loads(r["config"]).get("stages", [])]:
+        # loading surfaces: the stress where each path first reaches e_II = 1, 2, 4, 8 % (seed means)
+        for lev, ls in zip(levels, ("-", "--", "-.", ":")):
+            ring = []
+            for d in dirs:
+                got = []
+                for m in members:
+                    sp = m["stress_path"]
+                    if round(sp["direction_deg"], 6) != d:
+                        continue
+                    sel, diag = _path_rows(h, m["member"], sp["stage"])
+                    e = h["deviatoric_strain"][sel]
+                    hit = np.nonzero(e >= lev)[0]
+                    if hit.size:
+                        got.append(plane_coordinates(diag[hit[0]]) / diag[hit[0]].sum())
+                if got:
+                    ring.append(np.mean(got, axis=0))
+            if len(ring) > 2:
+                ring = np.array(ring + ring[:1])
+                ax.plot(ring[:, 0], ring[:, 1], ls, color="C3", lw=1.0, label=f"e_II = {100 * lev:g} %")
+    _deviatoric_frame(ax, 1.1 * radius if radius > 0 else 0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.set_title("deviatoric plane, S_II/I_1: paths (seed %d), limit points ± SE" % seed0, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(f"{stem}_plane.png", dpi=130)
+    files.append(f"{stem}_plane.png")
+    plt.close("all")
+    return files
 
 
 def plot_calibration(r: dict, stem) -> list[str]:

@@ -83,10 +83,16 @@ def _minimal_stage(kind: str, dim: int) -> dict:
     return stage
 
 
+def _kinds(dim: int) -> set[str]:
+    """The stage kinds a config of dimension ``dim`` may use (a model's ``dims``, default both)."""
+    return {k for k, m in STAGE_MODELS.items() if dim in getattr(m, "dims", (2, 3))}
+
+
 def _base(path: Path) -> dict:
     raw = tomllib.loads(path.read_text())
     present = {st["kind"] for st in raw["stages"]}
-    raw["stages"] += [_minimal_stage(kind, raw["dim"]) for kind in STAGE_MODELS if kind not in present]
+    raw["stages"] += [_minimal_stage(kind, raw["dim"]) for kind in STAGE_MODELS
+                      if kind not in present and kind in _kinds(raw["dim"])]
     return raw
 
 
@@ -141,10 +147,11 @@ def test_every_shipped_config_with_stages_is_covered():
     names = {p.relative_to(ROOT).as_posix() for p in SHIPPED}
     assert {"configs/quickstart.toml", "configs/biaxial_2d_dense.toml", "configs/triaxial_3d_loose.toml",
             "configs/bench/random_3d.toml"} <= names
-    for path in SHIPPED:  # the base of the mutations is valid, with every stage kind in it
+    for path in SHIPPED:  # the base of the mutations is valid, with every stage kind of its dimension in it
         raw = _base(path)
-        assert {st["kind"] for st in raw["stages"]} == set(STAGE_MODELS)
+        assert {st["kind"] for st in raw["stages"]} == _kinds(raw["dim"])
         validate_config(raw, base_dir=path.parent)
+    assert {"stress_path"} == set(STAGE_MODELS) - _kinds(2)        # the one 3D-only kind
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.relative_to(ROOT).as_posix())

@@ -21,6 +21,7 @@ from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene, final_arrays
 from jaxdem.io.config.ensemble import members as ensemble_members
 from jaxdem.lab.ensemble import EnsembleProtocol
+from jaxdem.measure.criteria import fit_criteria
 
 #: Measures of a member's test averaged over seeds in ``by_point``.
 POINT_MEASURES = ("peak_friction_angle_deg", "residual_friction_angle_deg", "dilatancy_angle_deg",
@@ -51,6 +52,52 @@ def by_point(entries: list[dict], value_keys: list[str]) -> list[dict]:
             point[m] = float(np.mean(x)) if x.size else None
             point[f"{m}_se"] = float(np.std(x, ddof=1) / np.sqrt(x.size)) if x.size > 1 else None
         out.append(point)
+    return out
+
+
+#: Measures of a member's stress path averaged over seeds in ``limit_points``.
+LIMIT_MEASURES = ("mean_stress_pa", "s_ii_over_i1", "lode_angle_deg", "b", "deviatoric_strain", "friction_angle_deg")
+
+
+def _mean_se(x):
+    x = np.asarray(x, float)
+    mean = np.mean(x, axis=0)
+    se = np.std(x, axis=0, ddof=1) / np.sqrt(len(x)) if len(x) > 1 else None
+    tolist = lambda a: a.tolist() if isinstance(a, np.ndarray) else (None if a is None else float(a))
+    return tolist(mean), tolist(se)
+
+
+def limit_points(entries: list[dict], value_keys: list[str]) -> dict:
+    """The failure criterion of an ensemble of stress paths (paper Fig. 12): per point (the members that
+    differ only in their seed) the seed mean and standard error of its limit point, and the fits of the
+    Mohr–Coulomb, Lade–Duncan and CJS criteria to the seed-mean principal stresses."""
+    groups: dict = {}
+    for e in entries:
+        if e.get("stress_path") is None:
+            continue
+        key = tuple((k, e[k]) for k in value_keys if k != "seed")
+        groups.setdefault(key, []).append(e)
+    points = []
+    for key, es in groups.items():
+        lps = [e["stress_path"]["limit_point"] for e in es]
+        point = {**dict(key), "direction_deg": es[0]["stress_path"]["direction_deg"],
+                 "path_b": es[0]["stress_path"]["b"], "seeds": [e["seed"] for e in es], "n": len(es)}
+        for m in LIMIT_MEASURES:
+            point[m], point[f"{m}_se"] = _mean_se([lp[m] for lp in lps])
+        point["principal_stresses_pa"], point["principal_stresses_pa_se"] = _mean_se(
+            [np.sort(lp["principal_stresses_pa"])[::-1] for lp in lps])
+        for m in ("b_max_deviation", "mean_stress_max_deviation", "mean_unbalanced_force_index",
+                  "max_unbalanced_force_index", "residual_s_ii_over_i1"):
+            point[m] = float(np.max([e["stress_path"][m] for e in es]) if m != "residual_s_ii_over_i1"
+                             else np.mean([e["stress_path"][m] for e in es]))
+        points.append(point)
+    out = {"limit_points": points}
+    if len(points) >= 2:
+        fit = fit_criteria(np.array([p["principal_stresses_pa"] for p in points]))
+        out["criterion_fit"] = fit
+        out["criterion_fit_error"] = {name: f["rms_relative_error"] for name, f in fit.items()}
+        out["criterion_fit_convention"] = ("least squares on the relative error of S_II/I_1 at each point's Lode "
+                                           "angle, fitted to the seed-mean principal stresses; rms over the points")
     return out
 
 
@@ -85,6 +132,8 @@ def run_ensemble(cfg: dict, *, devices=None):
         s = proto.summary(h)
         entry = {"member": m.index, **{k: m.values.get(k) for k in value_keys}}
         entry.update({k: s.get(k) for k in MEMBER_KEYS if k in s})
+        if "stress_path" in s:
+            entry["stress_path"] = s["stress_path"]
         entry["stages_reached"] = all(i.get("reached", True) for i in s["stages"])
         entries.append(entry)
         rows.append({**h, "member": np.full(len(h["step"]), m.index, np.int32)})
@@ -105,6 +154,8 @@ def run_ensemble(cfg: dict, *, devices=None):
         "particle_steps_per_s": n * member_steps / wall,
         "complete": all(e["stages_reached"] for e in entries), "interrupted": False,
     }
+    if any("stress_path" in e for e in entries):
+        summary.update(limit_points(entries, value_keys))
     extra = {"fabric": {f"member{p_i:04d}_rose_{k}_{part}": v[part] for p_i, proto in enumerate(ens.members)
                         for k, v in proto.roses.items() for part in ("edges", "density")}}
     return history, final, None, summary, extra

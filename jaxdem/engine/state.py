@@ -71,6 +71,9 @@ class Control:
         strain_rate: ``(dim,)`` prescribed L_kk (1/s, mechanics sign: < 0 shortens).
         gain: dimensionless; the rate saturates at a relative stress error 1/gain.
         max_strain_rate: bound on |L_kk| of stress-controlled axes (1/s).
+        coupling: ``(dim, dim)``: the target of axis k is ``target_stress[k] + Σ_j coupling[k, j] σ_jj``
+            (zero for a fixed target; a stress path couples the targets to the measured stress of
+            its strain-controlled axis, :mod:`jaxdem.lab.stages`).
     """
 
     stress_controlled: jnp.ndarray
@@ -78,6 +81,7 @@ class Control:
     strain_rate: jnp.ndarray
     gain: jnp.ndarray
     max_strain_rate: jnp.ndarray
+    coupling: jnp.ndarray
 
 
 @dataclasses.dataclass

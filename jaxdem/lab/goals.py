@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax_md import dataclasses
 
-GOAL_VOID_RATIO, GOAL_STRESS, GOAL_AXIAL_STRAIN, GOAL_UNLOADED, GOAL_EQUILIBRIUM = range(5)
+GOAL_VOID_RATIO, GOAL_STRESS, GOAL_AXIAL_STRAIN, GOAL_UNLOADED, GOAL_EQUILIBRIUM, GOAL_DEVIATORIC_STRAIN = range(6)
 
 
 @dataclasses.dataclass
@@ -21,7 +21,7 @@ class Goal:
     stress_tol: jnp.ndarray
     ufi_tol: jnp.ndarray
     axis_mask: jnp.ndarray      # (dim,) one-hot loading axis
-    axial_strain: jnp.ndarray
+    axial_strain: jnp.ndarray   # the strain target: of the loading axis, or e_II (GOAL_DEVIATORIC_STRAIN)
     box0: jnp.ndarray           # (dim, dim) box at the stage start (columns)
     solids: jnp.ndarray         # solids volume (3D) / area (2D)
 
@@ -38,6 +38,14 @@ def axial_strain_of_box(box, box0, axis_mask):
     return jnp.sum(axis_mask * (1.0 - lengths / lengths0))
 
 
+def deviatoric_strain_of_box(box, box0):
+    """e_II = (e^d_ij e^d_ij)^½ of the engineering strains since the stage start (a cell that stays
+    orthogonal: the strain is diagonal)."""
+    eps = 1.0 - jnp.sqrt(jnp.sum(box**2, axis=0)) / jnp.sqrt(jnp.sum(box0**2, axis=0))
+    dev = eps - jnp.mean(eps)
+    return jnp.sqrt(jnp.sum(dev * dev))
+
+
 def stage_done(goal: Goal, params, state, row):
     """The one stop predicate of every stage (traced)."""
     s = jnp.diagonal(row["stress"])
@@ -47,8 +55,10 @@ def stage_done(goal: Goal, params, state, row):
     strain = axial_strain_of_box(state.box, goal.box0, goal.axis_mask)
     axial = jnp.sum(goal.axis_mask * s)
     lateral = jnp.sum((1.0 - goal.axis_mask) * s) / jnp.maximum(jnp.sum(1.0 - goal.axis_mask), 1.0)
+    e_ii = deviatoric_strain_of_box(state.box, goal.box0)
     return jnp.select(
         [goal.kind == GOAL_VOID_RATIO, goal.kind == GOAL_STRESS, goal.kind == GOAL_AXIAL_STRAIN,
-         goal.kind == GOAL_UNLOADED],
-        [e <= goal.void_ratio, at_stress & equilibrated, strain >= goal.axial_strain, axial <= lateral],
+         goal.kind == GOAL_UNLOADED, goal.kind == GOAL_DEVIATORIC_STRAIN],
+        [e <= goal.void_ratio, at_stress & equilibrated, strain >= goal.axial_strain, axial <= lateral,
+         e_ii >= goal.axial_strain],
         equilibrated)

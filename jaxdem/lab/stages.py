@@ -22,6 +22,14 @@ Kinds (reference paper §3–§4):
                 of the preparation (or ``target_stress``), until ``axial_strain``.
 ``unload``      the axis lengthens at ``strain_rate``, lateral stresses held, until
                 the axial stress is back at the lateral one (isotropic state).
+``stress_path`` (3D) a radial path in the deviatoric plane at constant mean stress, in the
+                direction ``direction_deg`` (or the paper's ``b`` with s0 ≥ s1 ≥ s2;
+                :mod:`jaxdem.measure.deviatoric`): the axis with the largest share of the
+                path's deviator is strained at ``strain_rate`` (shortened, or lengthened when
+                it carries the minor stress, :func:`path_servo`), the servo holds the two
+                others at the stresses that keep the path on its ray (targets coupled to the
+                measured stress of the strain-controlled axis), until e_II reaches
+                ``deviatoric_strain``.
 """
 from __future__ import annotations
 
@@ -33,8 +41,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdem.engine.state import Control
-from jaxdem.lab.goals import GOAL_AXIAL_STRAIN, GOAL_STRESS, GOAL_UNLOADED, GOAL_VOID_RATIO, Goal
+from jaxdem.lab.goals import (GOAL_AXIAL_STRAIN, GOAL_DEVIATORIC_STRAIN, GOAL_STRESS, GOAL_UNLOADED,
+                              GOAL_VOID_RATIO, Goal)
 from jaxdem.measure.conventions import mobilised_friction_angle_deg
+from jaxdem.measure.deviatoric import b_value, direction_of_b, path_direction, stress_ratio
 
 #: Relative tolerance on the stress of a stress goal.
 STRESS_TOL = 0.01
@@ -52,10 +62,11 @@ class StageContext:
     box0: np.ndarray             # (dim, dim) cell at the stage start (columns are cell vectors)
     solids: float                # solids volume (3D) / area (2D)
 
-    def control(self, stress_mask, target, rate, max_rate) -> Control:
+    def control(self, stress_mask, target, rate, max_rate, coupling=None) -> Control:
         f = lambda a: jnp.asarray(np.broadcast_to(np.asarray(a, float), (self.dim,)), self.dtype)
+        c = np.zeros((self.dim, self.dim)) if coupling is None else coupling
         return Control(f(stress_mask), f(target), f(rate), jnp.asarray(self.servo_gain, self.dtype),
-                       jnp.asarray(max_rate, self.dtype))
+                       jnp.asarray(max_rate, self.dtype), jnp.asarray(c, self.dtype))
 
     def goal(self, kind, *, void_ratio=0.0, stress=0.0, ufi_tol=0.01, axis=0, axial_strain=0.0) -> Goal:
         f = lambda a: jnp.asarray(a, self.dtype)
@@ -187,6 +198,59 @@ def _unload_progress(ctx: StageContext, st: dict, first, row):
     return f"q {q / 1e3:.1f} → 0.0 kPa", _approach(q0, q, 0.0)
 
 
+# ----------------------------------------------------------------------------- stress path
+
+def path_direction_deg(st: dict) -> float:
+    """θ of a stress-path stage: its ``direction_deg``, else that of its ``b`` (first sextant)."""
+    return st["direction_deg"] if st.get("direction_deg") is not None else direction_of_b(st["b"])
+
+
+def path_servo(direction_deg: float, mean_stress: float):
+    """How a radial path at constant mean stress p is driven: ``(axis, sign, target, coupling)``.
+
+    On the ray σ = p 1 + λ d (d the unit deviatoric direction), the stress of every axis is
+    affine in that of one axis a: σ_k = p (1 − d_k/d_a) + (d_k/d_a) σ_a. Axis a is strain
+    controlled, shortened (``sign`` −1) where d_a > 0 and lengthened (+1) where d_a < 0, and the
+    servo's targets of the others are that affine map. Axis a is the one with the largest |d_a|
+    (compression along it for b < 0.5, extension of the minor axis for b > 0.5, compression at
+    b = 0.5): the servo-controlled axes then move against the driven one, never with it, so that
+    straining them does not raise their own targets (driving b = 1 by compressing one of its two
+    equal major axes is unstable)."""
+    d = path_direction(direction_deg)
+    a = max(range(3), key=lambda k: (round(abs(d[k]), 12), d[k] > 0))
+    ratio = d / d[a]
+    coupling = np.zeros((3, 3))
+    coupling[:, a] = ratio
+    coupling[a, a] = 0.0
+    target = mean_stress * (1.0 - ratio)
+    target[a] = 0.0
+    return a, (-1.0 if d[a] > 0 else 1.0), target, coupling
+
+
+def _path_targets(ctx: StageContext, st: dict):
+    a, sign, target, coupling = path_servo(path_direction_deg(st), ctx.confining(st))
+    rate = st["strain_rate"]
+    stress_mask = np.ones(3)
+    stress_mask[a] = 0.0
+    # the servo-controlled axes must be able to outrun the driven one (dilatancy)
+    max_rate = max(ctx.servo_max_rate, 4.0 * rate)
+    return (ctx.control(stress_mask, target, sign * rate * (1 - stress_mask), max_rate, coupling),
+            ctx.goal(GOAL_DEVIATORIC_STRAIN, axis=a, axial_strain=st["deviatoric_strain"]))
+
+
+def _deviatoric_strain(ctx: StageContext, row) -> float:
+    eps = np.array([ctx.axial_strain(row, k) for k in range(ctx.dim)])
+    return float(np.linalg.norm(eps - eps.mean()))
+
+
+def _path_progress(ctx: StageContext, st: dict, first, row):
+    e_ii, target = _deviatoric_strain(ctx, row), st["deviatoric_strain"]
+    s = np.diagonal(row["stress"])
+    b = float(b_value(s))
+    return (f"e_II {100 * e_ii:.2f} / {100 * target:.1f} %, S_II/I1 {float(stress_ratio(s)):.3f}, b {b:.3f}",
+            min(1.0, max(0.0, e_ii / target)))
+
+
 #: Every stage kind, by its config name (``[[stages]] kind = ...``).
 STAGE_KINDS: dict[str, StageKind] = {
     "compaction": StageKind(_compaction_targets, _compaction_progress),
@@ -195,4 +259,5 @@ STAGE_KINDS: dict[str, StageKind] = {
     "shear": StageKind(_shear_targets, _shear_progress, rose_before="after_compaction",
                        rose_after="end_of_loading"),
     "unload": StageKind(_unload_targets, _unload_progress, rose_after="after_unloading"),
+    "stress_path": StageKind(_path_targets, _path_progress, rose_before="before_path", rose_after="end_of_path"),
 }

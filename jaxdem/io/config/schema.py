@@ -1076,6 +1076,44 @@ class Unload(RunningStage):
     axis: Annotated[int, Int(lambda dim: f"[0, {dim - 1}]")] = key("Loading axis.", 0)
 
 
+class StressPath(RunningStage):
+    """3D true-triaxial path: a radial path in the deviatoric plane at constant mean stress, given by the paper's
+    b = (s_1 - s_2)/(s_0 - s_2) (axes 0, 1, 2 carry the major, intermediate and minor stress) or by
+    direction_deg; the axis
+    with the largest share of the deviator is strained at strain_rate (shortened, or lengthened where it carries
+    the minor stress: b > 0.5) and the servo holds the other two on the path, until the deviatoric strain e_II
+    reaches deviatoric_strain."""
+
+    table: ClassVar[str] = "stages.stress_path"
+    #: Dimensions the kind exists in (the others take both).
+    dims: ClassVar[tuple[int, ...]] = (3,)
+    #: Groups of keys of which exactly one must be given.
+    one_of: ClassVar[tuple[tuple[str, ...], ...]] = (("b", "direction_deg"),)
+
+    kind: Literal["stress_path"] = key("What the stage does.", required=True)
+    target_stress: Annotated[float, Real("> 0")] = key(
+        "Mean stress held along the path; absent: the target_stress of the last earlier compaction (there must "
+        "be one).", unit="Pa")
+    b: Annotated[float, Real("[0, 1]")] = key(
+        "The paper's b = (s_1 - s_2)/(s_0 - s_2) of a path with s_0 >= s_1 >= s_2 (0: compression along axis "
+        "0; 1: extension along axis 2); or give direction_deg.")
+    direction_deg: Annotated[float, Real("[0, 360)")] = key(
+        "Direction of the path in the deviatoric plane, from the projection of axis 0 towards axis 1 (0: "
+        "compression along axis 0, 120 and 240: along axes 1 and 2; 60, 180, 300: extension along axes 2, 0, "
+        "1; b in [0, 1] is 0 to 60); or give b.", unit="degree")
+    deviatoric_strain: Annotated[float, Real("(0, 1)")] = key(
+        "Deviatoric strain e_II = (e^d_ij e^d_ij)^(1/2) (engineering strains from the stage start) at which "
+        "the stage ends.", 0.1)
+
+    def rules(self, ctx):
+        if ctx.get("dim", 3) not in self.dims:
+            raise Invalid("kind", "a stress_path stage needs dim = 3 (b and the deviatoric plane are defined by "
+                          "three principal stresses)", self.kind)
+        if (self.b is None) == (self.direction_deg is None):
+            raise Invalid("b", "give exactly one of {table}.b and {table}.direction_deg (the path's direction)"
+                          if self.b is None else "give only one of {table}.b and {table}.direction_deg", self.b)
+
+
 class SetFriction(StageBase):
     """Change the friction coefficient of every material (and optionally the damping); runs no steps."""
 
@@ -1090,15 +1128,15 @@ class SetFriction(StageBase):
 #: Each stage kind's model, by its ``kind``.
 STAGE_MODELS: dict[str, type[StageBase]] = {
     "compaction": Compaction, "equilibrate": Equilibrate, "shear": Shear, "unload": Unload,
-    "set_friction": SetFriction,
+    "stress_path": StressPath, "set_friction": SetFriction,
 }
 STAGE_KINDS = tuple(STAGE_MODELS)
 
 #: One ``[[stages]]`` entry: the model is picked by ``kind``.
-Stage = Annotated[Union[Compaction, Equilibrate, Shear, Unload, SetFriction], Field(discriminator="kind")]
+Stage = Annotated[Union[Compaction, Equilibrate, Shear, Unload, StressPath, SetFriction], Field(discriminator="kind")]
 
 #: Stage kinds that hold a confining stress (their own target_stress or an earlier compaction's).
-_HOLDING = ("equilibrate", "shear", "unload")
+_HOLDING = ("equilibrate", "shear", "unload", "stress_path")
 
 
 
