@@ -212,6 +212,8 @@ def readme_results() -> str:
     rows += [overview_lab_row(n, summary(n)) for n in LAB]
     if (RESULTS / "friction_sweep_2d.h5").exists():
         rows.append(sweep_overview_row("friction_sweep_2d"))
+    if (RESULTS / "true_triaxial_3d.h5").exists():
+        rows.append(true_triaxial_overview_row("true_triaxial_3d"))
     rows.append(["analytic impacts", "Hertz normal impact, restitution, Mindlin/Coulomb oblique impact against "
                  "their closed forms",
                  f"worst relative error {100 * worst[0.1]:.2f} % at `dt_factor` 0.1, {100 * worst[0.2]:.1f} % at "
@@ -725,6 +727,65 @@ def lab_friction_2d() -> str:
 
 # ---------------------------------------------------------------------------------------------
 # calibration
+
+def _point_max(summary: dict, point: dict, key: str) -> float:
+    """The largest ``key`` of a limit point's members' stress paths (the point's own value if stored)."""
+    if point.get(key) is not None:
+        return point[key]
+    return max(m["stress_path"][key] for m in summary["members"]
+               if m.get("stress_path") and abs(m["stress_path"]["direction_deg"] - point["direction_deg"]) < 1e-9)
+
+
+def limit_table(summary: dict) -> str:
+    """The limit points and the criterion fits of a true-triaxial ensemble, as Markdown."""
+    def pm(x, se, scale=1.0, d=3):
+        return f"{x * scale:.{d}f}" + ("" if se is None else f" ± {se * scale:.{d}f}")
+
+    rows = ["| b | seeds | S_II/I_1 at the limit | Lode angle (°) | p (kPa) | σ_I, σ_II, σ_III (kPa) | max b dev. "
+            "(records / smoothed) | max p dev. | mean / max UFI |", "|---|---|---|---|---|---|---|---|---|"]
+    for p in sorted(summary["limit_points"], key=lambda p: p["direction_deg"]):
+        s = ", ".join(f"{x / 1e3:.1f}" for x in p["principal_stresses_pa"])
+        rows.append(f"| {p['path_b']:g} | {p['n']} | {pm(p['s_ii_over_i1'], p['s_ii_over_i1_se'])} | "
+                    f"{pm(p['lode_angle_deg'], p['lode_angle_deg_se'], d=1)} | "
+                    f"{pm(p['mean_stress_pa'], p['mean_stress_pa_se'], 1e-3, 1)} | {s} | {p['b_max_deviation']:.3f} / "
+                    f"{_point_max(summary, p, 'b_max_deviation_smoothed'):.3f} | "
+                    f"{100 * p['mean_stress_max_deviation']:.1f} % | {100 * p['mean_unbalanced_force_index']:.2f} / "
+                    f"{100 * p['max_unbalanced_force_index']:.2f} % |")
+    fit = summary.get("criterion_fit", {})
+    names = {"mohr_coulomb": "Mohr–Coulomb", "lade_duncan": "Lade–Duncan", "cjs": "CJS"}
+    params = {"mohr_coulomb": lambda f: f"φ = {f['phi_deg']:.2f}°", "lade_duncan": lambda f: f"k₁ = {f['k1']:.2f}",
+              "cjs": lambda f: f"R_c = {f['r_c']:.4f}, γ = {f['gamma']:.3f}"}
+    rows += ["", "| criterion | fitted parameters | rms error of S_II/I_1 | largest error |", "|---|---|---|---|"]
+    for k, f in fit.items():
+        rows.append(f"| {names[k]} | {params[k](f)} | {100 * f['rms_relative_error']:.2f} % | "
+                    f"{100 * f['max_relative_error']:.2f} % |")
+    return "\n".join(rows)
+
+
+def true_triaxial_overview_row(name: str) -> list[str]:
+    """The README results row of the true-triaxial paths: the limit points' range and the criteria's fit errors."""
+    s = summary(name)
+    pts = sorted(s["limit_points"], key=lambda p: p["direction_deg"])
+    err = s["criterion_fit_error"]
+    seeds = len(pts[0]["seeds"])
+    bs = ", ".join(f"{p['path_b']:g}" for p in pts)
+    return ["true triaxial, 3D", f"paper §4.2.1, Figs. 10–12: radial paths b = {bs} at constant mean stress from the Table II dense "
+            f"sample, {seeds} seeds; limit points fitted by three criteria",
+            f"S_II/I₁ at the limit {fmt(pts[0]['s_ii_over_i1'], 3)} (b = {pts[0]['path_b']:g}) → "
+            f"{fmt(pts[-1]['s_ii_over_i1'], 3)} (b = {pts[-1]['path_b']:g}); rms fit error Mohr–Coulomb "
+            f"{100 * err['mohr_coulomb']:.1f} %, Lade–Duncan {100 * err['lade_duncan']:.1f} %, CJS {100 * err['cjs']:.1f} %",
+            "Lade–Duncan and CJS fit well; Mohr–Coulomb underestimates the limit for b between 0.25 and 0.75",
+            f"`jaxdem run configs/{name}.toml`", f"[criterion]({RES}/{name}_plane.png)"]
+
+
+def lab_true_triaxial() -> str:
+    """The failure criterion of the true-triaxial paths: limit points and the fitted criteria."""
+    s = summary("true_triaxial_3d")
+    v = s["versions"]
+    return limit_table(s) + (f"\n\nSource: `{RES}/true_triaxial_3d.h5` ({s['n_members']} members of "
+                             f"{s['n_particles']} spheres, one batched program, wall {s['wall_time_s'] / 60:.1f} min "
+                             f"on 2 cores; commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'}).")
+
 
 def cal_measured() -> str:
     """The calibration runs committed under experiments/results/calibration/: what each did and gave."""

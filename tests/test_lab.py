@@ -24,9 +24,11 @@ def _cfg(dim, n=60, stages=()):
 #: The 2D tests share the sample (n, seed, solid fraction) and so its compiled programs, found in the
 #: session's compilation cache (tests/conftest.py) when they run one after the other on one worker.
 LAB_2D = pytest.mark.xdist_group("lab_2d")
+#: The 3D test shares its sample and compiled step with tests/test_true_triaxial.py's small paths.
+LAB_3D = pytest.mark.xdist_group("lab_3d")
 
 
-@pytest.mark.parametrize("dim", [pytest.param(2, marks=LAB_2D), 3])
+@pytest.mark.parametrize("dim", [pytest.param(2, marks=LAB_2D), pytest.param(3, marks=LAB_3D)])
 def test_void_ratio_goal_and_stress_servo_hold(dim):
     target = 200e3
     cfg = _cfg(dim, stages=[

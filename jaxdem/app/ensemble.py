@@ -86,7 +86,8 @@ def limit_points(entries: list[dict], value_keys: list[str]) -> dict:
             point[m], point[f"{m}_se"] = _mean_se([lp[m] for lp in lps])
         point["principal_stresses_pa"], point["principal_stresses_pa_se"] = _mean_se(
             [np.sort(lp["principal_stresses_pa"])[::-1] for lp in lps])
-        for m in ("b_max_deviation", "mean_stress_max_deviation", "mean_unbalanced_force_index",
+        for m in ("b_max_deviation", "b_max_deviation_smoothed", "mean_stress_max_deviation",
+                  "mean_stress_max_deviation_smoothed", "mean_unbalanced_force_index",
                   "max_unbalanced_force_index", "residual_s_ii_over_i1"):
             point[m] = float(np.max([e["stress_path"][m] for e in es]) if m != "residual_s_ii_over_i1"
                              else np.mean([e["stress_path"][m] for e in es]))
