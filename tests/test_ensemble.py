@@ -66,11 +66,22 @@ def member_scenes(cfgs):
 
 
 @pytest.fixture(scope="session")
-def runs():
+def runs(tmp_path_factory):
+    """The members' single runs and their ensemble; the ensemble checkpoints every 1000 steps (to HDF5
+    files, listed in ``ens.written`` with their stage), which the single runs show changes nothing."""
+    from jaxdem.io.checkpoint import save_ensemble_checkpoint
     cfgs = [member_cfg(*m) for m in MEMBERS]
     scenes = member_scenes(cfgs)
     single = [Protocol(c, s, progress=False).run_all() for c, s in zip(cfgs, scenes)]
-    ens = EnsembleProtocol(cfgs, scenes, progress=False).run_all()
+    folder, written = tmp_path_factory.mktemp("ensemble_checkpoints"), []
+
+    def on_checkpoint(snap):
+        path = folder / f"ck{len(written):03d}.h5"
+        save_ensemble_checkpoint(path, snap)
+        written.append((snap.stage, path))
+
+    ens = EnsembleProtocol(cfgs, scenes, progress=False, checkpoint_every=1000, on_checkpoint=on_checkpoint).run_all()
+    ens.written = written
     return cfgs, single, ens
 
 
@@ -259,8 +270,8 @@ def test_bad_ensembles_are_config_errors_naming_the_key(ensemble, key):
 
 def test_an_interrupted_ensemble_stops_at_a_chunk_boundary():
     """SIGINT/SIGTERM (caught by catch_signals) stop an ensemble before its next chunk: it raises
-    RunInterrupted with the signal's exit code and writes nothing (it keeps no checkpoint). (Its own
-    scenes, not the module's runs: under xdist a module fixture runs once per worker that needs it.)"""
+    RunInterrupted with the signal's exit code and, without a checkpoint callback, writes nothing. (Its
+    own scenes, not the module's runs: under xdist a module fixture runs once per worker that needs it.)"""
     import signal
     from jaxdem.engine.signals import RunInterrupted, clear_interrupt, request_interrupt
     batch = Batch.of(member_scenes([member_cfg(*m) for m in MEMBERS[:2]]))
@@ -271,3 +282,36 @@ def test_an_interrupted_ensemble_stops_at_a_chunk_boundary():
     finally:
         clear_interrupt()
     assert err.value.exit_code == 143 and "not checkpointed" in str(err.value)
+
+
+def _assert_same_members(ref, other):
+    for k, (a, b) in enumerate(zip(ref.members, other.members)):
+        assert [i["steps"] for i in a.stage_info] == [i["steps"] for i in b.stage_info], k
+        ha, hb = a.history(), b.history()
+        assert set(ha) == set(hb)
+        for name in ha:
+            np.testing.assert_array_equal(ha[name], hb[name], err_msg=f"member {k}: {name}")
+        for name in ("position", "velocity", "angular_velocity", "box", "pair_history"):
+            np.testing.assert_array_equal(np.asarray(getattr(a.scene.state, name)),
+                                          np.asarray(getattr(b.scene.state, name)), err_msg=f"member {k}: {name}")
+        assert set(a.roses) == set(b.roses)
+    for sa, sb in zip(ref.stage_stats, other.stage_stats):
+        assert {k: v for k, v in sa.items() if "time" not in k} == {k: v for k, v in sb.items() if "time" not in k}
+
+
+@RUNS
+def test_a_checkpointed_ensemble_resumes_bitwise(runs):
+    """The ensemble's checkpoints (every 1000 steps: in the preparation, run as two groups, and in the
+    shear, run as three), read back from their files into a fresh ensemble of freshly built scenes:
+    each continuation ends bitwise where the uninterrupted ensemble ends."""
+    from jaxdem.io.checkpoint import load_ensemble_checkpoint
+    cfgs, _, ref = runs
+    stages = sorted({k for k, _ in ref.written})
+    assert 1 in stages and 3 in stages, ref.written   # mid-preparation (two groups) and mid-shear (three)
+    for stage in (1, 3):
+        path = next(p for k, p in ref.written if k == stage)
+        scenes = member_scenes(cfgs)
+        snap = load_ensemble_checkpoint(path, scenes)
+        assert snap.stage == stage and len(snap.groups) == (2 if stage == 1 else 3)
+        again = EnsembleProtocol(cfgs, scenes, progress=False).run_all(resume=snap)
+        _assert_same_members(ref, again)

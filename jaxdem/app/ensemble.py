@@ -19,6 +19,7 @@ import numpy as np
 
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene, final_arrays
+from jaxdem.engine.runner import RunInterrupted
 from jaxdem.io.config.ensemble import members as ensemble_members
 from jaxdem.lab.ensemble import EnsembleProtocol
 from jaxdem.measure.criteria import fit_criteria
@@ -102,8 +103,13 @@ def limit_points(entries: list[dict], value_keys: list[str]) -> dict:
     return out
 
 
-def run_ensemble(cfg: dict, *, devices=None):
+def run_ensemble(cfg: dict, *, devices=None, checkpoint_path=None, resume=None):
     """Run the members of ``cfg["ensemble"]``; returns (history, final, trajectory, summary, extra).
+
+    ``checkpoint_path``: where the running stage is checkpointed every ``run.checkpoint_every`` steps
+    and on an interruption (None = nowhere); ``resume``: an ensemble checkpoint of this config to
+    continue from (the result is bitwise that of the uninterrupted ensemble). An interruption raises
+    :class:`jaxdem.engine.runner.RunInterrupted` after the checkpoint; no partial result is written.
 
     Under ``jax.distributed`` (several processes) each process runs a contiguous share of the
     members (``n_all * i // P`` to ``n_all * (i + 1) // P`` for process i of P) on its own devices;
@@ -123,9 +129,26 @@ def run_ensemble(cfg: dict, *, devices=None):
         scenes.append(scene)
         crits.append(crit)
         ke_limits.append(default_ke_limit(m.cfg, energy_budget(m.cfg, scene, 0)))
+    snap = None
+    if resume is not None:
+        from jaxdem.io.checkpoint import check_resume_config, load_ensemble_checkpoint, read_ensemble_checkpoint
+        data = read_ensemble_checkpoint(resume)
+        check_resume_config(data["config"], cfg, resume)
+        snap = load_ensemble_checkpoint(resume, scenes, data)
+    on_checkpoint = None
+    if checkpoint_path is not None:
+        from jaxdem.io.checkpoint import save_ensemble_checkpoint
+        from jaxdem.io.config import dump_toml
+        text = dump_toml(cfg)
+        on_checkpoint = lambda s: save_ensemble_checkpoint(checkpoint_path, s, text)  # noqa: E731
     ens = EnsembleProtocol([m.cfg for m in members], scenes, progress=cfg["run"]["progress"], ke_limit=ke_limits,
-                           devices=devices)
-    ens.run_all()
+                           devices=devices, checkpoint_every=cfg["run"]["checkpoint_every"], on_checkpoint=on_checkpoint)
+    try:
+        ens.run_all(resume=snap)
+    except RunInterrupted as err:
+        if checkpoint_path is not None:
+            err.checkpoint = str(checkpoint_path)
+        raise
     value_keys = ["friction", "rolling_friction", "rotation_blocked", "seed"] + list((cfg["ensemble"].get("set") or {}))
     entries, rows, finals = [], [], []
     for m, proto in zip(members, ens.members):
@@ -154,7 +177,11 @@ def run_ensemble(cfg: dict, *, devices=None):
         # particle-steps of the members' own protocols per second of the batch
         "particle_steps_per_s": n * member_steps / wall,
         "complete": all(e["stages_reached"] for e in entries), "interrupted": False,
+        # the stages' wall times add up every session of a resumed ensemble
+        "stages_wall_time_s": float(sum(s.get("wall_time_s", 0.0) for s in ens.stage_stats)),
     }
+    if snap is not None:
+        summary["resumed_in_stage"] = snap.stage
     if any("stress_path" in e for e in entries):
         summary.update(limit_points(entries, value_keys))
     extra = {"fabric": {f"member{p_i:04d}_rose_{k}_{part}": v[part] for p_i, proto in enumerate(ens.members)

@@ -51,7 +51,7 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
 
     Args:
         out: result file (written atomically); None = nothing written.
-        resume: continue an interrupted run (explicit scene or lab protocol) from a
+        resume: continue an interrupted run (explicit scene, lab protocol or ensemble) from a
             checkpoint: a path, or True for the default checkpoint beside ``out``
             (``<out>.ckpt.h5``). It must have been written for this config (only
             :data:`jaxdem.io.checkpoint.RESUME_MAY_CHANGE` may differ).
@@ -81,10 +81,8 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
     with jax.enable_x64(cfg["precision"] == "float64"), catch_signals():
         try:
             if cfg.get("ensemble") is not None:
-                if resume is not None:
-                    raise CheckpointError("an ensemble is not checkpointed and cannot be resumed: run it again")
                 from jaxdem.app.ensemble import run_ensemble
-                history, final, traj, summary, extra = run_ensemble(cfg)
+                history, final, traj, summary, extra = run_ensemble(cfg, checkpoint_path=ckpt, resume=resume)
             elif cfg["experiment"] == "explicit":
                 history, final, traj, summary = run_explicit(cfg, checkpoint_path=ckpt, resume=resume)
                 extra = None

@@ -262,6 +262,32 @@ def _place(tree, devices):
 
 # ----------------------------------------------------------------------------- the run
 @dataclass
+class BatchSnapshot:
+    """What a batched run needs to continue from a chunk boundary (what an ensemble checkpoint
+    stores of its running stage, :mod:`jaxdem.io.checkpoint`).
+
+    Attributes:
+        batch: every member's params and state (and scenes, with their neighbor allocations).
+        parts: per member, the rows recorded so far in this run (a dict of arrays; empty if none).
+        records, done, origin: per member, records taken, goal reached, step at the run's start.
+        refresh_steps, reallocations: the run's counts so far.
+        wall_time_s, compile_time_s: accumulated over the sessions so far.
+        reason: "periodic" or "interrupted".
+    """
+
+    batch: Batch
+    parts: list
+    records: np.ndarray
+    done: np.ndarray
+    origin: np.ndarray
+    refresh_steps: int = 0
+    reallocations: int = 0
+    wall_time_s: float = 0.0
+    compile_time_s: float = 0.0
+    reason: str = "periodic"
+
+
+@dataclass
 class BatchOutput:
     """Result of :func:`run_batch`: the batch after it and one :class:`RunOutput` per member
     (its scene, rows, steps, whether its goal was reached; the wall time is the batch's)."""
@@ -277,7 +303,8 @@ class BatchOutput:
 
 def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps: int = 2000, stop=None,
               progress: bool = True, progress_fn=None, label: str = "ensemble", ke_limit: float | None = None,
-              max_reallocations: int = 20, devices=None) -> BatchOutput:
+              max_reallocations: int = 20, devices=None, checkpoint_every: int = 0, on_checkpoint=None,
+              resume: BatchSnapshot | None = None) -> BatchOutput:
     """Advance every member of ``batch`` by up to ``steps`` steps, as :func:`jaxdem.engine.runner.run`
     does one scene: records every ``record_every`` steps; ``stop = (predicate, goals)`` with
     ``goals`` stacked on the member axis ends each member at its first record where its goal holds.
@@ -287,17 +314,24 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
             least advanced member still running.
         ke_limit: kinetic energy (J) that signals an instability, one for all or a list per member.
         devices: devices to shard the member axis over (default: every local device).
+        checkpoint_every: steps between checkpoints (0 = off): at the first chunk boundary after
+            each multiple of the batch's step count, ``on_checkpoint(snapshot)`` is called with a
+            :class:`BatchSnapshot`; it is also called before an interruption is raised.
+        resume: a :class:`BatchSnapshot` to continue from (its batch replaces ``batch``); the
+            continuation is bitwise the uninterrupted run.
 
     Raises:
         SimulationError: a runtime guard fired in a member (named), or a list could not grow.
         RunInterrupted: SIGINT/SIGTERM (:func:`jaxdem.engine.signals.catch_signals`), honoured at the
-            next chunk boundary; an ensemble is not checkpointed.
+            next chunk boundary (after a checkpoint, when ``on_checkpoint`` is given).
     """
     devices = list(jax.local_devices() if devices is None else devices)
     record_every = max(1, min(record_every, steps))
     n_total = math.ceil(steps / record_every)
     per_chunk = max(1, min(n_total, chunk_steps // record_every))
     stop_fn, goal = stop if stop is not None else (None, None)
+    if resume is not None:
+        batch = resume.batch
     members = batch.size
     padded = len(devices) * math.ceil(members / len(devices))
     if goal is None:
@@ -308,18 +342,35 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
     done = np.zeros(members, bool)
     origin = np.asarray(batch.state.step).copy()
     reallocs = refresh = 0
-    compile_time = 0.0
+    compile_time = prior_wall = prior_compile = 0.0
+    if resume is not None:
+        parts = [[dict(p)] if p else [] for p in resume.parts]
+        records, done, origin = (np.array(a) for a in (resume.records, resume.done, resume.origin))
+        reallocs, refresh = resume.reallocations, resume.refresh_steps
+        prior_wall, prior_compile = resume.wall_time_s, resume.compile_time_s
     t0 = _time.perf_counter()
     bar = Progress(label, n_total * record_every, 0, progress_fn=(lambda a, b: ("", 0.0)) if progress_fn else None) \
         if progress else None
     params, state = batch.params, batch.state
+    every = int(checkpoint_every) if on_checkpoint is not None else 0
+    next_checkpoint = (int(np.max(np.asarray(state.step))) // every + 1) * every if every else None
+
+    def snapshot(reason: str) -> BatchSnapshot:
+        rows = [{name: np.concatenate([p[name] for p in parts[k]]) for name in parts[k][0]} if parts[k] else {}
+                for k in range(members)]
+        return BatchSnapshot(replace(batch, params=params, state=state), rows, records.copy(), done.copy(),
+                             origin.copy(), refresh, reallocs, prior_wall + _time.perf_counter() - t0,
+                             prior_compile + compile_time, reason)
+
     try:
         while True:
             signum = interrupt_requested()
             if signum is not None:
-                # an ensemble keeps no checkpoint: it stops at the chunk boundary, nothing written
-                raise RunInterrupted(f"ensemble interrupted by {signal.Signals(signum).name} in {label} "
-                                     f"(not checkpointed: run it again)", signum)
+                if on_checkpoint is not None:
+                    on_checkpoint(snapshot("interrupted"))
+                raise RunInterrupted(f"ensemble interrupted by {signal.Signals(signum).name} in {label}"
+                                     + ("" if on_checkpoint is not None else " (not checkpointed: run it again)"),
+                                     signum)
             left = np.where(done, 0, np.minimum(per_chunk, n_total - records))
             active = np.nonzero(left)[0]
             if not active.size:
@@ -381,10 +432,14 @@ def run_batch(batch: Batch, steps: int, record_every: int = 100, *, chunk_steps:
                 else:
                     bar.update(int(np.max(np.asarray(state.step) - origin)), float(np.max(np.asarray(state.time))),
                                [])
+            if next_checkpoint is not None and int(np.max(np.asarray(state.step))) >= next_checkpoint:
+                on_checkpoint(snapshot("periodic"))
+                next_checkpoint = (int(np.max(np.asarray(state.step))) // every + 1) * every
     finally:
         if bar is not None:
             bar.close()
-    wall = _time.perf_counter() - t0
+    wall = prior_wall + _time.perf_counter() - t0
+    compile_time += prior_compile
     batch = replace(batch, params=params, state=state)
     outs = []
     for k in range(members):

@@ -113,49 +113,30 @@ def _static_neighbor_fields(nbrs) -> dict:
             "format": str(nbrs.format)}
 
 
-def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") -> Path:
-    """Write ``snap`` to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
-    
-    path = Path(path)
-    scene = snap.scene
-    state_leaves, _ = _leaves(scene.state)
-    param_leaves, _ = _leaves(scene.params)
-    meta = {
-        "step": snap.step, "time": float(np.asarray(scene.state.time)), "records_done": snap.records_done,
-        "origin_step": snap.origin_step, "steps": snap.steps, "record_every": snap.record_every,
-        "trajectory_every": snap.trajectory_every, "reallocations": snap.reallocations,
-        "wall_time_s": snap.wall_time_s, "compile_time_s": snap.compile_time_s, "reason": snap.reason,
-        "stopped": snap.stopped, "alloc_box_factor": float(scene.alloc_box_factor),
-        "state_leaves": _describe(state_leaves), "params_leaves": _describe(param_leaves),
-        "neighbors": _static_neighbor_fields(scene.state.neighbors), "n_particles": scene.n,
-        "caller": snap.meta,
-    }
+def _write_scene(g, scene) -> None:
+    """A scene's state and params leaves, and its last neighbor allocation, into HDF5 group ``g``."""
+    for group, leaves in (("state", _leaves(scene.state)[0]), ("params", _leaves(scene.params)[0])):
+        sub = g.create_group(group)
+        for k, a in enumerate(leaves):
+            sub.create_dataset(f"leaf_{k:03d}", data=a)
+    alloc = scene.info.get("neighbor_alloc")
+    if alloc is not None:
+        sub = g.create_group("neighbor_alloc")
+        sub.create_dataset("position", data=np.asarray(alloc["position"]))
+        sub.create_dataset("box", data=np.asarray(alloc["box"]))
+        sub.attrs["extra_capacity"] = int(alloc["extra_capacity"])
+        sub.create_dataset("count_box", data=np.asarray(alloc["count_box"]))
+        sub.attrs["min_capacity"] = int(alloc["min_capacity"])
+        sub.attrs["min_width"] = int(alloc["min_width"])
+
+
+def _atomic_write(path: Path, fill) -> Path:
+    """Write an HDF5 file by ``fill(h5)`` to a temporary file beside ``path``, fsync it, move it onto ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.tmp_path(path)
     try:
         with h5py.File(tmp, "w") as h5:
-            h5.attrs["format"] = FORMAT
-            h5.attrs["format_version"] = FORMAT_VERSION
-            h5.attrs["config"] = str(config_text)
-            h5.attrs["meta"] = json.dumps(meta)
-            for group, leaves in (("state", state_leaves), ("params", param_leaves)):
-                g = h5.create_group(group)
-                for k, a in enumerate(leaves):
-                    g.create_dataset(f"leaf_{k:03d}", data=a)
-            alloc = scene.info.get("neighbor_alloc")
-            if alloc is not None:
-                g = h5.create_group("neighbor_alloc")
-                g.create_dataset("position", data=np.asarray(alloc["position"]))
-                g.create_dataset("box", data=np.asarray(alloc["box"]))
-                g.attrs["extra_capacity"] = int(alloc["extra_capacity"])
-                g.create_dataset("count_box", data=np.asarray(alloc["count_box"]))
-                g.attrs["min_capacity"] = int(alloc["min_capacity"])
-                g.attrs["min_width"] = int(alloc["min_width"])
-            output.write_group(h5, "history", snap.history or {})
-            if snap.trajectory:
-                output.write_group(h5, "trajectory", snap.trajectory)
-            if snap.arrays:
-                output.write_group(h5, "extra", snap.arrays)
+            fill(h5)
             h5.flush()
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -172,9 +153,57 @@ def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") 
     return path
 
 
+def save_checkpoint(path: str | Path, snap: RunSnapshot, config_text: str = "") -> Path:
+    """Write ``snap`` to ``path`` atomically (temporary file, fsync, ``os.replace``)."""
+    scene = snap.scene
+    meta = {
+        "step": snap.step, "time": float(np.asarray(scene.state.time)), "records_done": snap.records_done,
+        "origin_step": snap.origin_step, "steps": snap.steps, "record_every": snap.record_every,
+        "trajectory_every": snap.trajectory_every, "reallocations": snap.reallocations,
+        "wall_time_s": snap.wall_time_s, "compile_time_s": snap.compile_time_s, "reason": snap.reason,
+        "stopped": snap.stopped, "alloc_box_factor": float(scene.alloc_box_factor),
+        "state_leaves": _describe(_leaves(scene.state)[0]), "params_leaves": _describe(_leaves(scene.params)[0]),
+        "neighbors": _static_neighbor_fields(scene.state.neighbors), "n_particles": scene.n,
+        "caller": snap.meta,
+    }
+
+    def fill(h5):
+        h5.attrs["format"] = FORMAT
+        h5.attrs["format_version"] = FORMAT_VERSION
+        h5.attrs["config"] = str(config_text)
+        h5.attrs["meta"] = json.dumps(meta)
+        _write_scene(h5, scene)
+        output.write_group(h5, "history", snap.history or {})
+        if snap.trajectory:
+            output.write_group(h5, "trajectory", snap.trajectory)
+        if snap.arrays:
+            output.write_group(h5, "extra", snap.arrays)
+
+    return _atomic_write(Path(path), fill)
+
+
 def _read_group(group) -> dict:
     """A group as a nested dict of numpy arrays (the inverse of :func:`jaxdem.io.output.write_group`)."""
     return {k: _read_group(v) if isinstance(v, h5py.Group) else np.asarray(v[()]) for k, v in group.items()}
+
+
+def _read_scene(g) -> dict:
+    """``{"state": [arrays], "params": [arrays], "neighbor_alloc": dict | None}`` of a group written by
+    :func:`_write_scene`."""
+    out = {}
+    for group in ("state", "params"):
+        sub = g[group]
+        out[group] = [np.asarray(sub[f"leaf_{k:03d}"][()]) for k in range(len(sub))]
+    if "neighbor_alloc" in g:
+        sub = g["neighbor_alloc"]
+        out["neighbor_alloc"] = {"position": np.asarray(sub["position"][()]), "box": np.asarray(sub["box"][()]),
+                                 "extra_capacity": int(sub.attrs["extra_capacity"]),
+                                 "count_box": np.asarray(sub["count_box"][()]),
+                                 "min_capacity": int(sub.attrs["min_capacity"]),
+                                 "min_width": int(sub.attrs["min_width"])}
+    else:
+        out["neighbor_alloc"] = None
+    return out
 
 
 def read_checkpoint(path: str | Path) -> dict:
@@ -193,18 +222,7 @@ def read_checkpoint(path: str | Path) -> dict:
         meta = json.loads(h5.attrs["meta"])
         config = h5.attrs.get("config", "")
         out = {"meta": meta, "config": config.decode() if isinstance(config, bytes) else str(config)}
-        for group in ("state", "params"):
-            g = h5[group]
-            out[group] = [np.asarray(g[f"leaf_{k:03d}"][()]) for k in range(len(g))]
-        if "neighbor_alloc" in h5:
-            g = h5["neighbor_alloc"]
-            out["neighbor_alloc"] = {"position": np.asarray(g["position"][()]), "box": np.asarray(g["box"][()]),
-                                     "extra_capacity": int(g.attrs["extra_capacity"]),
-                                     "count_box": np.asarray(g["count_box"][()]),
-                                     "min_capacity": int(g.attrs["min_capacity"]),
-                                     "min_width": int(g.attrs["min_width"])}
-        else:
-            out["neighbor_alloc"] = None
+        out.update(_read_scene(h5))
         out["history"] = {k: np.asarray(v[()]) for k, v in h5["history"].items()} if "history" in h5 else {}
         out["trajectory"] = ({k: np.asarray(v[()]) for k, v in h5["trajectory"].items()}
                              if "trajectory" in h5 else None)
@@ -277,3 +295,128 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
                        wall_time_s=float(meta["wall_time_s"]), compile_time_s=float(meta["compile_time_s"]),
                        reason=meta["reason"], stopped=bool(meta["stopped"]), meta=meta.get("caller", {}),
                        arrays=data.get("extra", {}))
+
+
+# ----------------------------------------------------------------------------- ensembles
+ENSEMBLE_FORMAT = "jaxdem-ensemble-checkpoint"
+ENSEMBLE_FORMAT_VERSION = 1
+
+
+def save_ensemble_checkpoint(path: str | Path, snap, config_text: str = "") -> Path:
+    """Write an ensemble protocol's :class:`~jaxdem.lab.ensemble.EnsembleSnapshot` to ``path``
+    atomically: one group per member group (its representative's state, params, neighbor
+    allocation, rows of the running stage and protocol bookkeeping), the run's counts in ``meta``."""
+    b = snap.batch
+    meta = {"stage": int(snap.stage), "groups": [[int(i) for i in g] for g in snap.groups],
+            "rebuilds0": [int(x) for x in snap.rebuilds0], "stage_stats": snap.stage_stats,
+            "records": np.asarray(b.records).tolist(), "done": np.asarray(b.done).tolist(),
+            "origin": np.asarray(b.origin).tolist(), "refresh_steps": int(b.refresh_steps),
+            "reallocations": int(b.reallocations), "wall_time_s": float(b.wall_time_s),
+            "compile_time_s": float(b.compile_time_s), "reason": b.reason,
+            "neighbors": _static_neighbor_fields(b.batch.state.neighbors), "n_particles": b.batch.scene.n,
+            "bookkeeping": [m for m, _ in snap.bookkeeping]}
+
+    def fill(h5):
+        h5.attrs["format"] = ENSEMBLE_FORMAT
+        h5.attrs["format_version"] = ENSEMBLE_FORMAT_VERSION
+        h5.attrs["config"] = str(config_text)
+        h5.attrs["meta"] = json.dumps(meta)
+        for j, scene in enumerate(b.batch.members()):
+            g = h5.create_group(f"group_{j:03d}")
+            _write_scene(g, scene)
+            output.write_group(g, "history", b.parts[j] or {})
+            output.write_group(g, "extra", snap.bookkeeping[j][1])
+
+    return _atomic_write(Path(path), fill)
+
+
+def is_ensemble_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` is an ensemble's checkpoint (False for a single run's, or an unreadable file)."""
+    try:
+        with h5py.File(path, "r") as h5:
+            return h5.attrs.get("format") == ENSEMBLE_FORMAT
+    except OSError:
+        return False
+
+
+def read_ensemble_checkpoint(path: str | Path) -> dict:
+    """The raw contents: ``{"meta", "config", "groups": [{"state", "params", "neighbor_alloc", "history",
+    "extra"}, ...]}``."""
+    path = Path(path)
+    try:
+        h5 = h5py.File(path, "r")
+    except (OSError, FileNotFoundError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from None
+    with h5:
+        if h5.attrs.get("format") != ENSEMBLE_FORMAT:
+            raise CheckpointError(f"{path} is not the checkpoint of an ensemble")
+        if int(h5.attrs.get("format_version", -1)) != ENSEMBLE_FORMAT_VERSION:
+            raise CheckpointError(f"{path}: unsupported ensemble checkpoint version {h5.attrs.get('format_version')}")
+        meta = json.loads(h5.attrs["meta"])
+        config = h5.attrs.get("config", "")
+        groups = []
+        for j in range(len(meta["groups"])):
+            g = h5[f"group_{j:03d}"]
+            d = _read_scene(g)
+            d["history"] = {k: np.asarray(v[()]) for k, v in g["history"].items()} if "history" in g else {}
+            d["extra"] = _read_group(g["extra"]) if "extra" in g else {}
+            groups.append(d)
+    return {"meta": meta, "config": config.decode() if isinstance(config, bytes) else str(config), "groups": groups}
+
+
+def load_ensemble_checkpoint(path: str | Path, scenes: list, data: dict | None = None):
+    """Rebuild the :class:`~jaxdem.lab.ensemble.EnsembleSnapshot` of an ensemble checkpoint on ``scenes``
+    (every member's scene, built from the same config as when it was written).
+
+    The members' neighbor lists share one structure (capacity, slot-map width, cell grid: the largest of
+    the members', :func:`jaxdem.engine.ensemble.unify_lists`); it is rebuilt from the stored static fields
+    and the stored leaves, so the continued batch is bitwise the uninterrupted one.
+
+    Raises:
+        CheckpointError: unreadable file, or one written for other members or another scene.
+    """
+    import dataclasses as std_dataclasses
+
+    import jax
+
+    from jaxdem.engine.ensemble import Batch, BatchSnapshot, stack
+    from jaxdem.lab.ensemble import EnsembleSnapshot
+    from jaxdem.space.neighbors import PairList, _ValueArray
+    data = read_ensemble_checkpoint(path) if data is None else data
+    meta = data["meta"]
+    groups = meta["groups"]
+    if sorted(i for g in groups for i in g) != list(range(len(scenes))):
+        raise CheckpointError(f"{path}: the checkpoint's members {groups} are not this ensemble's "
+                              f"{len(scenes)} members: it was written for another ensemble")
+    if int(meta["n_particles"]) != scenes[0].n:
+        raise CheckpointError(f"{path}: the checkpoint has {meta['n_particles']} particles per member, this "
+                              f"ensemble {scenes[0].n}")
+    stored = meta["neighbors"]
+    nb0 = scenes[groups[0][0]].state.neighbors
+    if str(nb0.format) != stored["format"]:
+        raise CheckpointError(f"{path}: neighbor-list format {stored['format']}, this scene's {nb0.format}")
+    fields = {"max_occupancy": stored["max_occupancy"], "cell_list_capacity": stored["cell_list_capacity"],
+              "cell_size": None if stored["cell_size"] is None else _ValueArray(np.asarray(stored["cell_size"]))}
+    # one list structure for every member (as unify_lists made it), the leaves the stored ones
+    template_list = PairList(nb0.idx, nb0.slots, std_dataclasses.replace(nb0.grid, **fields), nb0.overflow)
+    members = []
+    for j, g in enumerate(groups):
+        fresh, d = scenes[g[0]], data["groups"][j]
+        leaves, treedef = jax.tree_util.tree_flatten(replace(fresh.state, neighbors=template_list))
+        if len(leaves) != len(d["state"]):
+            raise CheckpointError(f"{path}: group {j}'s state has {len(d['state'])} leaves, this scene's "
+                                  f"{len(leaves)}: it was written for a different scene")
+        state = jax.tree_util.tree_unflatten(treedef, [jax.numpy.asarray(a) for a in d["state"]])
+        params = _restore(fresh.params, d["params"], "params", path)
+        info = dict(fresh.info)
+        if d["neighbor_alloc"] is not None:
+            info["neighbor_alloc"] = d["neighbor_alloc"]
+        members.append(replace(fresh, state=state, params=params, info=info))
+    batch = Batch(members, stack([s.params for s in members]), stack([s.state for s in members]))
+    snap = BatchSnapshot(batch, [d["history"] for d in data["groups"]], np.asarray(meta["records"]),
+                         np.asarray(meta["done"], bool), np.asarray(meta["origin"]), int(meta["refresh_steps"]),
+                         int(meta["reallocations"]), float(meta["wall_time_s"]), float(meta["compile_time_s"]),
+                         meta["reason"])
+    return EnsembleSnapshot(int(meta["stage"]), groups, snap,
+                            [(m, d["extra"]) for m, d in zip(meta["bookkeeping"], data["groups"])],
+                            meta["rebuilds0"], meta["stage_stats"])
