@@ -842,6 +842,7 @@ BLOCKS = {
     "val_stability_compaction": ("docs/validation.md", val_stability_compaction),
     "val_stability_drift": ("docs/validation.md", val_stability_drift),
     "cal_measured": ("docs/calibration.md", cal_measured),
+    "lab_true_triaxial": ("docs/laboratory.md", lab_true_triaxial),
 }
 
 

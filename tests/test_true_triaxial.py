@@ -159,7 +159,8 @@ def test_limit_points_average_seeds_and_fit():
                   "principal_stresses_pa": list(s)}
             entries.append({"seed": seed, "stages[3].b": b, "stress_path": {
                 "limit_point": lp, "direction_deg": t, "b": b, "b_max_deviation": 0.01,
-                "mean_stress_max_deviation": 0.01, "mean_unbalanced_force_index": 0.005,
+                "b_max_deviation_smoothed": 0.005, "mean_stress_max_deviation": 0.01,
+                "mean_stress_max_deviation_smoothed": 0.005, "mean_unbalanced_force_index": 0.005,
                 "max_unbalanced_force_index": 0.01, "residual_s_ii_over_i1": 0.2}})
     out = limit_points(entries, ["stages[3].b", "seed"])
     assert [p["stages[3].b"] for p in out["limit_points"]] == [0.0, 0.25, 0.5, 1.0]
