@@ -91,21 +91,27 @@ def test_groups_follow_the_configs(runs):
     assert [s["groups"] for s in ens.stage_stats] == [2, 2, 3, 3]
 
 
+def _assert_same_protocol(a, b, k):
+    """Bitwise: two protocols (of member ``k``) with the same stage ends, rebuilds, records and final state."""
+    assert [i["steps"] for i in a.stage_info] == [i["steps"] for i in b.stage_info], k
+    assert [i.get("reached") for i in a.stage_info] == [i.get("reached") for i in b.stage_info]
+    assert int(a.scene.state.rebuilds) == int(b.scene.state.rebuilds), k
+    ha, hb = a.history(), b.history()
+    assert set(ha) == set(hb)
+    for name in ha:
+        np.testing.assert_array_equal(ha[name], hb[name], err_msg=f"member {k}: {name}")
+    for name in ("position", "velocity", "angular_velocity", "box", "pair_history"):
+        np.testing.assert_array_equal(np.asarray(getattr(a.scene.state, name)),
+                                      np.asarray(getattr(b.scene.state, name)), err_msg=f"member {k}: {name}")
+
+
 @RUNS
 def test_members_follow_their_own_protocol(runs):
     """Bitwise: the same stage ends, rebuilds, records and final state as the member's single run."""
     _, single, ens = runs
     for k, (a, b) in enumerate(zip(single, ens.members)):
-        assert [i["steps"] for i in a.stage_info] == [i["steps"] for i in b.stage_info], k
-        assert [i.get("reached") for i in a.stage_info] == [i.get("reached") for i in b.stage_info]
-        assert int(a.scene.state.rebuilds) == int(b.scene.state.rebuilds), k
+        _assert_same_protocol(a, b, k)
         ha, hb = a.history(), b.history()
-        assert set(ha) == set(hb)
-        for name in ha:
-            np.testing.assert_array_equal(ha[name], hb[name], err_msg=f"member {k}: {name}")
-        for name in ("position", "velocity", "angular_velocity", "box", "pair_history"):
-            np.testing.assert_array_equal(np.asarray(getattr(a.scene.state, name)),
-                                          np.asarray(getattr(b.scene.state, name)), err_msg=f"member {k}: {name}")
         sa, sb = a.summary(ha), b.summary(hb)
         for s in (sa, sb):
             for st in s.pop("stages"):
@@ -286,14 +292,7 @@ def test_an_interrupted_ensemble_stops_at_a_chunk_boundary():
 
 def _assert_same_members(ref, other):
     for k, (a, b) in enumerate(zip(ref.members, other.members)):
-        assert [i["steps"] for i in a.stage_info] == [i["steps"] for i in b.stage_info], k
-        ha, hb = a.history(), b.history()
-        assert set(ha) == set(hb)
-        for name in ha:
-            np.testing.assert_array_equal(ha[name], hb[name], err_msg=f"member {k}: {name}")
-        for name in ("position", "velocity", "angular_velocity", "box", "pair_history"):
-            np.testing.assert_array_equal(np.asarray(getattr(a.scene.state, name)),
-                                          np.asarray(getattr(b.scene.state, name)), err_msg=f"member {k}: {name}")
+        _assert_same_protocol(a, b, k)
         assert set(a.roses) == set(b.roses)
     for sa, sb in zip(ref.stage_stats, other.stage_stats):
         assert {k: v for k, v in sa.items() if "time" not in k} == {k: v for k, v in sb.items() if "time" not in k}

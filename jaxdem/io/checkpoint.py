@@ -206,22 +206,30 @@ def _read_scene(g) -> dict:
     return out
 
 
-def read_checkpoint(path: str | Path) -> dict:
-    """The raw contents: ``{"meta", "config", "state": [arrays], "params": [arrays],
-    "neighbor_alloc": dict | None, "history": dict, "trajectory": dict | None, "extra": dict}``."""
+def _open(path, fmt: str, version: int, what: str):
+    """An open checkpoint file of format ``fmt``/``version`` and its ``{"meta", "config"}``."""
     path = Path(path)
     try:
         h5 = h5py.File(path, "r")
     except (OSError, FileNotFoundError) as err:
         raise CheckpointError(f"cannot read checkpoint {path}: {err}") from None
+    if h5.attrs.get("format") != fmt:
+        h5.close()
+        raise CheckpointError(f"{path} is not {what}")
+    if int(h5.attrs.get("format_version", -1)) != version:
+        found = h5.attrs.get("format_version")
+        h5.close()
+        raise CheckpointError(f"{path}: unsupported checkpoint version {found}")
+    config = h5.attrs.get("config", "")
+    return h5, {"meta": json.loads(h5.attrs["meta"]),
+                "config": config.decode() if isinstance(config, bytes) else str(config)}
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The raw contents: ``{"meta", "config", "state": [arrays], "params": [arrays],
+    "neighbor_alloc": dict | None, "history": dict, "trajectory": dict | None, "extra": dict}``."""
+    h5, out = _open(path, FORMAT, FORMAT_VERSION, "a jaxdem checkpoint")
     with h5:
-        if h5.attrs.get("format") != FORMAT:
-            raise CheckpointError(f"{path} is not a jaxdem checkpoint")
-        if int(h5.attrs.get("format_version", -1)) != FORMAT_VERSION:
-            raise CheckpointError(f"{path}: unsupported checkpoint version {h5.attrs.get('format_version')}")
-        meta = json.loads(h5.attrs["meta"])
-        config = h5.attrs.get("config", "")
-        out = {"meta": meta, "config": config.decode() if isinstance(config, bytes) else str(config)}
         out.update(_read_scene(h5))
         out["history"] = {k: np.asarray(v[()]) for k, v in h5["history"].items()} if "history" in h5 else {}
         out["trajectory"] = ({k: np.asarray(v[()]) for k, v in h5["trajectory"].items()}
@@ -342,18 +350,9 @@ def is_ensemble_checkpoint(path: str | Path) -> bool:
 def read_ensemble_checkpoint(path: str | Path) -> dict:
     """The raw contents: ``{"meta", "config", "groups": [{"state", "params", "neighbor_alloc", "history",
     "extra"}, ...]}``."""
-    path = Path(path)
-    try:
-        h5 = h5py.File(path, "r")
-    except (OSError, FileNotFoundError) as err:
-        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from None
+    h5, out = _open(path, ENSEMBLE_FORMAT, ENSEMBLE_FORMAT_VERSION, "the checkpoint of an ensemble")
+    meta = out["meta"]
     with h5:
-        if h5.attrs.get("format") != ENSEMBLE_FORMAT:
-            raise CheckpointError(f"{path} is not the checkpoint of an ensemble")
-        if int(h5.attrs.get("format_version", -1)) != ENSEMBLE_FORMAT_VERSION:
-            raise CheckpointError(f"{path}: unsupported ensemble checkpoint version {h5.attrs.get('format_version')}")
-        meta = json.loads(h5.attrs["meta"])
-        config = h5.attrs.get("config", "")
         groups = []
         for j in range(len(meta["groups"])):
             g = h5[f"group_{j:03d}"]
@@ -361,7 +360,8 @@ def read_ensemble_checkpoint(path: str | Path) -> dict:
             d["history"] = {k: np.asarray(v[()]) for k, v in g["history"].items()} if "history" in g else {}
             d["extra"] = _read_group(g["extra"]) if "extra" in g else {}
             groups.append(d)
-    return {"meta": meta, "config": config.decode() if isinstance(config, bytes) else str(config), "groups": groups}
+    out["groups"] = groups
+    return out
 
 
 def load_ensemble_checkpoint(path: str | Path, scenes: list, data: dict | None = None):
