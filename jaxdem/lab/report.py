@@ -125,8 +125,7 @@ def path_summary(cfg: dict, h: dict, k: int, iso_stress: float | None = None) ->
             "lode_angle_deg": float(lode_angle_deg(smooth[ipk])), "mean_stress_pa": float(smooth[ipk].mean()),
             "s_ii_over_i1": float(stress_ratio(smooth[ipk])), "principal_stresses_pa": [float(x) for x in smooth[ipk]],
             "deviatoric_strain": float(e_ii[ipk]),
-            "friction_angle_deg": float(np.degrees(np.arcsin((smooth[ipk].max() - smooth[ipk].min())
-                                                             / (smooth[ipk].max() + smooth[ipk].min())))),
+            "friction_angle_deg": float(mobilised_friction_angle_deg(np.diag(smooth[ipk]))),
             "window": LIMIT_WINDOW},
         "residual_s_ii_over_i1": float(np.mean(ratio[late])),
         "final_deviatoric_strain": float(e_ii[-1]),
