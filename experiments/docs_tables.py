@@ -214,6 +214,8 @@ def readme_results() -> str:
         rows.append(sweep_overview_row("friction_sweep_2d"))
     if (RESULTS / "true_triaxial_3d.h5").exists():
         rows.append(true_triaxial_overview_row("true_triaxial_3d"))
+    if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
+        rows.append(silo_overview_row())
     rows.append(["analytic impacts", "Hertz normal impact, restitution, Mindlin/Coulomb oblique impact against "
                  "their closed forms",
                  f"worst relative error {100 * worst[0.1]:.2f} % at `dt_factor` 0.1, {100 * worst[0.2]:.1f} % at "
@@ -816,6 +818,64 @@ def cal_measured() -> str:
         f"\n\nSource: `{RES}/calibration/*.h5` (wall times on the 2-core machine).")
 
 
+# ---------------------------------------------------------------------------------------------
+# docs/silo.md
+
+#: The six silo cases of the reference paper §5 and what the paper reports for each.
+SILO_CASES = [("4", "dry"), ("4", "wet"), ("6.5", "dry"), ("6.5", "wet"), ("8.33", "dry"), ("8.33", "wet")]
+SILO_PAPER = {
+    ("4", "dry"): "blocked (a stable arch, Fig. 20a)", ("4", "wet"): "blocked (Fig. 20b)",
+    ("6.5", "dry"): "flows (Fig. 23a)", ("6.5", "wet"): "blocked (Fig. 23b)",
+    ("8.33", "dry"): "flows: funnel, dead zones, grains left on the 15° bottom (Figs. 21–22)",
+    ("8.33", "wet"): "flows; more grains left than dry",
+}
+
+
+def silo_name(b: str, w: str) -> str:
+    return f"silo_2d_b{b}_{w}"
+
+
+def silo_outcome(s: dict) -> str:
+    if s["jammed"]:
+        return f"blocked: an arch after {s['discharged']} of {s['n_particles']} grains"
+    if s["outcome"] in ("emptied", "stopped"):
+        return f"flows: {100 * s['discharged_fraction']:.1f} % out, {s['grains_left']} grains left"
+    return f"still flowing at the time limit ({100 * s['discharged_fraction']:.1f} % out)"
+
+
+def silo_cases() -> str:
+    """The six cases: outcome beside the paper's, flow rate, grains left, cost."""
+    rows = []
+    for b, w in SILO_CASES:
+        name = silo_name(b, w)
+        if not (RESULTS / f"{name}.h5").exists():
+            continue
+        s = summary(name)
+        rate = s.get("mass_flow_rate")
+        rate_txt = "—" if rate is None or not math.isfinite(rate) else fmt(rate, 2)
+        rows.append([b, "0" if w == "dry" else f"{100 * s['water_content']:.2f} %", silo_outcome(s),
+                     SILO_PAPER[(b, w)], rate_txt, str(s["n_particles"]),
+                     f"{s['wall_time_s'] / 60:.1f} min ({fmt(s['fill_time_s'], 2)} s fill + "
+                     f"{fmt(s['discharge_time_s'], 2)} s discharge, {s['steps']:,} steps)",
+                     f"`jaxdem run configs/{name}.toml`", f"[figure]({RES}/{name}_silo.png)"])
+    first = summary(silo_name(*next(c for c in SILO_CASES if (RESULTS / f"{silo_name(*c)}.h5").exists())))
+    v = first["versions"]
+    return table(["b/D0", "w", "ours", "paper", "W (kg/(s·m))", "N", "wall time, 2 cores", "command", "figure"],
+                 rows) + f"\n\nRun {date_of(first['date'])} on 2 cores; {versions_line(v)}."
+
+
+def silo_overview_row() -> list[str]:
+    """The README results row of the silo: the six outcomes against the paper's."""
+    done = [(b, w) for b, w in SILO_CASES if (RESULTS / f"{silo_name(b, w)}.h5").exists()]
+    ours = {c: summary(silo_name(*c)) for c in done}
+    agree = sum((ours[c]["jammed"]) == SILO_PAPER[c].startswith("blocked") for c in done)
+    txt = "; ".join(f"{b} {w}: {'blocked' if ours[(b, w)]['jammed'] else 'flows'}" for b, w in done)
+    return ["silo discharge, 2D", "paper §5, Figs. 19–23: b/D0 = 4, 6.5, 8.33, dry and wet (w = 0.30 %)",
+            txt, f"{agree} of {len(done)} outcomes as in the paper (4: blocked dry and wet; 6.5: flows dry, "
+            f"blocked wet; 8.33: flows)", "`jaxdem run configs/silo_2d_b8.33_dry.toml`",
+            f"[discharge]({RES}/silo_2d_b8.33_dry_silo.png)"]
+
+
 BLOCKS = {
     "readme_results": ("README.md", readme_results),
     "lab_table_2d": ("docs/laboratory.md", lab_table_2d),
@@ -844,6 +904,8 @@ BLOCKS = {
     "cal_measured": ("docs/calibration.md", cal_measured),
     "lab_true_triaxial": ("docs/laboratory.md", lab_true_triaxial),
 }
+if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
+    BLOCKS["silo_cases"] = ("docs/silo.md", silo_cases)
 
 
 def block(name: str) -> str:

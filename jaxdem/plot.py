@@ -31,6 +31,8 @@ def plot_result(path, outdir=None) -> list[str]:
         return plot_calibration(r, outdir / stem)
     if summary.get("calibration") == "evaluate":
         return []
+    if summary.get("experiment") == "silo":
+        return plot_silo(r, summary, outdir / stem)
     if "stage" not in h or "stress" not in h:
         fig, ax = plt.subplots(figsize=(6, 4))
         ax.plot(h["time"], h["kinetic_energy"])
@@ -345,3 +347,139 @@ def plot_calibration(r: dict, stem) -> list[str]:
     plt.close(fig)
     return [str(f)]
 
+
+
+def _silo_walls(ax, silo, gate_on: bool):
+    for k, (a, b) in enumerate(zip(silo["segment_start"], silo["segment_end"])):
+        if k == int(silo["gate"]):
+            if gate_on:
+                ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=2.0, ls="--")
+            continue
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="k", lw=2.0)
+
+
+def _silo_grains(ax, position, radius, keep, color="0.75"):
+    from matplotlib.collections import EllipseCollection
+    d = 2.0 * radius[keep]
+    ax.add_collection(EllipseCollection(d, d, np.zeros_like(d), units="xy", offsets=position[keep],
+                                        offset_transform=ax.transData, facecolors=color, edgecolors="0.5",
+                                        linewidths=0.2))
+
+
+def _force_chains(ax, position, contacts, keep):
+    """Strokes between contacting centres, width ∝ |F_n| (compression black, liquid-bridge tension blue)."""
+    from matplotlib.collections import LineCollection
+    i, j, f = contacts["i"], contacts["j"], contacts["normal_force"]
+    ok = keep[i] & keep[j]
+    if not ok.any():
+        return
+    i, j, f = i[ok], j[ok], f[ok]
+    scale = np.max(np.abs(f))
+    segs = np.stack([position[i], position[j]], axis=1)
+    comp = f > 0
+    for sel, color in ((comp, "k"), (~comp, "tab:blue")):
+        if sel.any():
+            ax.add_collection(LineCollection(segs[sel], linewidths=0.2 + 3.0 * np.abs(f[sel]) / scale,
+                                             colors=color))
+
+
+def plot_silo(r: dict, summary: dict, stem) -> list[str]:
+    """Figures of a silo discharge: the packing at the gate's opening, the flow (force chains and
+    the velocity field) and the end (Figs. 20–23), the discharged mass against time, and an
+    animation of the discharge (GIF)."""
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    silo, h, fr = r["silo"], r["history"], r["frames"]
+    radius = np.asarray(r["final"]["radius"])
+    exit_level = float(silo["exit_level"])
+    width, y_o = float(silo["width"]), float(silo["y_orifice"])
+    top = max(float(np.max(fr["position"][0][:, 1] + radius)), y_o + 0.2 * width)
+    t_open = float(h["time"][np.flatnonzero(h["stage"] == 1)[0]]) - float(h["time_since_opening"][
+        np.flatnonzero(h["stage"] == 1)[0]])
+    k_open = int(np.searchsorted(fr["time"], t_open, side="right") - 1)
+    files = []
+    case = (f"b/D0 = {summary['opening_ratio']:g}, w = {100 * summary['water_content']:.2f} %, "
+            f"N = {summary['n_particles']}: {summary['outcome']}")
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 6.5), sharey=True)
+    snap = r["snapshot"]
+    final = r["final"]
+    panels = [("gate opening, t = 0", fr["position"][max(k_open, 0)], None, None, True),
+              (f"{summary.get('snapshot', '')}, t = {float(snap['time']) - t_open:.2f} s", snap["position"],
+               {k[8:]: snap[k] for k in snap if k.startswith("contact_")}, snap["velocity"], False),
+              (f"end, t = {summary['discharge_time_s']:.2f} s", final["position"], r.get("final_contacts"),
+               None, False)]
+    vf = r["velocity_field"]
+    for ax, (title, pos, contacts, vel, gate) in zip(axes, panels):
+        pos = np.asarray(pos, float)
+        keep = pos[:, 1] >= exit_level
+        _silo_grains(ax, pos, radius, keep, "0.85" if contacts else "0.7")
+        if contacts:
+            _force_chains(ax, pos, contacts, keep)
+        if vel is not None:
+            xc = 0.5 * (vf["x_edges"][1:] + vf["x_edges"][:-1])
+            yc = 0.5 * (vf["y_edges"][1:] + vf["y_edges"][:-1])
+            X, Y = np.meshgrid(xc, yc, indexing="ij")
+            ax.quiver(X, Y, vf["vx"], vf["vy"], color="tab:orange", angles="xy", width=0.004)
+        _silo_walls(ax, silo, gate)
+        ax.set_xlim(-0.05 * width, 1.05 * width)
+        ax.set_ylim(y_o - 0.1 * width, top)
+        ax.set_aspect("equal")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x (m)")
+    axes[0].set_ylabel("y (m)")
+    fig.suptitle(f"{Path(stem).name}: {case} (strokes ∝ normal force; arrows: mean velocity)", fontsize=10)
+    fig.tight_layout()
+    f = f"{stem}_silo.png"
+    fig.savefig(f, dpi=130)
+    plt.close(fig)
+    files.append(f)
+
+    sel = h["stage"] == 1
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    t = h["time_since_opening"][sel]
+    m = h["discharged_mass_per_m"][sel]
+    a1.plot(t, m, label="discharged mass")
+    rate = summary.get("mass_flow_rate")
+    if rate is not None and np.isfinite(rate):
+        lo, hi = 0.2 * m[-1], 0.8 * m[-1]
+        w = (m >= lo) & (m <= hi)
+        tm, mm = t[w].mean(), m[w].mean()
+        a1.plot(t[w], mm + rate * (t[w] - tm), "k--", label=f"steady part: W = {rate:.3g} kg/(s m)")
+    a1.set_xlabel("time since the gate opened (s)")
+    a1.set_ylabel("discharged mass (kg per m of thickness)")
+    a1.legend(fontsize=8)
+    a2.semilogy(h["time"], np.maximum(h["kinetic_energy"], 1e-30))
+    a2.axvline(t_open, color="tab:red", ls="--", lw=0.8, label="gate opens")
+    a2.set_xlabel("time (s)")
+    a2.set_ylabel("kinetic energy (J)")
+    a2.legend(fontsize=8)
+    fig.suptitle(f"{Path(stem).name}: {case}", fontsize=10)
+    fig.tight_layout()
+    f = f"{stem}_discharge.png"
+    fig.savefig(f, dpi=120)
+    plt.close(fig)
+    files.append(f)
+
+    fig, ax = plt.subplots(figsize=(4.5, 6.5))
+    frames = np.asarray(fr["position"], float)
+    times = np.asarray(fr["time"])
+
+    def draw(k):
+        ax.clear()
+        keep = frames[k][:, 1] >= exit_level
+        _silo_grains(ax, frames[k], radius, keep)
+        _silo_walls(ax, silo, times[k] < t_open)
+        ax.set_xlim(-0.05 * width, 1.05 * width)
+        ax.set_ylim(y_o - 0.1 * width, top)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+        ax.set_title(f"t = {times[k] - t_open:+.2f} s, {int(np.sum(~keep))} out", fontsize=9)
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(frames))
+    f = f"{stem}_discharge.gif"
+    anim.save(f, writer=animation.PillowWriter(fps=10), dpi=70)
+    plt.close(fig)
+    files.append(f)
+    return files

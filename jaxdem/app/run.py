@@ -83,6 +83,9 @@ def run(cfg: dict | str | Path, out: str | Path | None = None, overrides=(), *, 
             if cfg.get("ensemble") is not None:
                 from jaxdem.app.ensemble import run_ensemble
                 history, final, traj, summary, extra = run_ensemble(cfg, checkpoint_path=ckpt, resume=resume)
+            elif cfg["experiment"] == "silo":
+                from jaxdem.app.silo import run_silo_config
+                history, final, traj, summary, extra = run_silo_config(cfg)
             elif cfg["experiment"] == "explicit":
                 history, final, traj, summary = run_explicit(cfg, checkpoint_path=ckpt, resume=resume)
                 extra = None

@@ -23,9 +23,11 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxdem.engine import fused
+from jaxdem.engine.segments import segment_contacts
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.geometry import ContactSet, levers, sphere_pairs, sphere_plane
 from jaxdem.measure.contacts import contact_virial
+from jaxdem.physics import capillary
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness, rolling_moment,
                                     rolling_stiffness, tangential_force)
 from jaxdem.physics.vector import matvec, moment, omega_cross, safe_norm, zeros_angular
@@ -43,6 +45,11 @@ class Contacts(NamedTuple):
     wall_normal_force: jnp.ndarray  # (n, W)
     pair_rolling: jnp.ndarray | None = None  # (capacity, a) new rolling moments, with Features.rolling
     wall_rolling: jnp.ndarray | None = None  # (n, W, a)
+    segment_history: jnp.ndarray | None = None  # (C, dim) new tangential forces of the segment candidates
+    segment_normal_force: jnp.ndarray | None = None  # (C,) net normal force (capillary attraction negative)
+    pair_bridge: jnp.ndarray | None = None   # (capacity, 1) liquid bridges, with Features.capillary
+    segment_bridge: jnp.ndarray | None = None  # (C, 1)
+    segment_rolling: jnp.ndarray | None = None  # (C, a) rolling moments on the segment candidates
 
 
 def sum_onto_particles(slots, columns, j_signs):
@@ -74,11 +81,14 @@ def sum_onto_particles(slots, columns, j_signs):
     return lax.cond(slots[0, 0] < jnp.iinfo(jnp.int32).max, gather_and_sum, never, columns)
 
 
-def pair_contacts(features: Features, space, params: Params, state: State, idx, history, rolling=None):
+def pair_contacts(features: Features, space, params: Params, state: State, idx, history, rolling=None,
+                  bridge=None):
     """Sphere–sphere contacts of the neighbor slots ``idx`` (``(2, S)``, a prefix of the
     list) with their tangential ``history`` and, with ``features.rolling``, their rolling
-    moments ``rolling`` (``(S, a)``). Returns ``(contact set, new tangential forces, new
-    rolling moments or None)``."""
+    moments ``rolling`` (``(S, a)``), with ``features.capillary`` their liquid bridges ``bridge``
+    (``(S, 1)``). Returns ``(contact set, new tangential forces, new rolling moments or None,
+    new bridges or None)``; with liquid bridges the contact set's normal force is the net one
+    (contact force minus the capillary attraction)."""
     n = params.radius.shape[0]
     valid = idx[0] < n
     i = jnp.where(valid, idx[0], 0)
@@ -118,9 +128,17 @@ def pair_contacts(features: Features, space, params: Params, state: State, idx, 
             w_rel = (w[i] - w[j]).reshape(rolling.shape)
             mr = rolling_moment(rolling, normal, w_rel, params.dt, rolling_stiffness(mu_r, r_star, k_tangent),
                                 mu_r * r_star * fn, active)
+    net, new_bridge = fn, None
+    if features.capillary:
+        f_cap, exists = capillary.bridge(features.capillary, -overlap, 2.0 * r_star, params.bridge_share[i]
+                                         + params.bridge_share[j], params.gamma_cos, params.contact_angle,
+                                         valid & (bridge[:, 0] > 0))
+        exists = exists & valid
+        net = fn - jnp.where(exists, f_cap, 0.0)
+        new_bridge = exists.astype(bridge.dtype)[:, None]
     contacts = ContactSet(i=jnp.where(valid, idx[0], n), j=jnp.where(valid, idx[1], n), active=active,
-                          branch=branch, normal=normal, normal_force=fn, tangential_force=ft, friction=mu)
-    return contacts, ft, mr
+                          branch=branch, normal=normal, normal_force=net, tangential_force=ft, friction=mu)
+    return contacts, ft, mr, new_bridge
 
 
 def wall_contacts(features: Features, space, params: Params, state: State):
@@ -184,12 +202,14 @@ def _pad(x, capacity: int, fill):
 def _pair_sums(features: Features, space, params: Params, state: State, size: int):
     """Contacts of the first ``size`` slots, their sums onto particles, and the contact set
     and new history padded back to the capacity: the tangential forces, or with
-    ``features.rolling`` the pair (tangential forces, rolling moments)."""
+    ``features.rolling`` or ``features.capillary`` the triple (tangential forces, rolling moments
+    or None, liquid bridges or None)."""
     n, dim = state.position.shape
     capacity = state.neighbors.idx.shape[1]
     rolling = state.pair_rolling[:size] if features.rolling else None
-    pairs, ft, mr = pair_contacts(features, space, params, state, state.neighbors.idx[:, :size],
-                                  state.pair_history[:size], rolling)
+    bridge = state.pair_bridge[:size] if features.capillary else None
+    pairs, ft, mr, new_bridge = pair_contacts(features, space, params, state, state.neighbors.idx[:, :size],
+                                              state.pair_history[:size], rolling, bridge)
     slots = state.neighbors.slots
     f_i = -pairs.normal_force[:, None] * pairs.normal + ft
     torque = zeros_angular(n, dim, f_i.dtype)
@@ -219,7 +239,9 @@ def _pair_sums(features: Features, space, params: Params, state: State, size: in
                               for f in dataclasses.fields(pairs)})
         ft = _pad(ft, capacity, 0.0)
         mr = None if mr is None else _pad(mr, capacity, 0.0)
-    return pairs, force, torque, (ft if mr is None else (ft, mr))
+        new_bridge = None if new_bridge is None else _pad(new_bridge, capacity, 0.0)
+    extra = features.rolling or bool(features.capillary)
+    return pairs, force, torque, ((ft, mr, new_bridge) if extra else ft)
 
 
 def _reference_sums(features: Features, space, contact_set: bool, virial: bool, params: Params, state: State,
@@ -274,7 +296,11 @@ def evaluate(features: Features, space, params: Params, state: State, contact_se
         pairs, w, force, torque, ft = lax.switch(
             jnp.argmax(fits), [functools.partial(_reference_sums, features, space, contact_set, virial, size=s)
                                for s in sizes], params, state)
-    ft, pair_rolling = ft if features.rolling else (ft, state.pair_rolling)
+    pair_rolling, pair_bridge = state.pair_rolling, state.pair_bridge
+    if features.rolling or features.capillary:
+        ft, mr, new_bridge = ft
+        pair_rolling = mr if features.rolling else pair_rolling
+        pair_bridge = new_bridge if features.capillary else pair_bridge
     wall_history, wall_rolling = state.wall_history, state.wall_rolling
     wall_fn = jnp.zeros((n, features.n_walls), force.dtype)
     if features.n_walls:
@@ -282,4 +308,14 @@ def evaluate(features: Features, space, params: Params, state: State, contact_se
         force = force + fw
         if features.rotation:
             torque = torque + tw
-    return Contacts(pairs, w, force, torque, ft, wall_history, wall_fn, pair_rolling, wall_rolling)
+    seg_history, seg_fn, seg_bridge, seg_rolling = state.segment_history, None, state.segment_bridge, \
+        state.segment_rolling
+    if features.n_segments:
+        fs, ts, seg_history, new_seg_bridge, new_seg_rolling, seg_fn = segment_contacts(features, space, params, state)
+        force = force + fs
+        if features.rotation:
+            torque = torque + ts.reshape(torque.shape)
+        seg_bridge = new_seg_bridge if features.capillary else seg_bridge
+        seg_rolling = new_seg_rolling if features.rolling else seg_rolling
+    return Contacts(pairs, w, force, torque, ft, wall_history, wall_fn, pair_rolling, wall_rolling,
+                    seg_history, seg_fn, pair_bridge, seg_bridge, seg_rolling)

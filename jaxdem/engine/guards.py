@@ -88,6 +88,8 @@ def guard_fields(features, space, params, state) -> dict:
     g["_coincident"] = jnp.sum(close).astype(jnp.int32)
     g["_coincident_pair"] = jnp.stack([i[k], j[k]]).astype(jnp.int32)
     g["_nbr_error"] = state.neighbors.error.code.astype(jnp.int32)
+    if features.n_segments:   # candidates found beyond the segment list's capacity were dropped
+        g["_segment_excess"] = (state.segments.count - features.segment_capacity).astype(jnp.int32)
     return g
 
 
@@ -114,7 +116,8 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
     through = np.asarray(rows["_wall_depth"]) > 0 if "_wall_depth" in rows else np.zeros(m, bool)
     fast = np.asarray(rows["_travel"]) > MAX_TRAVEL if "_travel" in rows else np.zeros(m, bool)
     coincide = np.asarray(rows["_coincident"]) > 0 if "_coincident" in rows else np.zeros(m, bool)
-    any_bad = bad | over | through | fast | coincide
+    excess = np.asarray(rows["_segment_excess"]) > 0 if "_segment_excess" in rows else np.zeros(m, bool)
+    any_bad = bad | over | through | fast | coincide | excess
     if not any_bad.any():
         return None
     j = int(np.argmax(any_bad))
@@ -140,6 +143,11 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
         msg = (f"particles {pi} and {pj} have coincident centres at step {step}{more}{last}: their contact "
                f"normal is undefined and no force can separate them (overlapping input positions?)")
         return j, msg, {"step": step, "particle": pi, "quantity": "position", "value": 0.0, "partner": pj}
+    if excess[j]:
+        e = int(rows["_segment_excess"][j])
+        msg = (f"the segment walls' candidate list overflowed at step {step} ({e} sphere-segment candidates more "
+               f"than its {scene.features.segment_capacity} slots){last}: raise neighbors.capacity_multiplier")
+        return j, msg, {"step": step, "particle": None, "quantity": "segments", "value": float(e)}
     if through[j]:
         p = int(rows["_wall_particle"][j])
         w = int(rows["_wall_index"][j])

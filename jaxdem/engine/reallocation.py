@@ -7,6 +7,7 @@ from dataclasses import replace
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdem.engine import segments
 from jaxdem.engine.scene import Scene
 from jaxdem.engine.state import State
 from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW, allocate, remap_pair_history
@@ -42,8 +43,10 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
                    count_box=state.box, min_capacity=min_capacity, min_width=min_width)
     remap = lambda h: None if h is None else remap_pair_history(nb.idx, h, new.idx, scene.n)
     state = replace(state, neighbors=new, pair_history=remap(state.pair_history),
-                    pair_rolling=remap(state.pair_rolling), reference_position=state.position,
-                    reference_box=state.box)
+                    pair_rolling=remap(state.pair_rolling), pair_bridge=remap(state.pair_bridge),
+                    reference_position=state.position, reference_box=state.box)
+    if scene.features.n_segments:   # the candidate list too is valid only around the reference positions
+        state = segments.refresh(scene.features, scene.space, scene.params, state)
     info = dict(scene.info)
     info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
                               "extra_capacity": int(extra), "count_box": np.asarray(state.box),

@@ -56,4 +56,15 @@ def measure(features: Features, space, params: Params, state: State) -> dict:
     )
     if features.periodic:
         row["stress"] = cell_stress(features, params, state, c)
+    if features.n_segments:
+        row["segment_contacts"] = jnp.sum(c.segment_normal_force != 0)
+    if features.capillary:
+        row["liquid_bridges"] = jnp.sum(state.pair_bridge) + (
+            jnp.sum(state.segment_bridge) if features.n_segments else 0.0)
+    if features.discharge:
+        gone = state.position[:, -1] < params.exit_level
+        row["discharged"] = jnp.sum(gone)
+        row["discharged_mass"] = jnp.sum(jnp.where(gone, params.mass, 0.0))
+        # a 2D grain's mass per metre of thickness, ρ π R² = m · 3 / (4 R)
+        row["discharged_mass_per_m"] = jnp.sum(jnp.where(gone, params.mass * 0.75 / params.radius, 0.0))
     return row

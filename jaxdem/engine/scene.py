@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdem.engine import fused
+from jaxdem.engine import segments as segments_mod
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.engine.step import make_step
@@ -48,6 +49,48 @@ class Wall:
     point: tuple
     normal: tuple
     material: str = "rigid"
+
+
+@dataclass(frozen=True)
+class Segment:
+    """A finite wall from ``start`` to ``end`` (a line segment in 2D), acting on both faces;
+    ``on`` False starts it switched off (a gate opened later, :attr:`Params.segment_on`)."""
+
+    start: tuple
+    end: tuple
+    material: str = "rigid"
+    on: bool = True
+
+
+@dataclass(frozen=True)
+class Capillary:
+    """Pendular liquid bridges (:mod:`jaxdem.physics.capillary`): ``law`` ``"willett"`` or
+    ``"rabinovich"``, surface tension γ (N/m), contact angle θ (rad), water content w (mass of
+    water / mass of solids), liquid density (kg/m³), nominal bridges per grain n_b."""
+
+    water_content: float
+    surface_tension: float = 0.0727
+    contact_angle: float = 0.0
+    liquid_density: float = 1000.0
+    bridges_per_grain: float = 4.0
+    law: str = "willett"
+
+
+def segment_partners(starts, ends, tol: float):
+    """``(start_partner, end_partner)``: for each segment end, the other segment having an end within
+    ``tol`` of it (W where none). A vertex shared by more than two segments is an error."""
+    starts, ends = np.asarray(starts, float), np.asarray(ends, float)
+    w = len(starts)
+    ends_all = [(k, 0, starts[k]) for k in range(w)] + [(k, 1, ends[k]) for k in range(w)]
+    partner = np.full((2, w), w, np.int32)
+    for k, side, p in ends_all:
+        others = [q for q, _, pq in ends_all if q != k and np.linalg.norm(pq - p) <= tol]
+        if len(others) > 1:
+            raise ValueError(f"segment walls {sorted({k, *others})} meet at one point {p.tolist()}: at most two "
+                             f"segments may share an end")
+        if others:
+            partner[side, k] = others[0]
+    return partner[0], partner[1]
 
 
 @dataclass
@@ -108,11 +151,11 @@ def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e
     return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
 
 
-def use_fused_pairs(pair_kernel: str, rolling: bool = False) -> bool:
+def use_fused_pairs(pair_kernel: str, rolling: bool = False, capillary: bool = False) -> bool:
     """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused.
 
-    The fused loops do not implement rolling resistance: with ``rolling``, ``"auto"`` is the
-    ``jax.numpy`` pass and ``"fused"`` an error."""
+    The fused loops implement neither rolling resistance nor liquid bridges: with ``rolling`` or
+    ``capillary``, ``"auto"`` is the ``jax.numpy`` pass and ``"fused"`` an error."""
     if pair_kernel not in ("auto", "fused", "xla"):
         raise ValueError(f"run.pair_kernel must be 'auto', 'fused' or 'xla', got {pair_kernel!r}")
     on_cpu = jax.default_backend() == "cpu"
@@ -120,6 +163,11 @@ def use_fused_pairs(pair_kernel: str, rolling: bool = False) -> bool:
         if pair_kernel == "fused":
             raise ValueError("run.pair_kernel = 'fused' does not implement rolling resistance "
                              "(contact.rolling = true): use 'auto' or 'xla'")
+        return False
+    if capillary:
+        if pair_kernel == "fused":
+            raise ValueError("run.pair_kernel = 'fused' does not implement capillary forces "
+                             "(capillary.water_content > 0): use 'auto' or 'xla'")
         return False
     if pair_kernel == "fused":
         if not fused.available():
@@ -137,7 +185,9 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
-               precision="float64", alloc_box_factor=1.0, pair_kernel="auto") -> Scene:
+               precision="float64", alloc_box_factor=1.0, pair_kernel="auto", segments=(),
+               capillary: Capillary | None = None, exit_level=None, park_position=None, domain=None,
+               min_pair_capacity: int = 0, min_pair_width: int = 0) -> Scene:
     """Build a scene from plain arrays (SI units).
 
     Args:
@@ -165,6 +215,17 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             traced ``Params.rotation_blocked`` (1.0 or 0.0), so blocked and free scenes share one
             compiled step; needs ``rotation``.
         gravity: ``(dim,)`` (m/s²) compiles the body force in (zeros included); None leaves it out.
+        segments: :class:`Segment` list (finite walls, :mod:`jaxdem.engine.segments`).
+        capillary: :class:`Capillary` compiles liquid bridges in (None: dry, compiled out); the
+            neighbor skin is widened to cover the largest rupture distance.
+        exit_level, park_position: compile the discharge in: a sphere whose centre falls below
+            ``exit_level`` (m, along the last axis) is parked at rest at its ``park_position``
+            (``(n, dim)``, sites farther apart than the neighbor-list radius and below the level).
+        domain: free space only, ``(dim,)`` extent of the region the particles stay in
+            (coordinates in [0, domain)): sizes the neighbor cell grid.
+        min_pair_capacity, min_pair_width: the neighbor list's pair capacity and slot-map width at
+            least (a scene that will densify, such as a filling, allocates for its packed state
+            once instead of growing, and recompiling, several times).
 
     Global and local damping are always compiled in: they cost O(n) per step, and at
     α = 0 (c_l = 0) their arithmetic is the identity, so results are bitwise those of a
@@ -223,16 +284,29 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         dim=dim, law=law, rotation=rotates, tangential=bool(tangential),
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
-        fused_pairs=use_fused_pairs(pair_kernel, bool(rolling)), rolling=bool(rolling))
+        fused_pairs=use_fused_pairs(pair_kernel, bool(rolling), capillary is not None), rolling=bool(rolling),
+        n_segments=len(segments), capillary="" if capillary is None else capillary.law,
+        discharge=exit_level is not None)
 
     r_contact = 2.0 * float(radius.max())
     skin = skin_ratio * r_contact
+    share, s_c = None, 0.0
+    if capillary is not None:
+        from jaxdem.physics import capillary as cap_law
+        share = cap_law.bridge_share(capillary.water_content, density, capillary.liquid_density,
+                                     4.0 / 3.0 * np.pi * radius**3, capillary.bridges_per_grain)
+        s_c = float(cap_law.rupture_distance(2.0 * share.max(), capillary.contact_angle))
+        skin = max(skin, 1.1 * s_c)   # a bridge is in the list until it breaks (it forms at contact)
     use_cells = n >= 64
     setup = NeighborSetup(r_contact, skin, capacity_multiplier, periodic, use_cells)
     f = lambda a: jnp.asarray(a, dtype)
     box_j = f(box)
-    fns = setup.make_pair_list(space, box_j, radius)
-    nbrs = allocate(fns, f(pos_internal), box_j * alloc_box_factor, periodic)
+    # jax-md sizes its cell grid from the box; in free space it must be the vector of side lengths
+    # (with a matrix its test "cell < box / 3" fails on the zeros off the diagonal: no cell list)
+    grid_box = f(np.asarray(domain, float)) if domain is not None and not periodic else box_j
+    fns = setup.make_pair_list(space, grid_box, radius)
+    nbrs = allocate(fns, f(pos_internal), box_j * alloc_box_factor, periodic, min_capacity=min_pair_capacity,
+                    min_width=min_pair_width)
     cap = nbrs.idx.shape[1]
 
     if velocity is None:
@@ -248,20 +322,54 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         wnorm = np.zeros((0, dim))
     if thickness is None:
         thickness = 2.0 * float(radius.mean())
+    seg_kw, seg_state = {}, {}
+    if segments:
+        starts = np.array([sg.start for sg in segments], float).reshape(-1, dim)
+        ends = np.array([sg.end for sg in segments], float).reshape(-1, dim)
+        lengths = np.linalg.norm(ends - starts, axis=1)
+        if np.any(lengths <= 0):
+            raise ValueError(f"segment walls {np.flatnonzero(lengths <= 0).tolist()} have zero length")
+        sp, ep = segment_partners(starts, ends, 1e-9 * max(1.0, float(np.abs(starts).max())))
+        seg_species = np.array([-1 if sg.material == "rigid" else species_names.index(sg.material)
+                                for sg in segments], np.int32)
+        seg_kw = dict(segment_start=f(starts), segment_end=f(ends),
+                      segment_on=f([1.0 if sg.on else 0.0 for sg in segments]),
+                      segment_start_partner=jnp.asarray(sp), segment_end_partner=jnp.asarray(ep),
+                      segment_pairs=mix_walls(table, jnp.asarray(seg_species), law.exponent, stiffness_ratio),
+                      segment_reach=f(skin + s_c))
+        features = replace(features, segment_capacity=segments_mod.capacity_for(
+            lengths, 2.0 * float(radius.min()), capacity_multiplier))
+    if capillary is not None:
+        seg_kw.update(gamma_cos=f(capillary.surface_tension * np.cos(capillary.contact_angle)),
+                      contact_angle=f(capillary.contact_angle), bridge_share=f(share))
+    if exit_level is not None:
+        seg_kw.update(exit_level=f(exit_level), park_position=f(np.asarray(park_position, float).reshape(n, dim)))
     params = Params(
         dt=f(dt), damping=f(damping), local_damping=f(local_damping), radius=f(radius), mass=f(mass),
         inv_mass=f(1.0 / mass), inv_inertia=f(1.0 / inertia), species=jnp.asarray(species),
         pairs=pairs, walls=wall_pairs, wall_point=f(wpoint), wall_normal=f(wnorm),
         linear_stiffness=f(linear_stiffness), gravity=f(np.zeros(dim) if gravity is None else gravity),
         thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype),
-        rotation_blocked=f(1.0 if rotation_blocked else 0.0))
+        rotation_blocked=f(1.0 if rotation_blocked else 0.0), **seg_kw)
+    if segments:
+        lst = segments_mod.build(params, f(pos_internal), features.segment_capacity)
+        c = features.segment_capacity
+        seg_state = dict(segments=lst, segment_history=jnp.zeros((c, dim), dtype),
+                         segment_bridge=jnp.zeros((c, 1), dtype) if capillary is not None else None,
+                         segment_rolling=jnp.zeros((c, angular_size(dim)), dtype) if rolling else None)
+    if capillary is not None:
+        seg_state["pair_bridge"] = jnp.zeros((cap, 1), dtype)
     state = State(
         position=f(pos_internal), velocity=f(velocity), angular_velocity=omega, box=box_j,
         strain_rate=jnp.zeros((dim, dim), dtype), neighbors=nbrs, pair_history=jnp.zeros((cap, dim), dtype),
         wall_history=jnp.zeros((n, len(walls), dim), dtype), reference_position=f(pos_internal),
         reference_box=box_j, step=jnp.asarray(0, jnp.int32), time=f(0.0), rebuilds=jnp.asarray(0, jnp.int32),
         pair_rolling=jnp.zeros((cap, angular_size(dim)), dtype) if rolling else None,
-        wall_rolling=jnp.zeros((n, len(walls), angular_size(dim)), dtype) if rolling else None)
+        wall_rolling=jnp.zeros((n, len(walls), angular_size(dim)), dtype) if rolling else None, **seg_state)
+    info = {"dt": float(dt), "critical_dt_factor": dt_factor, "cell_box": np.asarray(box_j * alloc_box_factor)}
+    if min_pair_capacity or min_pair_width:   # kept by every reallocation
+        info["neighbor_alloc"] = {"position": np.asarray(pos_internal), "box": np.asarray(box_j * alloc_box_factor),
+                                  "extra_capacity": 0, "count_box": np.asarray(box_j),
+                                  "min_capacity": int(min_pair_capacity), "min_width": int(min_pair_width)}
     return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
-                 info={"dt": float(dt), "critical_dt_factor": dt_factor,
-                       "cell_box": np.asarray(box_j * alloc_box_factor)})
+                 info=info)

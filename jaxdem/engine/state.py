@@ -38,6 +38,12 @@ class Features:
             :func:`jaxdem.physics.contact.rolling_moment`); needs ``rotation``, and the
             ``jax.numpy`` pair pass (the fused loops do not implement it). Each contact's
             rolling moment is history of its own (``State.pair_rolling``, ``wall_rolling``).
+        n_segments: number of finite walls (segments, :mod:`jaxdem.engine.segments`; 0 compiles
+            them out); ``segment_capacity`` the slots of their candidate list.
+        capillary: ``""`` (dry: compiled out), or the liquid-bridge law, ``"willett"`` or
+            ``"rabinovich"`` (:mod:`jaxdem.physics.capillary`); needs the ``jax.numpy`` pair pass.
+        discharge: spheres whose centre falls below ``Params.exit_level`` (along the last axis)
+            leave: they are parked at ``Params.park_position`` at rest, out of every contact.
     """
 
     dim: int
@@ -53,12 +59,20 @@ class Features:
     local_damping: bool = False
     fused_pairs: bool = False
     rolling: bool = False
+    n_segments: int = 0
+    segment_capacity: int = 0
+    capillary: str = ""
+    discharge: bool = False
 
     def __post_init__(self):
         if self.rolling and not (self.rotation and self.tangential):
             raise ValueError("rolling resistance needs rotation (and the tangential spring that rotation needs)")
         if self.rolling and self.fused_pairs:
             raise ValueError("the fused pair pass does not implement rolling resistance: use the jax.numpy pass")
+        if self.capillary and self.fused_pairs:
+            raise ValueError("the fused pair pass does not implement capillary forces: use the jax.numpy pass")
+        if self.capillary not in ("", "willett", "rabinovich"):
+            raise ValueError(f"capillary law must be 'willett' or 'rabinovich', got {self.capillary!r}")
 
 @dataclasses.dataclass
 class Control:
@@ -105,6 +119,21 @@ class Params:
     thickness: jnp.ndarray       # out-of-plane thickness for 2D stresses (m)
     control: Control
     rotation_blocked: jnp.ndarray  # 1.0: angular velocities held at their value (torques still computed); 0.0: free
+    # finite walls (Features.n_segments; None without them)
+    segment_start: jnp.ndarray | None = None    # (W, dim) m
+    segment_end: jnp.ndarray | None = None      # (W, dim) m
+    segment_on: jnp.ndarray | None = None       # (W,) 1.0 switched on, 0.0 off (a gate)
+    segment_start_partner: jnp.ndarray | None = None  # (W,) int, segment sharing the start (W: none)
+    segment_end_partner: jnp.ndarray | None = None    # (W,) int
+    segment_pairs: PairTable | None = None      # (S, W) sphere–segment parameters
+    segment_reach: jnp.ndarray | None = None    # m: candidate radius R + this (skin, + rupture distance)
+    # discharge (Features.discharge)
+    exit_level: jnp.ndarray | None = None       # m, along the last axis
+    park_position: jnp.ndarray | None = None    # (n, dim) where a sphere that left is kept
+    # liquid bridges (Features.capillary)
+    gamma_cos: jnp.ndarray | None = None        # surface tension × cos(contact angle) (N/m)
+    contact_angle: jnp.ndarray | None = None    # rad
+    bridge_share: jnp.ndarray | None = None     # (n,) m³, each sphere's liquid per bridge
 
 
 @dataclasses.dataclass
@@ -136,3 +165,8 @@ class State:
     rebuilds: jnp.ndarray          # int, neighbor rebuilds so far
     pair_rolling: jnp.ndarray | None = None  # (capacity, a) rolling moment on i of each slot (Features.rolling)
     wall_rolling: jnp.ndarray | None = None  # (n, W, a) rolling moment of each sphere–wall contact
+    segments: object = None                  # engine.segments.SegmentList (Features.n_segments)
+    segment_history: jnp.ndarray | None = None  # (C, dim) tangential force of each segment candidate
+    pair_bridge: jnp.ndarray | None = None   # (capacity, 1) 1.0 where a slot's liquid bridge exists (capillary)
+    segment_bridge: jnp.ndarray | None = None  # (C, 1)
+    segment_rolling: jnp.ndarray | None = None  # (C, a) rolling moment of each segment candidate (Features.rolling)

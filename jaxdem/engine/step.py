@@ -8,8 +8,9 @@ Order within a step (Cundall's cycle, reference paper Fig. 2 and eqs. 2–5):
    §3.2) the angular update has neither moment nor damping, so ω keeps its value;
 3. cell: servo strain rate from the Love stress (eq. 6), B ← (I + LΔt) B;
 4. positions x(t+1) = x(t) + v(t+½) Δt (relative to the cell when periodic);
-5. neighbor list rebuilt when our criterion says so, history (tangential forces and
-   rolling moments) remapped.
+5. spheres below the exit level (``Features.discharge``) parked at rest, out of every contact;
+6. neighbor list (and the segment walls' candidate list) rebuilt when our criterion says so,
+   history (tangential forces, rolling moments, liquid bridges) remapped.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxdem.engine import segments
 from jaxdem.engine.forces import evaluate
 from jaxdem.engine.servo import servo_strain_rate
 from jaxdem.engine.state import Features, Params, State
@@ -80,15 +82,27 @@ def make_step_parts(features: Features, space, neighbor_fns, r_contact: float, s
             strain_rate = servo_strain_rate(params.control, cell_stress(features, params, state, c))
             box = (jnp.eye(features.dim, dtype=box.dtype) + params.dt * strain_rate) @ box
         position = space.shift(state.position, velocity * params.dt, box)
+        moved = position
+        if features.discharge:
+            # a sphere below the exit level leaves: parked at rest on its own lattice site (no
+            # contacts there), and not counted by the rebuild criterion
+            gone = position[:, -1] < params.exit_level
+            position = jnp.where(gone[:, None], params.park_position, position)
+            velocity = jnp.where(gone[:, None], 0.0, velocity)
+            if features.rotation:
+                omega = jnp.where(gone.reshape(gone.shape + (1,) * (omega.ndim - 1)), 0.0, omega)
+            moved = jnp.where(gone[:, None], state.reference_position, position)
 
-        rebuild = needs_rebuild(space, position, state.reference_position, box, state.reference_box,
+        rebuild = needs_rebuild(space, moved, state.reference_position, box, state.reference_box,
                                 r_contact, skin)
         new = State(position=position, velocity=velocity, angular_velocity=omega, box=box,
                     strain_rate=strain_rate, neighbors=state.neighbors, pair_history=c.pair_history,
                     wall_history=c.wall_history, reference_position=state.reference_position,
                     reference_box=state.reference_box, step=state.step + 1, time=state.time + params.dt,
                     rebuilds=state.rebuilds + rebuild.astype(state.rebuilds.dtype),
-                    pair_rolling=c.pair_rolling, wall_rolling=c.wall_rolling)
+                    pair_rolling=c.pair_rolling, wall_rolling=c.wall_rolling, segments=state.segments,
+                    segment_history=c.segment_history, pair_bridge=c.pair_bridge,
+                    segment_bridge=c.segment_bridge, segment_rolling=c.segment_rolling)
         return new, rebuild
 
     def refresh(params: Params, state: State) -> State:
@@ -96,9 +110,13 @@ def make_step_parts(features: Features, space, neighbor_fns, r_contact: float, s
         new = neighbor_fns.update(position, nbrs, box=box, radius=params.radius) if space.periodic else \
             neighbor_fns.update(position, nbrs, radius=params.radius)
         remap = lambda h: remap_pair_history(nbrs.idx, h, new.idx, position.shape[0])
-        return replace(state, neighbors=new, pair_history=remap(state.pair_history),
-                       pair_rolling=remap(state.pair_rolling) if features.rolling else state.pair_rolling,
-                       reference_position=position, reference_box=box)
+        state = replace(state, neighbors=new, pair_history=remap(state.pair_history),
+                        pair_rolling=remap(state.pair_rolling) if features.rolling else state.pair_rolling,
+                        pair_bridge=remap(state.pair_bridge) if features.capillary else state.pair_bridge,
+                        reference_position=position, reference_box=box)
+        if features.n_segments:
+            state = segments.refresh(features, space, params, state)
+        return state
 
     return advance, refresh
 

@@ -1160,6 +1160,62 @@ def shearing_friction_stages(stages) -> list[int]:
     return [i for i in range(last + 1, len(stages)) if has[i]]
 
 
+class Silo(Table):
+    """The 2D silo of ``experiment = "silo"`` (reference paper §5, Fig. 19): walls, grains, filling
+    by gravity and the discharge through the central orifice (``docs/silo.md``)."""
+
+    table: ClassVar[str] = "silo"
+
+    opening_ratio: Annotated[float, Real("> 0")] = key("Orifice width b over the mean diameter D0.", required=True)
+    width_ratio: Annotated[float, Real("> 0")] = key("Silo width L over D0 (between the side walls).", 40.0)
+    height_ratio: Annotated[float, Real("> 0")] = key(
+        "Height of the side walls above the orifice over D0 (room for the filling).", 120.0)
+    bottom_angle_deg: Annotated[float, Real("[0, 60]")] = key(
+        "Inclination of the bottom to the horizontal on each side of the orifice.", 15.0, unit="deg")
+    n_particles: Annotated[int, Int(">= 1")] = key("Number of grains.", 2500)
+    diameters: Annotated[list[float], Shape("floats", Real("> 0"))] = key(
+        "Smallest and largest diameter: grains are drawn uniformly between them.", [0.0016, 0.0024], unit="m")
+    material: Annotated[str, Text()] = key("Material of the grains.", default_text="the only material")
+    wall_material: Annotated[str, Text()] = key("'rigid' or a material name: the walls' material.", "rigid")
+    exit_depth_ratio: Annotated[float, Real("> 0")] = key(
+        "Depth below the orifice, over D0, at which a falling grain has left the silo.", 3.0)
+    fill_time: Annotated[float, Real("> 0")] = key("Longest filling (the gate closed) before the gate opens.", 3.0,
+                                                    unit="s")
+    discharge_time: Annotated[float, Real("> 0")] = key("Longest discharge after the gate opens.", 20.0, unit="s")
+    jam_time: Annotated[float, Real("> 0")] = key(
+        "The flow has stopped when no grain left for this long (and the grains are at rest).", 0.5, unit="s")
+    rest_velocity_ratio: Annotated[float, Real("> 0")] = key(
+        "Grains are at rest when their rms velocity is below this times sqrt(g D0).", 0.01)
+    check_interval: Annotated[float, Real("> 0")] = key(
+        "Simulated time between the host's checks of the stage's end (one compiled run each).", 0.02, unit="s")
+    frame_interval: Annotated[float, Real("> 0")] = key("Time between frames of the animation.", 0.05, unit="s")
+
+    def rules(self, ctx):
+        if len(self.diameters) != 2 or self.diameters[0] > self.diameters[1]:
+            raise Invalid("diameters", "must be [smallest, largest]", self.diameters)
+        if self.opening_ratio >= self.width_ratio:
+            raise Invalid("opening_ratio", f"must be below silo.width_ratio ({self.width_ratio})",
+                          self.opening_ratio)
+
+
+class CapillaryTable(Table):
+    """Pendular liquid bridges between grains and with the walls (``docs/silo.md``); absent or
+    ``water_content = 0``: dry, compiled out."""
+
+    table: ClassVar[str] = "capillary"
+
+    water_content: Annotated[float, Real("[0, 0.1]")] = key(
+        "Mass of water over mass of solids (0.003 for 0.30 %); 0 = dry.", 0.0)
+    surface_tension: Annotated[float, Real("> 0")] = key("Surface tension of the liquid.", 0.0727, unit="N/m")
+    contact_angle_deg: Annotated[float, Real("[0, 90)")] = key("Contact angle of the liquid on the grains.", 0.0,
+                                                               unit="deg")
+    liquid_density: Annotated[float, Real("> 0")] = key("Density of the liquid.", 1000.0, unit="kg/m^3")
+    bridges_per_grain: Annotated[float, Real("> 0")] = key(
+        "Nominal bridges per grain among which a grain's liquid is shared.", 4.0)
+    law: Annotated[str, Text(choices=("willett", "rabinovich"))] = key(
+        "Closed form of the bridge force: Willett et al. 2000 or Rabinovich et al. 2005.", "willett")
+
+
 _TABLE_DEFAULTS = {"contact": {}, "run": {}, "neighbors": {}, "servo": {}, "output": {}, "walls": [], "stages": []}
 
 
@@ -1172,8 +1228,8 @@ class Config(Table):
     precision: Annotated[str, Text(choices=("float32", "float64"))] = key("Floating point precision.", "float64")
     seed: Annotated[int, Int(">= 0")] = key("Random seed (sample generation).", 0)
     title: Annotated[str, Text()] = key("Free text describing the run.")
-    experiment: Annotated[str, Text(choices=("explicit", "biaxial", "triaxial"))] = key(
-        "Which protocol runs: explicit dynamics or a lab test; required with [sample].",
+    experiment: Annotated[str, Text(choices=("explicit", "biaxial", "triaxial", "silo"))] = key(
+        "Which protocol runs: explicit dynamics, a lab test, or the silo; required with [sample] and [silo].",
         default_text='"explicit" (with [particles])')
     materials: dict[str, Material] = key("Named materials, at least one: [materials.<name>].", required=True)
     contact: Contact = key("Contact law options.")
@@ -1190,11 +1246,21 @@ class Config(Table):
                              "(lab experiments).")
     calibration: Calibration = key("Calibration of contact parameters (jaxdem calibrate; lab experiments).")
     target: Target = key("Targets of a calibration.")
+    silo: Silo = key("The silo of experiment = 'silo'.")
+    capillary: CapillaryTable = key("Liquid bridges (capillary cohesion); absent: dry.")
 
     @classmethod
     def prepare(cls, data, ctx):
         has_p, has_s = "particles" in data, "sample" in data
-        if has_p == has_s:
+        if data.get("experiment") == "silo" or "silo" in data:
+            if data.get("experiment") != "silo":
+                raise Invalid("silo", "a [silo] table needs experiment = 'silo'")
+            if "silo" not in data:
+                raise Invalid("silo", "required with experiment = 'silo'")
+            if has_p or has_s:
+                raise Invalid("particles" if has_p else "sample", "experiment = 'silo' generates its grains "
+                              "from [silo]: remove this table")
+        elif has_p == has_s:
             raise Invalid("particles", "give exactly one of [particles] (explicit particles) and [sample] "
                           "(generated sample)" + (", not both" if has_p else ""))
         if "experiment" not in data:
@@ -1234,6 +1300,34 @@ class Config(Table):
         self._stage_rules()
         self._ensemble_rules()
         self._calibration_rules()
+        self._silo_rules()
+
+    def _silo_rules(self):
+        if self.experiment != "silo":
+            if self.capillary is not None:
+                raise Invalid("capillary", "liquid bridges are built for experiment = 'silo' only")
+            return
+        if self.dim != 2:
+            raise Invalid("dim", "experiment = 'silo' is 2D: dim must be 2", self.dim)
+        if self.run.gravity is None:
+            raise Invalid("run.gravity", "required with experiment = 'silo' (e.g. [0.0, -9.81])")
+        if self.run.gravity[-1] >= 0 or abs(self.run.gravity[0]) > 1e-12 * abs(self.run.gravity[-1]):
+            raise Invalid("run.gravity", "must point down the y axis, [0, -g]", self.run.gravity)
+        if self.walls:
+            raise Invalid("walls", "the silo makes its own walls: remove [[walls]]")
+        if self.stages:
+            raise Invalid("stages", "the silo's stages are its filling and discharge: remove [[stages]]")
+        mats = self.materials
+        if self.silo.material is not None:
+            _check_material_name("silo.material", self.silo.material, mats)
+        elif len(mats) == 1:
+            self.silo.material = next(iter(mats))
+        else:
+            raise Invalid("silo.material", "required key is missing (there is more than one material)")
+        _check_material_name("silo.wall_material", self.silo.wall_material, mats, allow_rigid=True)
+        if (self.capillary is not None and self.capillary.water_content > 0 and self.run.pair_kernel == "fused"):
+            raise Invalid("run.pair_kernel", "the fused pair pass does not implement capillary forces "
+                          "(capillary.water_content > 0): use 'auto' or 'xla'", self.run.pair_kernel)
 
     def _calibration_rules(self):
         c = self.calibration
@@ -1380,5 +1474,5 @@ TABLES: dict[str, type[Table]] = {
     "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
     "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
     **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output, "ensemble": Ensemble,
-    "calibration": Calibration, "target": Target,
+    "calibration": Calibration, "target": Target, "silo": Silo, "capillary": CapillaryTable,
 }
