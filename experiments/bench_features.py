@@ -10,6 +10,11 @@ switched on has real numbers to work with:
 * normal dashpot: restitution 0.5 (β of the Tsuji dashpot);
 * global damping α = 100 s⁻¹; local damping 0.1; gravity 9.81 m/s² along −y (2D) / −z (3D);
 * walls: 2·dim planes outside the cell (their contact code runs, they touch nothing);
+* segment walls (2D): 4 segments along the cell's sides, just outside it: their candidate list
+  is rebuilt with the neighbor list and holds the spheres of the outer rows, so the force pass
+  runs over those slots;
+* liquid bridges: water content 0.3 % (every lattice contact is a bridge); they run in the
+  ``jax.numpy`` pair pass, so compare them with the case "baseline, jax.numpy pass";
 * deforming cell: every axis under the stress servo (target 100 kPa, gain 20, ε̇ ≤ 1 s⁻¹);
 * linear law: k_n = the Hertz tangent stiffness 2E*√(R*δ) at the lattice overlap, so the
   time step stays stable.
@@ -20,7 +25,7 @@ excluded, one warm-up call), timed ``--repeats`` times in interleaved rounds (ev
 once per round, so that a change in machine load spreads over all cases); the median is
 reported (wall time; ``min`` and the process CPU time per step beside it, which a busy
 machine disturbs less). The number of jaxpr equations of one step (sub-jaxprs included) is reported
-beside it. Capillary bridges are not implemented in jaxdem: the table says so.
+beside it.
 
     .venv/bin/python experiments/bench_features.py                      # 2D and 3D, N = 8000
     .venv/bin/python experiments/bench_features.py --dims 3 --n 4000 --steps 50 --repeats 3
@@ -43,6 +48,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 #: (name, what changes, Features changes relative to the baseline); None = not implemented.
+#: "n_segments" and "capillary" cases exist in 2D only (segment walls are 2D walls).
 CASES = [
     ("baseline", "Hertz–Mindlin, μ = 0.5, tangential history, rotation (the bench scene)", {}),
     ("- rotation", "no torques or angular velocities (tangential springs kept)", {"rotation": False}),
@@ -61,7 +67,12 @@ CASES = [
                                                        "deforming": True}),
     ("bare", "linear, frictionless, no rotation: the least a contact step can do",
      {"tangential": False, "rotation": False, "law": "linear"}),
-    ("+ capillarity", "liquid bridges", None),
+    ("baseline, jax.numpy pass", "the baseline with the jax.numpy pair pass instead of the fused one",
+     {"fused_pairs": False}),
+    ("+ segment walls", "4 segments along the cell (candidate list of the spheres near them)",
+     {"n_segments": "all"}),
+    ("+ capillarity", "liquid bridges (Willett), in the jax.numpy pair pass",
+     {"capillary": "willett", "fused_pairs": False}),
 ]
 
 
@@ -100,15 +111,26 @@ def build(dim: int, n: int, precision: str):
     kw.update(damping=100.0, local_damping=0.1, gravity=[0.0] * (dim - 1) + [-9.81], walls=walls,
               linear_stiffness=2.0 * e_star * np.sqrt(r_star * delta))
     species = np.zeros(len(radius), np.int32)
+    extra = {}
+    if dim == 2:
+        from jaxdem.engine.scene import Capillary, Segment
+        lo, hi = -0.01 * side, 1.01 * side   # just outside the cell: the outer rows are candidates
+        corners = [(lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1])]
+        extra = dict(segments=[Segment(tuple(corners[k]), tuple(corners[(k + 1) % 4])) for k in range(4)],
+                     capillary=Capillary(0.003))
+        kw["pair_kernel"] = "auto"
     scene = make_scene(position=position, radius=radius, species=species, box_rows=box_rows, deforming=True,
-                       thickness=cfg["sample"].get("thickness"), **kw)
+                       thickness=cfg["sample"].get("thickness"), **kw, **extra)
+    if dim == 2:   # the capillary scene runs the jax.numpy pass; the baseline is the fused one where it exists
+        from jaxdem.engine.scene import use_fused_pairs
+        scene = replace(scene, features=replace(scene.features, fused_pairs=use_fused_pairs(kw["pair_kernel"])))
     dt = scene.dtype
     ones = jnp.ones(dim, dt)
     control = Control(ones, 1.0e5 * ones, jnp.zeros(dim, dt), jnp.asarray(20.0, dt), jnp.asarray(1.0, dt),
                       jnp.zeros((dim, dim), dt))
     scene = replace(scene, params=scene.params.set(control=control))
     base = replace(scene.features, normal_damping=False, n_walls=0, gravity=False, deforming=False,
-                   global_damping=False, local_damping=False)
+                   global_damping=False, local_damping=False, n_segments=0, capillary="")
     return scene, base, cfg
 
 
@@ -121,6 +143,8 @@ def case_scene(scene, base, changes: dict):
     ch = dict(changes)
     if ch.get("n_walls") == "all":
         ch["n_walls"] = scene.features.n_walls
+    if ch.get("n_segments") == "all":
+        ch["n_segments"] = scene.features.n_segments
     if ch.get("law") == "linear":
         ch["law"] = NormalLaw.LINEAR
     features = replace(base, **ch)
@@ -157,8 +181,8 @@ def bench_dim(dim: int, n: int, precision: str, steps: int, repeats: int) -> lis
     prepared = []
     for name, what, changes in CASES:
         row = {"dim": dim, "n": scene.n, "precision": precision, "case": name, "what": what}
-        if changes is None:
-            row.update(implemented=False, note="not implemented: jaxdem has no capillary (liquid bridge) force law")
+        if changes is None or (dim == 3 and ("n_segments" in changes or "capillary" in changes)):
+            row.update(implemented=False, note="2D only (segment walls and this benchmark's liquid bridges)")
             prepared.append((row, None, None, None))
             continue
         sc = case_scene(scene, base, changes)
@@ -231,7 +255,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
         ax.legend(loc="lower right", fontsize=8)
         ax.axvline(base, color="C0", ls="--", lw=1)
         for y, (r, v) in enumerate(zip(sel[::-1], vals)):
-            label = "not implemented" if not r["implemented"] else f"{100 * (v / base - 1):+.0f}%"
+            label = ("2D only" if r.get("note", "").startswith("2D only") else "not implemented") \
+                if not r["implemented"] else f"{100 * (v / base - 1):+.0f}%"
             ax.text(v + 0.01 * base, y, label, va="center", fontsize=8)
         ax.set_xlabel("ms per step (bar: median of repeats)")
         ax.set_title(f"{dim}D periodic Hertz–Mindlin packing, N = {sel[0]['n']}, {sel[0]['precision']}")
@@ -274,7 +299,7 @@ def main() -> None:
                                    "gravity_m_s2": 9.81, "walls": "2*dim planes outside the cell",
                                    "servo": "all axes stress-controlled, 100 kPa, gain 20, max rate 1/s",
                                    "linear_stiffness": "2 E* sqrt(R* delta) at the lattice overlap"},
-            "capillarity": "not implemented in jaxdem (no liquid-bridge force law)"}
+            "segments_and_capillarity": "2D only: 4 segment walls just outside the cell; water content 0.003"}
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

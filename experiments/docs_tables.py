@@ -460,7 +460,7 @@ def perf_features() -> str:
         for dim in (3, 2):
             r = by[(dim, c)]
             if not r.get("implemented", True):
-                cells += ["not implemented", "—"]
+                cells += ["2D only" if r.get("note", "").startswith("2D only") else "not implemented", "—"]
                 continue
             rel = r["relative_to_baseline"] - 1
             cells += [f"{r['ms_per_step']:.3f}", "—" if c == "baseline" else f"{100 * rel:+.0f} %"]

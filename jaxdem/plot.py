@@ -394,10 +394,11 @@ def plot_silo(r: dict, summary: dict, stem) -> list[str]:
     radius = np.asarray(r["final"]["radius"])
     exit_level = float(silo["exit_level"])
     width, y_o = float(silo["width"]), float(silo["y_orifice"])
-    top = max(float(np.max(fr["position"][0][:, 1] + radius)), y_o + 0.2 * width)
     t_open = float(h["time"][np.flatnonzero(h["stage"] == 1)[0]]) - float(h["time_since_opening"][
         np.flatnonzero(h["stage"] == 1)[0]])
-    k_open = int(np.searchsorted(fr["time"], t_open, side="right") - 1)
+    k_open = max(int(np.searchsorted(fr["time"], t_open, side="right") - 1), 0)
+    # down to the packing at the gate's opening, and a little room above it
+    top = max(float(np.max(fr["position"][k_open][:, 1] + radius)), y_o + 0.2 * width) + 0.1 * width
     files = []
     case = (f"b/D0 = {summary['opening_ratio']:g}, w = {100 * summary['water_content']:.2f} %, "
             f"N = {summary['n_particles']}: {summary['outcome']}")
@@ -405,7 +406,7 @@ def plot_silo(r: dict, summary: dict, stem) -> list[str]:
     fig, axes = plt.subplots(1, 3, figsize=(13, 6.5), sharey=True)
     snap = r["snapshot"]
     final = r["final"]
-    panels = [("gate opening, t = 0", fr["position"][max(k_open, 0)], None, None, True),
+    panels = [("gate opening, t = 0", fr["position"][k_open], None, None, True),
               (f"{summary.get('snapshot', '')}, t = {float(snap['time']) - t_open:.2f} s", snap["position"],
                {k[8:]: snap[k] for k in snap if k.startswith("contact_")}, snap["velocity"], False),
               (f"end, t = {summary['discharge_time_s']:.2f} s", final["position"], r.get("final_contacts"),
@@ -450,7 +451,10 @@ def plot_silo(r: dict, summary: dict, stem) -> list[str]:
     a1.set_xlabel("time since the gate opened (s)")
     a1.set_ylabel("discharged mass (kg per m of thickness)")
     a1.legend(fontsize=8)
-    a2.semilogy(h["time"], np.maximum(h["kinetic_energy"], 1e-30))
+    ke = np.asarray(h["kinetic_energy"], float)
+    floor = 1e-9 * float(np.max(ke)) if np.max(ke) > 0 else 1e-30
+    a2.semilogy(h["time"], np.maximum(ke, floor))
+    a2.set_ylim(bottom=0.5 * floor)
     a2.axvline(t_open, color="tab:red", ls="--", lw=0.8, label="gate opens")
     a2.set_xlabel("time (s)")
     a2.set_ylabel("kinetic energy (J)")

@@ -116,7 +116,7 @@ def run_silo(scene, geom: SiloGeometry, s: SiloSettings, ke_limit=None) -> SiloR
 
     # ---- filling
     bar = Progress("silo fill", 0, 0, progress_fn=lambda a, b: ("", 0.0)) if s.progress else None
-    k, calm, v0 = 0, 0, None
+    k, calm = 0, 0
     t_start = float(scene.state.time)
     settled = False
     while True:
@@ -124,13 +124,14 @@ def run_silo(scene, geom: SiloGeometry, s: SiloSettings, ke_limit=None) -> SiloR
         keep_frame(scene, k)
         k += 1
         v = _rms_velocity(float(h["kinetic_energy"][-1]), mass.sum())
-        v0 = v if v0 is None else max(v0, v)
         calm = calm + 1 if v < s.v_rest else 0
         t_fill = float(scene.state.time) - t_start
         if bar is not None:
-            frac = max(min(t_fill / s.fill_time, 1.0),
-                       min(1.0, math.log(max(v0, 1e-30) / max(v, 1e-30)) / math.log(max(v0 / s.v_rest, 1.0001))))
-            bar.update_fraction(f"t {t_fill:.2f} s, v_rms {v:.2g} m/s (rest below {s.v_rest:.2g})", frac)
+            # the way to rest: the share of grains slower than the rest velocity
+            speed = np.linalg.norm(np.asarray(scene.state.velocity), axis=1)
+            at_rest = int(np.sum(speed < s.v_rest))
+            bar.update_fraction(f"t {t_fill:.2f} s, {at_rest}/{n} grains at rest, v_rms {v:.2g} m/s "
+                                f"(rest below {s.v_rest:.2g})", at_rest / n)
         if calm >= 2:
             settled = True
             break
