@@ -422,7 +422,12 @@ def plot_silo(r: dict, summary: dict, stem) -> list[str]:
             xc = 0.5 * (vf["x_edges"][1:] + vf["x_edges"][:-1])
             yc = 0.5 * (vf["y_edges"][1:] + vf["y_edges"][:-1])
             X, Y = np.meshgrid(xc, yc, indexing="ij")
-            ax.quiver(X, Y, vf["vx"], vf["vy"], color="tab:orange", angles="xy", width=0.004)
+            # one bin (2 D0) of arrow per sqrt(g D0) of velocity, the same scale in every figure
+            d0 = float(summary["mean_diameter_m"])
+            v_ref = (9.81 * d0) ** 0.5
+            q = ax.quiver(X, Y, vf["vx"], vf["vy"], color="tab:orange", angles="xy", scale_units="xy",
+                          scale=v_ref / (2.0 * d0), width=0.004)
+            ax.quiverkey(q, 0.75, 0.97, 2.0 * v_ref, f"{2.0 * v_ref:.2f} m/s", labelpos="W", fontproperties={"size": 8})
         _silo_walls(ax, silo, gate)
         ax.set_xlim(-0.05 * width, 1.05 * width)
         ax.set_ylim(y_o - 0.1 * width, top)
