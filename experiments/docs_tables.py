@@ -857,11 +857,14 @@ def silo_cases() -> str:
                      SILO_PAPER[(b, w)], rate_txt, str(s["n_particles"]),
                      f"{s['wall_time_s'] / 60:.1f} min ({fmt(s['fill_time_s'], 2)} s fill + "
                      f"{fmt(s['discharge_time_s'], 2)} s discharge, {s['steps']:,} steps)",
-                     f"`jaxdem run configs/{name}.toml`", f"[figure]({RES}/{name}_silo.png)"])
-    first = summary(silo_name(*next(c for c in SILO_CASES if (RESULTS / f"{silo_name(*c)}.h5").exists())))
-    v = first["versions"]
+                     f"`jaxdem run configs/{name}.toml`", f"[figure](../{RES}/{name}_silo.png)"])
+    done = [summary(silo_name(*c)) for c in SILO_CASES if (RESULTS / f"{silo_name(*c)}.h5").exists()]
+    dates = sorted(date_of(s["date"]) for s in done)
+    commits = sorted({str(s["versions"].get("commit"))[:10] + (" (dirty)" if s["versions"].get("dirty") else "")
+                      for s in done})
     return table(["b/D0", "w", "ours", "paper", "W (kg/(s·m))", "N", "wall time, 2 cores", "command", "figure"],
-                 rows) + f"\n\nRun {date_of(first['date'])} on 2 cores; {versions_line(v)}."
+                 rows) + (f"\n\nSource: `{RES}/silo_2d_b*_{{dry,wet}}.h5`, run {dates[0]} to {dates[-1]} (UTC) on 2 cores, "
+                          f"commit {', '.join(commits)}; {versions_line(done[0]['versions'])}.")
 
 
 def silo_overview_row() -> list[str]:

@@ -27,7 +27,7 @@ REGENERATE = "python -m jaxdem.io.config --write docs/configuration.md"
 
 #: Keys of the top level that are tables (each has its own section).
 _SUBTABLES = ("materials", "contact", "particles", "sample", "cell", "walls", "run", "neighbors", "servo",
-              "stages", "output", "ensemble", "calibration", "target")
+              "stages", "output", "ensemble", "calibration", "target", "silo", "capillary")
 
 
 @dataclass(frozen=True)
