@@ -235,11 +235,20 @@ SMALL = ["silo.n_particles=150", "silo.width_ratio=14", "silo.height_ratio=40", 
 
 
 @pytest.mark.parametrize("opening, jams", [(1.8, True), (9.0, False)])
-def test_jam_detection_on_silos_that_must_jam_and_must_flow(opening, jams):
-    """An orifice narrower than two mean diameters arches at once; one of nine lets 150 grains out."""
+def test_jam_detection_on_silos_that_must_jam_and_must_flow(opening, jams, tmp_path):
+    """An orifice narrower than two mean diameters arches at once; one of nine lets 150 grains out.
+    The result file holds the silo's groups and draws its three figures."""
     from jaxdem.api import run as api_run
-    s = api_run("configs/silo_2d_b4_dry.toml", overrides=SMALL + [f"silo.opening_ratio={opening}"])
+    from jaxdem.io.output import read_result
+    from jaxdem.plot import plot_result
+    out = tmp_path / "silo.h5"
+    s = api_run("configs/silo_2d_b4_dry.toml", out=out, overrides=SMALL + [f"silo.opening_ratio={opening}"])
     assert s["jammed"] is jams
+    r = read_result(out)
+    assert {"silo", "snapshot", "velocity_field", "frames", "final_contacts"} <= set(r)
+    assert int(r["history"]["discharged"][-1]) == s["discharged"]
+    files = plot_result(out)
+    assert sorted(f.rsplit("_", 1)[-1] for f in files) == ["discharge.gif", "discharge.png", "silo.png"]
     if jams:
         assert s["outcome"] == "jammed" and s["grains_in_orifice_column"] >= s["arch_size"]
         assert s["discharged_fraction"] < 0.2
