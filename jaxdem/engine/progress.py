@@ -47,7 +47,10 @@ class Progress:
     def update_fraction(self, text: str, fraction: float) -> None:
         """Set the bar of a goal directly: ``text`` beside the label, ``fraction`` of the way."""
         self.bar.set_description_str(f"{self.label}: {text}", refresh=False)
-        self.bar.update(round(GOAL_UNITS * min(max(fraction, 0.0), 1.0)) - self.bar.n)
+        step = round(GOAL_UNITS * min(max(fraction, 0.0), 1.0)) - self.bar.n
+        self.bar.update(step)
+        if step == 0:   # tqdm redraws only on progress: a stalled stage (a silo that has stopped) still shows its text
+            self.bar.refresh()
 
     def close(self) -> None:
         self.bar.close()
