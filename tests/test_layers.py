@@ -1,6 +1,6 @@
 """The package's layers import strictly downwards (function-level imports included).
 
-physics → geometry, space → measure → engine → lab, silo → io, calibrate → app → api, cli, plot
+jaxmd → physics → geometry, space → measure → engine → lab, silo → io, calibrate → app → api, cli, plot
 
 A module may import from its own package and from packages of a lower rank; two
 packages of the same rank (geometry and space; io and calibrate) do not import each other. Parsed with
@@ -16,7 +16,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "jaxdem"
 
 #: Rank of each top-level module or package of jaxdem (lower = more basic).
-RANKS = {"physics": 0, "geometry": 1, "space": 1, "measure": 2, "engine": 3, "lab": 4, "silo": 4, "io": 5, "calibrate": 5, "app": 6,
+RANKS = {"jaxmd": -1, "physics": 0, "geometry": 1, "space": 1, "measure": 2, "engine": 3, "lab": 4, "silo": 4, "io": 5, "calibrate": 5, "app": 6,
          "api": 7, "cli": 8, "plot": 7, "__init__": 9, "__main__": 10}
 
 

@@ -230,6 +230,34 @@ def test_fill_positions_are_inside_the_silo_and_do_not_overlap():
     assert np.all(park[:, 1] < geom.exit_level) and geom.exit_level < geom.y_orifice
 
 
+def _checks(t_end, ke_at, interval=0.02, rows=4):
+    """Records of checks of ``interval`` s ending at ``t_end``, kinetic energy ``ke_at(t)``."""
+    parts = []
+    for c in range(int(round(t_end / interval))):
+        t = (c + np.arange(1, rows + 1) / rows) * interval
+        parts.append({"time": t, "kinetic_energy": np.array([ke_at(x) for x in t])})
+    return parts
+
+
+def test_the_flow_counts_as_stopped_only_if_calm_over_the_whole_jam_time():
+    """A burst of motion 0.3 s ago, inside a 0.5 s jam_time, keeps the flow running, though the last
+    four checks (0.08 s) are calm; a burst 0.6 s ago does not. Records shorter than the window are an
+    error, not a silent answer."""
+    from jaxdem.silo.protocol import flow_stopped
+    mass, v_rest, jam = 1.0, 1e-3, 0.5
+    burst = lambda t0: (lambda t: 0.5 * mass * (10 * v_rest) ** 2 if abs(t - t0) < 0.01 else 0.0)
+    t = 2.0
+    n_checks = math.ceil(jam / 0.02)
+    for t_burst, stopped in [(t - 0.3, False), (t - 0.6, True)]:
+        parts = _checks(t, burst(t_burst))
+        assert flow_stopped(parts[-(n_checks + 1):], t, 0.0, 0.0, mass, jam, v_rest) is stopped
+    calm = _checks(t, lambda _: 0.0)
+    assert flow_stopped(calm, t, t - 0.4, 0.0, mass, jam, v_rest) is False     # a grain left 0.4 s ago
+    assert flow_stopped(calm, t, 0.0, t - 0.4, mass, jam, v_rest) is False     # the gate opened 0.4 s ago
+    with pytest.raises(ValueError, match="jam_time"):
+        flow_stopped(calm[-4:], t, 0.0, 0.0, mass, jam, v_rest)
+
+
 SMALL = ["silo.n_particles=150", "silo.width_ratio=14", "silo.height_ratio=40", "silo.jam_time=0.25",
          "silo.discharge_time=3.0", "run.progress=false"]
 

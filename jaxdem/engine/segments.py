@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import jax.numpy as jnp
-from jax_md import dataclasses
+from jaxdem.jaxmd import dataclasses
 
 from jaxdem.geometry.segments import segment_distances, sphere_segments
 from jaxdem.physics import capillary

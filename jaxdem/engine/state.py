@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import jax.numpy as jnp
-from jax_md import dataclasses
+from jaxdem.jaxmd import dataclasses
 
 from jaxdem.physics.contact import NormalLaw
 from jaxdem.physics.materials import PairTable

@@ -6,7 +6,7 @@ consecutive stages of a protocol share one compiled step.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax_md import dataclasses
+from jaxdem.jaxmd import dataclasses
 
 GOAL_VOID_RATIO, GOAL_STRESS, GOAL_AXIAL_STRAIN, GOAL_UNLOADED, GOAL_EQUILIBRIUM, GOAL_DEVIATORIC_STRAIN = range(6)
 

@@ -24,7 +24,7 @@ from dataclasses import replace
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import dataclasses
+from jaxdem.jaxmd import dataclasses
 
 from jaxdem.engine.forces import evaluate
 from jaxdem.engine.runner import run

@@ -18,7 +18,7 @@ differentiated and swept without recompiling.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax_md import dataclasses
+from jaxdem.jaxmd import dataclasses
 
 from jaxdem.physics.restitution import damping_ratio_from_restitution
 

@@ -88,11 +88,27 @@ def _concat(parts: list[dict]) -> dict:
     return {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
 
 
+def flow_stopped(tail: list[dict], t: float, last_out: float, t_open: float, mass_present: float,
+                 jam_time: float, v_rest: float) -> bool:
+    """Whether the discharge has stopped at time ``t``: the gate has been open for ``jam_time``, no
+    grain has left for ``jam_time``, and the rms velocity of the grains still present stayed below
+    ``v_rest`` at every recorded row of the last ``jam_time``. ``tail`` holds the last checks'
+    records (``time``, ``kinetic_energy``); they must cover the whole window."""
+    if t - t_open < jam_time or t - last_out < jam_time:
+        return False
+    times = np.concatenate([np.asarray(p["time"]) for p in tail])
+    ke = np.concatenate([np.asarray(p["kinetic_energy"]) for p in tail])
+    if times[0] > t - jam_time:
+        raise ValueError("flow_stopped: the records given do not cover the jam_time window")
+    return all(_rms_velocity(e, mass_present) < v_rest for e in ke[times >= t - jam_time])
+
+
 def run_silo(scene, geom: SiloGeometry, s: SiloSettings, ke_limit=None) -> SiloResult:
     """Fill, open the gate, discharge (see the module docstring)."""
     dt = float(scene.params.dt)
     steps = max(s.record_every, int(round(s.check_interval / dt / s.record_every)) * s.record_every)
     frame_stride = max(1, int(round(s.frame_interval / (steps * dt))))
+    n_jam_checks = math.ceil(s.jam_time / (steps * dt))  # checks that cover the jam_time window
     mass = np.asarray(scene.params.mass)
     n = scene.n
     t_wall = _time.perf_counter()
@@ -169,11 +185,7 @@ def run_silo(scene, geom: SiloGeometry, s: SiloSettings, ke_limit=None) -> SiloR
         if count == n:
             outcome = "emptied"
             break
-        recent = np.concatenate([np.asarray(p["time"]) for p in parts[-4:]])
-        recent_ke = np.concatenate([np.asarray(p["kinetic_energy"]) for p in parts[-4:]])
-        window = recent >= t - s.jam_time
-        calm = all(_rms_velocity(e, present) < s.v_rest for e in recent_ke[window])
-        if t - last_out >= s.jam_time and calm and t - t_open >= s.jam_time:
+        if flow_stopped(parts[-(n_jam_checks + 1):], t, last_out, t_open, present, s.jam_time, s.v_rest):
             pos = np.asarray(scene.state.position)
             in_column = measure.orifice_column(pos, geom, pos[:, 1] >= geom.exit_level)
             jammed = in_column >= measure.arch_size(geom, s.mean_diameter)

@@ -16,7 +16,7 @@ from __future__ import annotations
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
-from jax_md import space
+from jaxdem.jaxmd import space
 
 from jaxdem.physics.vector import matvec
 

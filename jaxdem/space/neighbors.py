@@ -40,7 +40,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jax_md import dataclasses, partition
+from jaxdem.jaxmd import dataclasses, partition
 
 from jaxdem.physics.vector import safe_norm
 from jaxdem.space.cell import small_inverse
