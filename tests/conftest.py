@@ -22,3 +22,26 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 def pytest_unconfigure(config):
     if _OWNER and not hasattr(config, "workerinput"):
         shutil.rmtree(os.environ[_CACHE_ENV], ignore_errors=True)
+
+
+# JAXDEM_TEST_FUSED_LOG=<file>: append one line per fused-pass target a test process registers
+# (dtype and feature flags, seconds to compile or load its handler, the test): which tests bring
+# which compiled specialisations of the fused kernel.
+if os.environ.get("JAXDEM_TEST_FUSED_LOG"):
+    import time as _time
+
+    from jaxdem.engine import fused as _fused
+
+    _plain_target = _fused._target
+
+    def _logged_target(dtype, flags):
+        new = _fused._TARGET.format(__import__("numpy").dtype(dtype).name, flags) not in _fused._registered
+        t0 = _time.perf_counter()
+        name = _plain_target(dtype, flags)
+        if new:
+            with open(os.environ["JAXDEM_TEST_FUSED_LOG"], "a") as f:
+                f.write(f"{name} {_time.perf_counter() - t0:.2f} {os.getpid()} "
+                        f"{os.environ.get('PYTEST_CURRENT_TEST', '?')}\n")
+        return name
+
+    _fused._target = _logged_target

@@ -258,13 +258,15 @@ def test_the_flow_counts_as_stopped_only_if_calm_over_the_whole_jam_time():
         flow_stopped(calm[-4:], t, 0.0, 0.0, mass, jam, v_rest)
 
 
-SMALL = ["silo.n_particles=150", "silo.width_ratio=14", "silo.height_ratio=40", "silo.jam_time=0.25",
-         "silo.discharge_time=3.0", "run.progress=false"]
+#: A small silo of grains 10 times softer than the paper cases' (a time step 3.2 times longer): the
+#: protocol and its jam test are the same, in a tenth of the steps.
+SMALL = ["silo.n_particles=80", "silo.width_ratio=14", "silo.height_ratio=30", "silo.jam_time=0.25",
+         "silo.discharge_time=3.0", "materials.glass.young_modulus=5.0e6", "run.progress=false"]
 
 
 @pytest.mark.parametrize("opening, jams", [(1.8, True), (9.0, False)])
 def test_jam_detection_on_silos_that_must_jam_and_must_flow(opening, jams, tmp_path):
-    """An orifice narrower than two mean diameters arches at once; one of nine lets 150 grains out.
+    """An orifice narrower than two mean diameters arches at once; one of nine lets 80 grains out.
     The result file holds the silo's groups and draws its three figures."""
     from jaxdem.api import run as api_run
     from jaxdem.io.output import read_result

@@ -50,9 +50,14 @@ from __future__ import annotations
 
 import ast
 import ctypes
+import hashlib
+import importlib.util
 import inspect
 import math
+import os
+import sys
 import textwrap
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -66,7 +71,7 @@ from jaxdem.physics.contact import NormalLaw
 try:  # numba is a dependency; the reference path still works without it
     import numba
     from llvmlite import ir
-    from numba import carray, cfunc, literally, njit, prange, types
+    from numba import carray, literally, njit, prange, types
     from numba.core import cgutils
     from numba.extending import intrinsic
 
@@ -576,14 +581,63 @@ if HAVE_NUMBA:
                           f"    r = _words(frame[_RETS], {len(results)})",
                           f"    both_passes({flags}, ("] + arrays + ["    ))", "    return _pointer(0)", ""])
 
+    _HANDLER_NAMES = ("_metadata", "_pointer", "_words", "_vector", "_matrix", "_empty_vector", "_empty_matrix",
+                      "both_passes", "_ARGS", "_RETS")
+
+    def handler_module_source(real, flags: int) -> str:
+        """A module defining the compiled handler for ``real`` and ``flags``, its compilation
+        cached on disk by Numba (``cache=True``) like the kernels'."""
+        return "\n".join([
+            f"# The fused pass's FFI handler for {np.dtype(real).name}, flags {flags}: written by",
+            "# jaxdem.engine.fused (handler_source), compiled and cached by Numba. Do not edit.",
+            "import numpy as np",
+            "from numba import cfunc, types",
+            f"from jaxdem.engine.fused import {', '.join(_HANDLER_NAMES)}",
+            "int32 = np.int32",
+            f"real = np.{np.dtype(real).name}",
+            "", "", handler_source(flags),
+            "handler = cfunc(types.voidptr(types.CPointer(types.int64)), cache=True)(handler)", ""])
+
+    def _handler_folder() -> Path:
+        """Where the handler modules are written: under ``NUMBA_CACHE_DIR`` when set, else beside
+        this file's bytecode when writable (where Numba caches the kernels), else the user's
+        cache folder."""
+        candidates = [Path(__file__).parent / "__pycache__" / "fused_handlers",
+                      Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxdem" / "fused_handlers"]
+        if numba.config.CACHE_DIR:                   # NUMBA_CACHE_DIR: where Numba caches the kernels too
+            candidates.insert(0, Path(numba.config.CACHE_DIR) / "jaxdem_fused_handlers")
+        for folder in candidates:
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                if os.access(folder, os.W_OK):
+                    return folder
+            except OSError:
+                continue
+        raise RuntimeError("the fused pair pass found no writable folder for its compiled handlers")
+
     def _make_handler(real, flags):
         """The typed FFI handler for the floating type ``real`` and the feature ``flags`` (a
-        constant of the compiled handler: it selects the specialised loops)."""
-        namespace = dict(_metadata=_metadata, _pointer=_pointer, _words=_words, _vector=_vector, _matrix=_matrix,
-                         _empty_vector=_empty_vector, _empty_matrix=_empty_matrix, both_passes=both_passes,
-                         _ARGS=_ARGS, _RETS=_RETS, int32=np.int32, real=real)
-        exec(compile(handler_source(flags), f"<fused handler {flags}>", "exec"), namespace)
-        return cfunc(types.voidptr(types.CPointer(types.int64)))(namespace["handler"])
+        constant of the compiled handler: it selects the specialised loops).
+
+        The handler is written to a module file whose name holds a digest of its source, of this
+        file and of Numba's version, so that Numba's on-disk cache (keyed by the handler's own
+        file only) can never serve a handler compiled against other kernels or at another
+        optimisation level (``NUMBA_OPT``): a handler is
+        compiled once per machine, not once per process (about 5 s each)."""
+        src = handler_module_source(real, flags)
+        digest = hashlib.sha256("\0".join([src, Path(__file__).read_text(), numba.__version__,
+                                           str(numba.config.OPT)]).encode()).hexdigest()
+        name = f"fused_handler_{np.dtype(real).name}_{flags}_{digest[:16]}"
+        path = _handler_folder() / f"{name}.py"
+        if not path.exists():
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(src)
+            os.replace(tmp, path)            # atomic: concurrent processes write the same text
+        spec = importlib.util.spec_from_file_location(f"jaxdem_{name}", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module      # Numba's cache finds the handler's globals by module name
+        spec.loader.exec_module(module)
+        return module.handler
 
 
 def kernel_operand_names() -> tuple:
