@@ -281,6 +281,33 @@ def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     assert not np.all(np.isfinite(np.asarray(hit.force))), "the poisoned input is not read at all"
 
 
+def test_a_cached_handler_is_named_by_everything_it_was_compiled_from(monkeypatch):
+    """The handler modules Numba caches on disk are named by a digest of their own source, of the
+    kernels' source and of Numba's optimisation level, so a changed kernel or level never loads a
+    handler compiled before (Numba's own cache checks only the handler's file); the module
+    written for a feature set compiles and is the handler the pass registers."""
+    src = fused.handler_module_source(np.float64, fused.FLAG_CONTACTS)
+    name = fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src)
+    assert name.startswith(f"fused_handler_float64_{fused.FLAG_CONTACTS}_") and name.endswith(".py")
+    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src) == name
+    kernels = fused.Path(fused.__file__).read_text()
+    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src, kernels + "\n# edited") != name
+    assert fused.handler_module_name(np.float32, fused.FLAG_CONTACTS,
+                                     fused.handler_module_source(np.float32, fused.FLAG_CONTACTS)) != name
+    assert fused.handler_module_name(np.float64, 0, fused.handler_module_source(np.float64, 0)) != name
+    monkeypatch.setattr(fused.numba.config, "OPT", 0)
+    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src) != name
+    monkeypatch.undo()
+    compile(src, name, "exec")   # the module is valid Python
+    sc, st = _scene(dim=2, n=30)
+    fused.fused_pair_sums(sc.features, sc.params, st)
+    written = {p.name for p in fused._handler_folder().glob("fused_handler_*.py")}
+    flags = (fused.flags_of(sc.features) | fused.FLAG_ONE_SPECIES * (sc.params.pairs.effective_young.size == 1)
+             | fused.FLAG_CONTACTS)
+    dtype = np.asarray(st.position).dtype.type
+    assert fused.handler_module_name(dtype, flags, fused.handler_module_source(dtype, flags)) in written
+
+
 def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
     """The fused call's operands are listed once (fused.INPUTS, OUTPUTS, CONTACT_OUTPUTS): the
     loops unpack exactly those names in that order (checked at import), and a table that

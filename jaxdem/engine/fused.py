@@ -615,6 +615,14 @@ if HAVE_NUMBA:
                 continue
         raise RuntimeError("the fused pair pass found no writable folder for its compiled handlers")
 
+    def handler_module_name(real, flags: int, src: str, kernels: str | None = None) -> str:
+        """File name of the handler module: its dtype, flags and a digest of its source ``src``,
+        of the kernels' source (``kernels``, default this file's) and of Numba's version and
+        optimisation level."""
+        kernels = Path(__file__).read_text() if kernels is None else kernels
+        digest = hashlib.sha256("\0".join([src, kernels, numba.__version__, str(numba.config.OPT)]).encode())
+        return f"fused_handler_{np.dtype(real).name}_{flags}_{digest.hexdigest()[:16]}.py"
+
     def _make_handler(real, flags):
         """The typed FFI handler for the floating type ``real`` and the feature ``flags`` (a
         constant of the compiled handler: it selects the specialised loops).
@@ -625,10 +633,8 @@ if HAVE_NUMBA:
         optimisation level (``NUMBA_OPT``): a handler is
         compiled once per machine, not once per process (about 5 s each)."""
         src = handler_module_source(real, flags)
-        digest = hashlib.sha256("\0".join([src, Path(__file__).read_text(), numba.__version__,
-                                           str(numba.config.OPT)]).encode()).hexdigest()
-        name = f"fused_handler_{np.dtype(real).name}_{flags}_{digest[:16]}"
-        path = _handler_folder() / f"{name}.py"
+        path = _handler_folder() / handler_module_name(real, flags, src)
+        name = path.stem
         if not path.exists():
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_text(src)
