@@ -852,7 +852,8 @@ def silo_cases() -> str:
             continue
         s = summary(name)
         rate = s.get("mass_flow_rate")
-        rate_txt = "—" if rate is None or not math.isfinite(rate) else fmt(rate, 2)
+        # a jammed silo has no steady flow: the summary's rate is that of the grains out before the arch
+        rate_txt = "—" if s["jammed"] or rate is None or not math.isfinite(rate) else fmt(rate, 2)
         rows.append([b, "0" if w == "dry" else f"{100 * s['water_content']:.2f} %", silo_outcome(s),
                      SILO_PAPER[(b, w)], rate_txt, str(s["n_particles"]),
                      f"{s['wall_time_s'] / 60:.1f} min ({fmt(s['fill_time_s'], 2)} s fill + "

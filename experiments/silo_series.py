@@ -6,7 +6,8 @@ law) and jamming against the opening over seeds (To, Lai & Pak 2001; Zuriguel et
 
 Every member is the dry silo of ``configs/silo_2d_b8.33_dry.toml`` (same grains, walls, contact
 law, time step) with a smaller grain count, run by the same protocol as ``jaxdem run``, one after
-the other in one process: members have the same shapes, so they share one compiled step.
+the other in one process. Each member is a scene of its own and compiles its own step (the silo's
+host-side protocol is not batched: see ``docs/silo.md``).
 
 * **beverloo**: openings b/D0 = 8 ... 16 in a silo of width 40 D0, one seed each. W is the slope of
   the discharged mass over the steady part (``jaxdem.silo.measure``). The fit is
@@ -163,6 +164,9 @@ def main(argv=None):
     ap.add_argument("series", choices=sorted(SERIES))
     ap.add_argument("--openings", type=float, nargs="*", help="override the series' openings (b/D0)")
     ap.add_argument("--seeds", type=int, nargs="*", help="override the series' seeds")
+    ap.add_argument("--out", type=Path, help="result file (default experiments/results/silo_<series>.json)")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                    help="further config overrides for every member")
     args = ap.parse_args(argv)
     from jaxdem.api import versions
     spec = SERIES[args.series]
@@ -172,17 +176,17 @@ def main(argv=None):
     total = len(openings) * len(seeds)
     for b in openings:
         for seed in seeds:
-            m = run_member(b, seed, spec["overrides"])
+            m = run_member(b, seed, spec["overrides"] + args.extra)
             members.append(m)
             print(f"[{len(members)}/{total}] b/D0 {b:g} seed {seed}: {m['outcome']}, {m['discharged']} out, "
                   f"W {m['mass_flow_rate']:.3g} kg/(s m), phi {m['solid_fraction']:.3f}, "
                   f"{m['wall_time_s']:.0f} s (compile {m['compile_time_s']:.0f} s)", flush=True)
     fit = fit_beverloo(members) if args.series == "beverloo" else fit_jamming(members)
-    data = {"series": args.series, "base_config": str(BASE.relative_to(ROOT)), "overrides": spec["overrides"],
+    data = {"series": args.series, "base_config": str(BASE.relative_to(ROOT)), "overrides": spec["overrides"] + args.extra,
             "command": f".venv/bin/python experiments/silo_series.py {args.series}", "members": members, "fit": fit,
             "wall_time_s": time.perf_counter() - t0, "versions": versions(),
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
-    out = RESULTS / f"silo_{args.series}.json"
+    out = args.out or RESULTS / f"silo_{args.series}.json"
     out.write_text(json.dumps(data, indent=1))
     draw(args.series, data, out.with_suffix(".png"))
     print(json.dumps(fit, indent=1))
