@@ -92,3 +92,18 @@ def test_the_check_sees_upward_imports():
     assert sorted(b.split(" imports ")[1].split(" ")[0] for b in bad) == ["jaxdem.app.run", "jaxdem.io", "jaxdem.lab"]
     assert _violations("from jaxdem.space import cell\n", "jaxdem.geometry.probe", False)  # same rank
     assert not _violations("from . import goals\n", "jaxdem.lab.probe", False)
+
+
+def test_jax_md_is_imported_without_its_heavy_modules_and_still_whole():
+    """``jaxdem.jaxmd`` imports jax-md's space, partition and dataclasses without its package
+    ``__init__`` (whose rigid-body shapes and e3nn cost about 15 s per process); a program's own
+    ``import jax_md`` afterwards still reaches every jax-md module, loaded when named."""
+    import subprocess
+    import sys
+    code = ("import sys, jaxdem.engine; heavy = [m for m in ('jax_md.rigid_body', 'jax_md.energy', 'e3nn_jax') "
+            "if m in sys.modules]; assert not heavy, heavy; import jax_md; "
+            "assert callable(jax_md.energy.soft_sphere_pair); from jax_md import rigid_body, simulate; "
+            "assert 'jax_md.rigid_body' in sys.modules and callable(simulate.nve); "
+            "assert jax_md.partition is sys.modules['jax_md.partition']; print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
