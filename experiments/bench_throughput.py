@@ -2,11 +2,15 @@
 
 Each case runs in its own process (so peak memory is per case): N spheres on a
 periodic cubic/square lattice, each overlapping its neighbours by 0.1 % of d,
-friction 0.5 with tangential history, dt = 0.25 Rayleigh step. Prints a table,
-writes experiments/results/throughput.json and throughput.png.
+friction 0.5 with tangential history, dt = 0.25 Rayleigh step; each case with the
+neighbor builds asked for (``neighbors.build``). Prints a table (with the peak resident
+memory of the case's process and one rebuild's cost in steps), writes
+experiments/results/throughput.json and throughput.png.
 
     .venv/bin/python experiments/bench_throughput.py                 # default sizes
     .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 --precisions float32 float64
+    .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 100000 1000000 \
+        --precisions float64 --builds jax_md binned --out experiments/results/throughput_builds
     .venv/bin/python experiments/bench_throughput.py --from-json experiments/results/throughput_fused.json \
         experiments/results/throughput_fused_1e6.json --out experiments/results/throughput_fused_all
 """
@@ -24,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
-def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
+def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto") -> dict:
     """Run one case in this process and return its measurements."""
     import resource
     import time
@@ -33,10 +37,11 @@ def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
     from jaxdem.app.scenes import build_scene
     from jaxdem.engine import run
     cfg = jaxdem.load_config(ROOT / "configs" / "bench" / f"periodic_{dim}d.toml",
-                             [f"sample.n_particles={n}", f"precision=\"{precision}\"", f"run.steps={steps}"])
+                             [f"sample.n_particles={n}", f"precision=\"{precision}\"", f"run.steps={steps}",
+                              f"neighbors.build=\"{build}\""])
     t0 = time.perf_counter()
     scene = build_scene(cfg)
-    build = time.perf_counter() - t0
+    build_s = time.perf_counter() - t0
     out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
     contacts = float(out.history["contacts"][-1])
     # cost of one neighbor-list rebuild (jax-md cell list + our per-pair pruning), compiled alone
@@ -45,12 +50,14 @@ def one_case(dim: int, n: int, precision: str, steps: int) -> dict:
     rebuild = jax.jit(lambda pos, nb, box: out.scene.neighbor_fns.update(pos, nb, box=box))
     jax.block_until_ready(rebuild(st.position, st.neighbors, st.box))
     times = []
-    for _ in range(5):
+    for _ in range(5 if scene.n < 500_000 else 3):
         t1 = time.perf_counter()
         jax.block_until_ready(rebuild(st.position, st.neighbors, st.box))
         times.append(time.perf_counter() - t1)
     rebuild_ms = 1e3 * sorted(times)[len(times) // 2]
-    return {"dim": dim, "n": scene.n, "precision": precision, "steps": out.steps, "build_s": build,
+    from jaxdem.space.neighbors import resolve_neighbor_build
+    return {"dim": dim, "n": scene.n, "precision": precision, "neighbor_build": resolve_neighbor_build(build, scene.n),
+            "steps": out.steps, "build_s": build_s,
             "compile_s": out.compile_time_s, "run_s": out.run_time_s,
             "ms_per_step": 1e3 * out.run_time_s / out.steps,
             "particle_steps_per_s": scene.n * out.steps / out.run_time_s,
@@ -66,14 +73,16 @@ def main() -> None:
     ap.add_argument("--dims", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 100000])
     ap.add_argument("--precisions", nargs="+", default=["float64", "float32"])
+    ap.add_argument("--builds", nargs="+", default=["auto"], choices=["auto", "jax_md", "binned"],
+                    help="neighbor builds (neighbors.build) to run each case with")
     ap.add_argument("--particle-steps", type=float, default=2e7, help="work per case (sets the step count)")
     ap.add_argument("--out", default=str(HERE / "results" / "throughput"))
     ap.add_argument("--from-json", nargs="+", metavar="JSON",
                     help="no runs: draw the rows of these result files in one figure (--out: its name)")
-    ap.add_argument("--case", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--case", nargs=5, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
-        print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]))))
+        print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]), a.case[4])))
         return
     if a.from_json:
         parts = [json.loads(Path(f).read_text()) for f in a.from_json]
@@ -85,29 +94,34 @@ def main() -> None:
         return
     import jax
     rows = []
-    header = f"{'dim':>3} {'N':>8} {'precision':>9} {'steps':>6} {'compile s':>9} {'ms/step':>9} " \
-             f"{'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'rebuild ms':>10} {'peak MB':>8}"
+    header = f"{'dim':>3} {'N':>8} {'precision':>9} {'build':>6} {'steps':>6} {'scene s':>7} {'compile s':>9} " \
+             f"{'ms/step':>9} {'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'rebuild ms':>10} " \
+             f"{'rebuild/step':>12} {'peak MB':>8}"
     print(header)
     for dim in a.dims:
         for n in a.sizes:
             for prec in a.precisions:
-                steps = int(max(50, min(5000, a.particle_steps / n)))
-                env = dict(os.environ)
-                p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps)],
-                                   capture_output=True, text=True, env=env)
-                if p.returncode != 0:
-                    print(f"{dim:>3} {n:>8} {prec:>9}  failed: {p.stderr.strip().splitlines()[-1:]}")
-                    continue
-                r = json.loads(p.stdout.strip().splitlines()[-1])
-                rows.append(r)
-                print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['steps']:>6} {r['compile_s']:>9.1f} "
-                      f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
-                      f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['rebuild_ms']:>10.2f} "
-                      f"{r['peak_rss_mb']:>8.0f}",
-                      flush=True)
+                for build in a.builds:
+                    steps = int(max(50, min(5000, a.particle_steps / n)))
+                    env = dict(os.environ)
+                    p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps), build],
+                                       capture_output=True, text=True, env=env)
+                    if p.returncode != 0:
+                        print(f"{dim:>3} {n:>8} {prec:>9} {build:>6}  failed: {p.stderr.strip().splitlines()[-1:]}")
+                        continue
+                    r = json.loads(p.stdout.strip().splitlines()[-1])
+                    rows.append(r)
+                    print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['neighbor_build']:>6} {r['steps']:>6} "
+                          f"{r['build_s']:>7.1f} {r['compile_s']:>9.1f} "
+                          f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
+                          f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['rebuild_ms']:>10.2f} "
+                          f"{r['rebuild_ms'] / r['ms_per_step']:>12.1f} {r['peak_rss_mb']:>8.0f}",
+                          flush=True)
     import datetime
+    from jaxdem.app.run import source_revision
     meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "load_average": os.getloadavg(),
-            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "machine": platform.processor() or platform.machine(), "cpu_model": _cpu_model(), "cpus": os.cpu_count(),
+            "git": source_revision(),
             "python": platform.python_version(), "jax": jax.__version__, "device": str(jax.devices()[0]),
             "scene": "periodic cubic lattice, overlap 0.1 % d, Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
     out = Path(a.out)
@@ -117,25 +131,46 @@ def main() -> None:
     print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
 
 
+def _cpu_model() -> str:
+    """The CPU's model name (Linux), or the platform's machine type."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def _plot(rows, meta, path: Path, note: str = "") -> None:
-    """particle-steps/s against N, one line per dimension and precision."""
+    """Against N, one line per dimension, precision and neighbor build: particle-steps/s, peak
+    resident memory, and a rebuild's cost in steps."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for dim in sorted({r["dim"] for r in rows}):
         for prec in sorted({r["precision"] for r in rows}, reverse=True):
-            sel = sorted((r for r in rows if r["dim"] == dim and r["precision"] == prec), key=lambda r: r["n"])
-            if sel:
-                ax.loglog([r["n"] for r in sel], [r["particle_steps_per_s"] for r in sel], "o-",
-                          label=f"{dim}D {prec}")
-    ax.set_xlabel("particles N")
-    ax.set_ylabel("particle-steps per second")
-    ax.set_title(f"jaxdem throughput, {meta['cpus']} CPU cores, jax {meta['jax']}")
+            for build in sorted({r.get("neighbor_build", "jax_md") for r in rows}):
+                sel = sorted((r for r in rows if r["dim"] == dim and r["precision"] == prec
+                              and r.get("neighbor_build", "jax_md") == build), key=lambda r: r["n"])
+                if not sel:
+                    continue
+                n = [r["n"] for r in sel]
+                style = dict(marker="o", ls="-" if build == "binned" else "--", label=f"{dim}D {prec} {build}")
+                axes[0].loglog(n, [r["particle_steps_per_s"] for r in sel], **style)
+                axes[1].loglog(n, [r["peak_rss_mb"] / 1024 for r in sel], **style)
+                axes[2].loglog(n, [r["rebuild_ms"] / r["ms_per_step"] for r in sel], **style)
+    for ax, label in zip(axes, ("particle-steps per second", "peak resident memory (GB)",
+                                "one rebuild, in steps")):
+        ax.set_xlabel("particles N")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[2].axhline(10, color="k", lw=0.8, ls=":")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"jaxdem throughput, {meta['cpus']} CPU cores, jax {meta['jax']}, {meta['date'][:10]}")
     if note:
-        ax.text(0.01, 0.01, note, transform=ax.transAxes, fontsize=6, color="dimgrey", va="bottom")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend()
+        axes[0].text(0.01, 0.01, note, transform=axes[0].transAxes, fontsize=6, color="dimgrey", va="bottom")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 

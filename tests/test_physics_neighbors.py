@@ -112,16 +112,20 @@ def test_contacts_match_brute_force_in_sheared_cell(dim):
         assert abs(r[i] + r[j] - np.linalg.norm(br) - expected[(i, j)]) < 1e-12 * r[i]
 
 
-# 2D is the case that reallocates (cells too small for the compressed box): 1.5 min, slow
-@pytest.mark.parametrize("dim", [pytest.param(2, marks=pytest.mark.slow), 3])
-def test_contacts_match_brute_force_during_compaction(dim):
+# 2D is the case that reallocates (cells too small for the compressed box): 1.5 min, slow; the binned
+# build (3D) reallocates too: its cells are sized for the box at the start
+@pytest.mark.parametrize("dim,build", [pytest.param(2, "jax_md", marks=pytest.mark.slow), (3, "jax_md"),
+                                       (3, "binned")])
+def test_contacts_match_brute_force_during_compaction(dim, build):
     """Shrink a sheared cell by 20 % (linear) under strain-rate control; check every record."""
+    reallocates = dim == 2 or build == "binned"
     phi0 = {2: 0.55, 3: 0.34}[dim]
     rows, x, r = relaxed_packing(N[dim], dim, phi0, seed=30 + dim, iters=300, box_rows=SHEARED[dim])
     mats = glass(friction=0.3, restitution=0.5, young_modulus=1.0e8)
     sc = make_scene(dim=dim, position=x, radius=r, species=[0] * len(r), materials=mats,
                     species_names=["glass"], box_rows=rows, damping=50.0, dt_factor=0.4,
-                    alloc_box_factor=1.0 if dim == 2 else 0.75)  # 2D: the runner must reallocate
+                    alloc_box_factor=1.0 if reallocates else 0.75,  # the runner must reallocate
+                    neighbor_build=build)
     sc = sc.with_features(deforming=True)
     steps = 1200
     rate = np.log(0.8) / (steps * float(sc.params.dt))  # L_kk < 0: shortening
@@ -142,7 +146,8 @@ def test_contacts_match_brute_force_during_compaction(dim):
           f"cells sized for {out.scene.info.get('neighbor_alloc', {}).get('box')}")
     assert counts[-1] > len(r)  # compacted into a contact network
     assert h["neighbor_rebuilds"][-1] > 0
-    if dim == 2:  # the cells became too small for the compressed box: the runner reallocated them
+    assert out.scene.setup.build == build
+    if reallocates:  # the cells became too small for the compressed box: the runner reallocated them
         cell_box = np.asarray(out.scene.info["neighbor_alloc"]["box"])  # for a box more compressed than at start
         assert np.all(np.diag(cell_box) < np.diag(rows.T))
     # an active pair is an overlap (by jaxdem's own distance): equal counts at every record mean no lost pair
@@ -150,7 +155,8 @@ def test_contacts_match_brute_force_during_compaction(dim):
                                   err_msg="" if xla_dot_reduce_is_correct() else XLA_BUG)
     # and explicitly, at the end (after the rebuilds, the list keeps its layout)
     end = out.scene
-    _assert_pairs_sorted_by_j(end.state.neighbors.idx, len(r))
+    if build == "jax_md":
+        _assert_pairs_sorted_by_j(end.state.neighbors.idx, len(r))
     frac = np.asarray(end.state.position)
     assert set(_active_pairs(end)) == set(brute_force_contacts(frac, final_box, r))
 

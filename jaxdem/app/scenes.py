@@ -27,7 +27,7 @@ def scene_kwargs(cfg: dict) -> dict:
         dt=run.get("dt"), dt_factor=run.get("dt_factor"), damping=run["damping"],
         local_damping=run["local_damping"], gravity=run.get("gravity"),
         walls=[Wall(tuple(w["point"]), tuple(w["normal"]), w["material"]) for w in cfg["walls"]],
-        skin_ratio=nb["skin"], capacity_multiplier=nb["capacity_multiplier"],
+        skin_ratio=nb["skin"], capacity_multiplier=nb["capacity_multiplier"], neighbor_build=nb["build"],
         pair_kernel=run["pair_kernel"])
 
 

@@ -22,7 +22,7 @@ from jaxdem.physics.materials import MaterialTable, mix_pairs, mix_walls
 from jaxdem.physics.restitution import min_restitution
 from jaxdem.physics.vector import angular_size, zeros_angular
 from jaxdem.space.cell import make_space
-from jaxdem.space.neighbors import NeighborSetup, allocate
+from jaxdem.space.neighbors import NeighborSetup, allocate, resolve_neighbor_build
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
                precision="float64", alloc_box_factor=1.0, pair_kernel="auto", segments=(),
                capillary: Capillary | None = None, exit_level=None, park_position=None, domain=None,
-               min_pair_capacity: int = 0, min_pair_width: int = 0) -> Scene:
+               min_pair_capacity: int = 0, min_pair_width: int = 0, neighbor_build: str = "auto") -> Scene:
     """Build a scene from plain arrays (SI units).
 
     Args:
@@ -223,6 +223,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             (``(n, dim)``, sites farther apart than the neighbor-list radius and below the level).
         domain: free space only, ``(dim,)`` extent of the region the particles stay in
             (coordinates in [0, domain)): sizes the neighbor cell grid.
+        neighbor_build: ``"jax_md"``, ``"binned"`` or ``"auto"`` (``neighbors.build``; see
+            :func:`jaxdem.space.neighbors.resolve_neighbor_build`).
         min_pair_capacity, min_pair_width: the neighbor list's pair capacity and slot-map width at
             least (a scene that will densify, such as a filling, allocates for its packed state
             once instead of growing, and recompiling, several times).
@@ -298,13 +300,15 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         s_c = float(cap_law.rupture_distance(2.0 * share.max(), capillary.contact_angle))
         skin = max(skin, 1.1 * s_c)   # a bridge is in the list until it breaks (it forms at contact)
     use_cells = n >= 64
-    setup = NeighborSetup(r_contact, skin, capacity_multiplier, periodic, use_cells)
+    setup = NeighborSetup(r_contact, skin, capacity_multiplier, periodic, use_cells,
+                          resolve_neighbor_build(neighbor_build, n))
     f = lambda a: jnp.asarray(a, dtype)
     box_j = f(box)
     # jax-md sizes its cell grid from the box; in free space it must be the vector of side lengths
     # (with a matrix its test "cell < box / 3" fails on the zeros off the diagonal: no cell list)
     grid_box = f(np.asarray(domain, float)) if domain is not None and not periodic else box_j
-    fns = setup.make_pair_list(space, grid_box, radius)
+    fns = setup.make_pair_list(space, grid_box, radius,
+                               extent=None if domain is None or periodic else np.asarray(domain, float))
     nbrs = allocate(fns, f(pos_internal), box_j * alloc_box_factor, periodic, min_capacity=min_pair_capacity,
                     min_width=min_pair_width)
     cap = nbrs.idx.shape[1]

@@ -43,6 +43,7 @@ from jax import lax
 from jaxdem.jaxmd import dataclasses, partition
 
 from jaxdem.physics.vector import safe_norm
+from jaxdem.space import binned
 from jaxdem.space.cell import small_inverse
 
 #: Our own error bit, beside jax-md's: the pruned pair list (or its slot map) overflowed.
@@ -65,6 +66,8 @@ class NeighborSetup:
         capacity_multiplier: head-room factor on allocation.
         periodic: fractional coordinates in a periodic cell.
         use_cell_list: False gives O(N²) candidates (small or free scenes).
+        build: ``"jax_md"`` (jax-md's cell list, pruned per pair) or ``"binned"``
+            (:mod:`jaxdem.space.binned`: particles sorted into cells, O(N) memory).
     """
 
     r_contact: float
@@ -72,6 +75,7 @@ class NeighborSetup:
     capacity_multiplier: float
     periodic: bool
     use_cell_list: bool
+    build: str = "jax_md"
 
     @property
     def r_list(self) -> float:
@@ -86,8 +90,12 @@ class NeighborSetup:
             disable_cell_list=not self.use_cell_list,
             format=partition.OrderedSparse)
 
-    def make_pair_list(self, space, box, radius) -> "PairListFns":
-        """Functions of the scene's :class:`PairList` (jax-md's list, pruned per pair)."""
+    def make_pair_list(self, space, box, radius, extent=None) -> "PairListFns | BinnedPairListFns":
+        """Functions of the scene's :class:`PairList` (jax-md's list, pruned per pair, or the
+        binned build; ``extent``: the free-space domain's side lengths, if known)."""
+        if self.build == "binned":
+            return BinnedPairListFns(space.displacement, np.asarray(radius, float), self.skin, self.r_list,
+                                     self.capacity_multiplier, self.periodic, extent)
         return PairListFns(self.make(space.jax_md_displacement, box), space.displacement,
                            np.asarray(radius, float), self.skin, self.capacity_multiplier)
 
@@ -239,6 +247,105 @@ class PairListFns:
         n = position.shape[0]
         slots, too_many = slot_map(idx, n, pairs.slots.shape[1])
         return PairList(idx, slots, grid, (count >= capacity) | too_many)  # the last slot must stay padding
+
+
+#: ``neighbors.build = "auto"`` bins particles from this many on (below it jax-md's list is as fast and
+#: its memory small; see docs/performance.md for the measurements)
+BINNED_FROM = 20_000
+
+
+def resolve_neighbor_build(build: str, n: int) -> str:
+    """``"jax_md"`` or ``"binned"`` for a scene of ``n`` particles (``build``: either, or ``"auto"``)."""
+    if build not in ("auto", "jax_md", "binned"):
+        raise ValueError(f"neighbors.build must be 'auto', 'jax_md' or 'binned', got {build!r}")
+    if build == "auto":
+        return "binned" if n >= BINNED_FROM else "jax_md"
+    return build
+
+
+class BinnedPairListFns:
+    """``allocate``/``update`` of a :class:`PairList` built by :mod:`jaxdem.space.binned`, with the
+    calling convention of :class:`PairListFns` (and of jax-md's lists).
+
+    Its ``grid`` is a :class:`jaxdem.space.binned.BinnedGrid`: the cells per axis, the cell
+    capacity (``max_occupancy``) and the cell size, fixed at allocation."""
+
+    def __init__(self, displacement, radius, skin: float, r_list: float, capacity_multiplier: float,
+                 periodic: bool, extent=None):
+        self.displacement = displacement
+        self.radius = radius
+        self.skin = skin
+        self.r_list = r_list
+        self.capacity_multiplier = capacity_multiplier
+        self.periodic = periodic
+        self.extent = None if extent is None else np.asarray(extent, float).reshape(-1)
+
+    def _cells(self, position, box):
+        n, d = position.shape
+        if self.periodic:
+            inv = np.linalg.inv(np.asarray(box, float))
+            widths = 1.0 / np.sqrt(np.sum(inv * inv, axis=1))
+            cells = binned.cells_for(widths, self.r_list, n)
+            return cells, tuple(1.0 / g for g in cells)
+        if self.extent is not None:
+            extent = self.extent
+        else:   # no domain given: the particles' own extent (positions outside it wrap into its cells)
+            x = np.asarray(position, float)
+            extent = np.maximum(np.ptp(x, axis=0) if n else np.zeros(d), 0.0) + self.r_list
+        cells = binned.cells_for(extent, self.r_list, n)
+        return cells, tuple(float(e) / g for e, g in zip(extent, cells))
+
+    def _build(self, position, box, radius, cells, cell_size, capacity_k, capacity, row_capacity=0,
+               count_only=False, jit=True):
+        scale = 1.0 / jnp.asarray(cell_size, position.dtype)
+        fn = binned._binned_jit if jit else binned.binned_pairs
+        return fn(self.displacement, position, box, radius, self.skin, cells, scale, capacity_k, capacity,
+                  row_capacity, count_only)
+
+    def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
+                 min_width: int = 0) -> PairList:
+        """A new list; the arguments as for :meth:`PairListFns.allocate` (``box`` sizes the
+        cells; ``extra_capacity`` is added to the cell capacity)."""
+        n, d = position.shape
+        box_now = jnp.eye(d, dtype=position.dtype) if box is None else jnp.asarray(box, position.dtype)
+        cells, cell_size = self._cells(position, box_now)
+        scale = 1.0 / jnp.asarray(cell_size, position.dtype)
+        _, _, _, most = jax.jit(binned.bin_particles, static_argnums=(1, 3))(position, cells, scale, 1)
+        capacity_k = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
+        count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
+        radius = jnp.asarray(self.radius, position.dtype)
+        _, count, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, 1, count_only=True)
+        capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
+        idx, _, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, capacity)
+        degree = int(_max_degree(idx, n)) if n else 0
+        width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
+        slots, _ = _slot_map_jit(idx, n, width)
+        grid = binned.BinnedGrid(partition.PartitionError(jnp.zeros((), jnp.uint8)), cells, capacity_k,
+                                 _ValueArray(np.asarray(cell_size, float)), None, partition.OrderedSparse)
+        return PairList(idx, slots, grid, jnp.asarray(False))
+
+    def update(self, position, pairs: PairList, box=None, radius=None) -> PairList:
+        """The list rebuilt at ``position`` on ``pairs``' cells and shapes (traced; see
+        :meth:`PairListFns.update` for ``radius``)."""
+        grid = pairs.grid
+        n, d = position.shape
+        box_now = jnp.eye(d, dtype=position.dtype) if box is None else box
+        radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
+        capacity = pairs.idx.shape[1]
+        width = pairs.slots.shape[1]
+        idx, count, most, spill = self._build(position, box_now, radius, grid.cells, tuple(grid.cell_size),
+                                              grid.max_occupancy, capacity, row_capacity=width, jit=False)
+        pec = partition.PartitionErrorCode
+        error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(pec.CELL_LIST_OVERFLOW,
+                                                                        most > grid.max_occupancy)
+        if self.periodic:   # cells narrower than r_list across (the box was compressed or sheared)
+            across = binned.perpendicular_widths(box_now) * jnp.asarray(np.asarray(grid.cell_size), box_now.dtype)
+            split = jnp.asarray(np.asarray(grid.cells) >= 3)
+            error = error.update(pec.CELL_SIZE_TOO_SMALL, jnp.any(split & (across < self.r_list)))
+        slots, too_many = slot_map(idx, n, width)
+        grid = std_dataclasses.replace(grid, error=error)
+        # a chunk's block spills only if some particle has more than `width` pairs: too_many then too
+        return PairList(idx, slots, grid, (count >= capacity) | too_many | spill)
 
 
 def sort_by_owner(owner, n: int, packed: bool | None = None):

@@ -774,6 +774,10 @@ class Neighbors(Table):
     skin: Annotated[float, Real("> 0")] = key("Verlet skin as a fraction of the largest particle diameter.", 0.1)
     capacity_multiplier: Annotated[float, Real(">= 1")] = key("Neighbor buffer over-allocation factor.", 1.5)
     format: Annotated[str, Text(choices=("ordered_sparse",))] = key("Neighbor list format.", "ordered_sparse")
+    build: Annotated[str, Text(choices=("auto", "jax_md", "binned"))] = key(
+        "How the list is built: 'jax_md' (jax-md's cell list, pruned per pair), 'binned' (particles "
+        "sorted into cells, candidates in bounded chunks: memory O(N)), or 'auto' ('binned' from "
+        "20,000 particles on).", "auto")
 
 
 class Servo(Table):

@@ -1,0 +1,171 @@
+"""The binned neighbor build (``neighbors.build = "binned"``) against brute force.
+
+* Its pairs are exactly those of an O(N²) numpy check (all periodic images) closer than
+  R_i + R_j + skin: in sheared periodic cells and in free space (with a domain, without one,
+  with particles far outside the domain), 2D and 3D, for scenes with one cell per axis and
+  for elongated boxes where only some axes are split; it also equals jax-md's pruned list.
+* Its layout is the pair list's: i < j, pairs first, padding after, the last slot padding.
+* The error bits fire when they must (a compressed box, a cell over capacity, too many pairs)
+  and not otherwise; the half stencil sees every pair of neighbouring cells once.
+* Over a run it gives the trajectory of jax-md's list to round-off.
+"""
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdem.engine import make_scene, run
+from jaxdem.engine.scene import make_space
+from jaxdem.jaxmd import partition
+from jaxdem.space import binned
+from jaxdem.space.neighbors import NeighborSetup, allocate
+
+from test_physics_common import glass, relaxed_packing
+
+SHEARED = {2: [[1.0, 0.0], [0.3, 1.0]], 3: [[1.0, 0.0, 0.0], [0.2, 1.0, 0.0], [0.1, -0.15, 1.0]]}
+
+
+def brute_pairs(x, r, skin, box=None):
+    """Pairs i < j with |x_i − x_j| < r_i + r_j + skin (``box``: columns, minimum image over all images)."""
+    n, d = x.shape
+    out = set()
+    shifts = [np.zeros(d)] if box is None else [box @ np.array(s, float) for s in
+                                                 itertools.product((-1, 0, 1), repeat=d)]
+    for i in range(n):
+        dx = x[i + 1:] - x[i]
+        best = np.min([np.sum((dx + s) ** 2, axis=1) for s in shifts], axis=0)
+        reach = r[i] + r[i + 1:] + skin
+        out |= {(i, i + 1 + int(j)) for j in np.nonzero(best < reach * reach)[0]}
+    return out
+
+
+def pair_set(nb, n):
+    idx = np.asarray(nb.idx)
+    count = int(np.sum(idx[0] < n))
+    assert np.all(idx[:, count:] == n) and idx[0, -1] == n     # pairs first, then padding; last slot padding
+    i, j = idx[:, :count]
+    assert np.all(i < j)
+    got = set(zip(i.tolist(), j.tolist()))
+    assert len(got) == count                                   # no pair twice
+    return got
+
+
+def lists(x, r, box_cols, build, extent=None, alloc_box=None):
+    """(allocated list, the same list updated by the traced path, fns) of a scene's positions."""
+    n, dim = x.shape
+    periodic = box_cols is not None
+    box = np.eye(dim) if box_cols is None else box_cols
+    pos = np.linalg.solve(box, x.T).T % 1.0 if periodic else x
+    space = make_space(periodic, jnp.asarray(box))
+    rc = 2 * float(r.max())
+    setup = NeighborSetup(rc, 0.1 * rc, 1.5, periodic, n >= 64, build)
+    grid_box = jnp.asarray(box) if periodic else jnp.asarray(np.ptp(x, 0) + rc if extent is None else extent)
+    fns = setup.make_pair_list(space, grid_box, r, extent=extent)
+    nb = allocate(fns, jnp.asarray(pos), jnp.asarray(box if alloc_box is None else alloc_box), periodic)
+    upd = jax.jit(lambda p, nb: fns.update(p, nb, box=jnp.asarray(box) if periodic else None))(jnp.asarray(pos), nb)
+    return nb, upd, fns
+
+
+@pytest.mark.parametrize("where", ["sheared_cell", "free_domain", "free_no_domain"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_binned_pairs_are_the_brute_force_pairs(dim, where, n=1000):
+    rows, x, r = relaxed_packing(n, dim, 0.5, seed=7 + dim, iters=0, box_rows=SHEARED[dim])
+    box = np.asarray(rows, float).T if where == "sheared_cell" else None
+    extent = (np.max(x, 0) + 1e-3) if where == "free_domain" else None
+    if where == "free_domain":
+        x = x - np.min(x, 0)
+    nb, upd, fns = lists(x, r, box, "binned", extent=extent)
+    expected = brute_pairs(x, r, fns.skin, box)
+    assert len(expected) > n // 2
+    assert pair_set(nb, n) == expected
+    assert pair_set(upd, n) == expected
+    assert int(upd.error.code) == 0 and not bool(upd.overflow)
+    assert all(g >= 3 for g in nb.grid.cells), nb.grid.cells          # a real grid, not one cell
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_scene_too_small_for_three_cells_a_side_is_one_cell(dim):
+    n = {2: 5, 3: 12}[dim]
+    rows, x, r = relaxed_packing(n, dim, 0.5, seed=1, iters=0, box_rows=SHEARED[dim])
+    box = np.asarray(rows, float).T
+    nb, upd, fns = lists(x, r, box, "binned")
+    assert nb.grid.cells == (1,) * dim
+    assert pair_set(upd, n) == brute_pairs(x, r, fns.skin, box)
+
+
+def test_particles_far_outside_the_domain_wrap_into_its_cells():
+    """A free-space scene whose domain covers only part of the particles (e.g. grains parked below a
+    silo, or grains that escaped): cells wrap, so every pair is still found."""
+    _, x, r = relaxed_packing(400, 2, 0.5, seed=3, iters=0, box_rows=SHEARED[2])
+    x = x - np.min(x, 0)
+    far = x.copy()
+    far[::7] += np.array([13.7, -29.1])          # a seventh of them far away, in clusters that still touch
+    extent = np.max(x, 0) / 2                     # and the domain only a quarter of the original area
+    nb, upd, fns = lists(far, r, None, "binned", extent=extent)
+    expected = brute_pairs(far, r, fns.skin)
+    assert pair_set(nb, len(r)) == expected == pair_set(upd, len(r))
+
+
+def test_an_elongated_cell_splits_only_its_long_axes():
+    """A periodic cell 20 r_list long and 2 r_list across: the short axis is one cell."""
+    rng = np.random.default_rng(0)
+    r = np.full(300, 0.5)
+    box = np.diag([22.0 * 1.1, 2.0 * 1.1, 12.0 * 1.1])
+    x = rng.random((300, 3)) @ box.T
+    nb, upd, fns = lists(x, r, box, "binned")
+    assert nb.grid.cells[1] == 1 and nb.grid.cells[0] >= 3 and nb.grid.cells[2] >= 3
+    assert pair_set(upd, 300) == brute_pairs(x, r, fns.skin, box)
+
+
+@pytest.mark.parametrize("cells", [(3, 3), (5, 1), (3, 3, 3), (4, 1, 7), (1, 1, 1)])
+def test_half_stencil_sees_each_pair_of_neighbouring_cells_once(cells):
+    h = binned.half_stencil(cells)
+    assert tuple(h[0]) == (0,) * len(cells)
+    axes = [(-1, 0, 1) if g >= 3 else (0,) for g in cells]
+    full = set(itertools.product(*axes))
+    half = {tuple(o) for o in h[1:]}
+    assert half | {tuple(-v for v in o) for o in half} | {(0,) * len(cells)} == full
+    assert not half & {tuple(-v for v in o) for o in half}
+
+
+def test_error_bits_fire_when_the_list_cannot_hold_its_pairs():
+    pec = partition.PartitionErrorCode
+    rows, x, r = relaxed_packing(800, 3, 0.5, seed=5, iters=0, box_rows=SHEARED[3])
+    box = np.asarray(rows, float).T
+    nb, upd, fns = lists(x, r, box, "binned")
+    pos = jnp.asarray(np.linalg.solve(box, x.T).T % 1.0)
+    assert int(upd.error.code) == 0 and not bool(upd.overflow)
+    update = jax.jit(lambda p, nb, b: fns.update(p, nb, box=b))
+    # the box compressed by 20 %: the cells are narrower than the list radius across
+    squeezed = update(pos, nb, jnp.asarray(0.8 * box))
+    assert int(squeezed.error.code) & int(pec.CELL_SIZE_TOO_SMALL)
+    # a cell capacity below the fullest cell
+    import dataclasses
+    tight = dataclasses.replace(nb, grid=dataclasses.replace(nb.grid, max_occupancy=1))
+    assert int(update(pos, tight, jnp.asarray(box)).error.code) & int(pec.CELL_LIST_OVERFLOW)
+    # a pair capacity below the pair count: the list's own overflow
+    small = dataclasses.replace(nb, idx=nb.idx[:, : nb.idx.shape[1] // 2])
+    assert bool(update(pos, small, jnp.asarray(box)).overflow)
+
+
+def test_a_run_on_the_binned_list_is_the_run_on_jax_mds_list():
+    """A frictional 3D packing relaxing in a sheared periodic cell for 400 steps with rebuilds: the two
+    builds give the same contacts at every record and positions equal to round-off (the pair order,
+    and so the order of each particle's force sum, differs)."""
+    rows, x, r = relaxed_packing(300, 3, 0.58, seed=11, iters=0, box_rows=SHEARED[3])
+    mats = glass(friction=0.3, restitution=0.5, young_modulus=1.0e8)
+    outs = {}
+    for build in ("jax_md", "binned"):
+        sc = make_scene(dim=3, position=x, radius=r, species=[0] * len(r), materials=mats, species_names=["glass"],
+                        box_rows=rows, damping=20.0, neighbor_build=build)
+        outs[build] = run(sc, 400, 50, progress=False)
+    a, b = outs["jax_md"], outs["binned"]
+    assert a.scene.setup.build == "jax_md" and b.scene.setup.build == "binned"
+    assert int(b.scene.state.rebuilds) > 0
+    np.testing.assert_array_equal(a.history["contacts"], b.history["contacts"])
+    err = np.max(np.abs(np.asarray(a.scene.state.position) - np.asarray(b.scene.state.position)))
+    assert err < 1e-9, err   # fractional coordinates: 1e-9 of the cell, about 1e-8 of a radius
