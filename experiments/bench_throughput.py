@@ -93,6 +93,8 @@ def main() -> None:
         print(f"wrote {Path(a.out).with_suffix('.png')}")
         return
     import jax
+    from jaxdem.app.run import source_revision
+    revision = source_revision()   # at the start: the code that runs
     rows = []
     header = f"{'dim':>3} {'N':>8} {'precision':>9} {'build':>6} {'steps':>6} {'scene s':>7} {'compile s':>9} " \
              f"{'ms/step':>9} {'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'rebuild ms':>10} " \
@@ -118,10 +120,9 @@ def main() -> None:
                           f"{r['rebuild_ms'] / r['ms_per_step']:>12.1f} {r['peak_rss_mb']:>8.0f}",
                           flush=True)
     import datetime
-    from jaxdem.app.run import source_revision
     meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "load_average": os.getloadavg(),
             "machine": platform.processor() or platform.machine(), "cpu_model": _cpu_model(), "cpus": os.cpu_count(),
-            "git": source_revision(),
+            "git": revision,
             "python": platform.python_version(), "jax": jax.__version__, "device": str(jax.devices()[0]),
             "scene": "periodic cubic lattice, overlap 0.1 % d, Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
     out = Path(a.out)

@@ -445,6 +445,23 @@ def perf_throughput() -> str:
             + "; N = 10⁶: " + _throughput_source("throughput_fused_1e6.json", b) + ".")
 
 
+def perf_builds() -> str:
+    """The two neighbor builds side by side (bench_throughput.py --builds jax_md binned)."""
+    d = load_json("throughput_builds.json")
+    rows = []
+    for r in sorted(d["rows"], key=lambda r: (r["dim"], r["n"], r["precision"], r["neighbor_build"])):
+        rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"], f"{r['build_s']:.1f}",
+                     f"{r['ms_per_step']:.3g}", f"{r['particle_steps_per_s'] / 1e6:.2f}",
+                     f"{ms(r['rebuild_ms'])} ({r['rebuild_ms'] / r['ms_per_step']:.0f})", f"{r['peak_rss_mb']:,.0f}",
+                     f"{r['peak_rss_mb'] * 1024 / r['n']:,.1f}"])
+    m = d["meta"]
+    git = m.get("git", {})
+    return (table(["dim", "N", "precision", "build", "scene set-up (s)", "ms/step", "M particle-steps/s",
+                   "one rebuild, ms (steps)", "peak RSS (MiB)", "KiB per particle"], rows)
+            + f"\n\nSource: {_throughput_source('throughput_builds.json', d)}; {m.get('cpu_model', '')}; "
+            f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}).")
+
+
 def perf_throughput_xla() -> str:
     d = load_json("throughput.json")
     return table(THROUGHPUT_HEADER, _throughput_rows(d)) + "\n\nSource: " + _throughput_source("throughput.json", d) + "."
@@ -897,6 +914,7 @@ BLOCKS = {
     "perf_rebuilds": ("docs/performance.md", perf_rebuilds),
     "perf_throughput": ("docs/performance.md", perf_throughput),
     "perf_throughput_xla": ("docs/performance.md", perf_throughput_xla),
+    "perf_builds": ("docs/performance.md", perf_builds),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
     "val_impacts": ("docs/validation.md", val_impacts),
