@@ -462,6 +462,27 @@ def perf_builds() -> str:
             f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}).")
 
 
+def perf_1e7() -> str:
+    """Ten million spheres (bench_throughput.py --sizes 10000000, binned build), float32 and float64."""
+    rows, sources = [], []
+    for name in ("throughput_1e7.json", "throughput_1e7_f64.json"):
+        if not (RESULTS / name).exists():
+            continue
+        d = load_json(name)
+        for r in d["rows"]:
+            rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"], f"{r['build_s']:.0f}",
+                         f"{r['compile_s']:.1f}", f"{r['ms_per_step'] / 1e3:.2f}",
+                         f"{r['particle_steps_per_s'] / 1e6:.2f}",
+                         f"{r['rebuild_ms'] / 1e3:.1f} ({r['rebuild_ms'] / r['ms_per_step']:.0f})",
+                         f"{r['peak_rss_mb'] / 1024:.1f}", f"{r['peak_rss_mb'] * 1024 / r['n']:,.2f}"])
+        git = d["meta"].get("git", {})
+        sources.append(f"{_throughput_source(name, d)}; {d['meta'].get('cpu_model', '')}; commit "
+                       f"{str(git.get('commit'))[:10]} (dirty: {git.get('dirty')})")
+    return (table(["dim", "N", "precision", "build", "scene set-up (s)", "compile (s)", "s/step",
+                   "M particle-steps/s", "one rebuild, s (steps)", "peak RSS (GiB)", "KiB per particle"], rows)
+            + "\n\nSources: " + "; ".join(sources) + ".")
+
+
 def perf_throughput_xla() -> str:
     d = load_json("throughput.json")
     return table(THROUGHPUT_HEADER, _throughput_rows(d)) + "\n\nSource: " + _throughput_source("throughput.json", d) + "."
@@ -915,6 +936,7 @@ BLOCKS = {
     "perf_throughput": ("docs/performance.md", perf_throughput),
     "perf_throughput_xla": ("docs/performance.md", perf_throughput_xla),
     "perf_builds": ("docs/performance.md", perf_builds),
+    "perf_1e7": ("docs/performance.md", perf_1e7),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
     "val_impacts": ("docs/validation.md", val_impacts),
