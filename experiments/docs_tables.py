@@ -229,6 +229,16 @@ def readme_results() -> str:
                  f"YADE {sci(rate(lat, 'yade'))} / {sci(rate(ran, 'yade'))}",
                  "`.venv/bin/python experiments/bench_peers.py --rounds 2 --only jaxdem liggghts lammps yade` "
                  "(and `--scene random`)", f"[peers]({RES}/peers_jaxdem_liggghts_lammps_yade.png)"])
+    if (RESULTS / "throughput_1e7_f64.json").exists():
+        big = load_json("throughput_1e7_f64.json")["rows"][0]
+        builds = {(r["n"], r["neighbor_build"]): r for r in load_json("throughput_builds.json")["rows"]}
+        mb = {b: builds[(1_000_000, b)]["peak_rss_mb"] for b in ("jax_md", "binned")}
+        rows.append(["scale", "the periodic lattice of the peer benchmark, 3D, float64, 2 cores, 23.5 GiB",
+                     f"{big['n'] / 1e6:.1f} million spheres: peak {big['peak_rss_mb'] / 1024:.1f} GiB, "
+                     f"{big['ms_per_step'] / 1e3:.1f} s/step; 10⁶: {mb['binned'] / 1024:.1f} GiB",
+                     f"10⁶ on jax-md's neighbor build: {mb['jax_md'] / 1024:.1f} GiB",
+                     "`.venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000000 --precisions float64 "
+                     "--builds binned`", f"[builds]({RES}/throughput_builds.png)"])
     return table(["experiment", "what it reproduces", "ours", "paper / analytic / peers", "command", "figure"], rows)
 
 
