@@ -169,3 +169,25 @@ def test_a_run_on_the_binned_list_is_the_run_on_jax_mds_list():
     np.testing.assert_array_equal(a.history["contacts"], b.history["contacts"])
     err = np.max(np.abs(np.asarray(a.scene.state.position) - np.asarray(b.scene.state.position)))
     assert err < 1e-9, err   # fractional coordinates: 1e-9 of the cell, about 1e-8 of a radius
+
+
+def test_a_batch_on_binned_lists_is_its_members_run_alone():
+    """Two members (friction 0.1 and 0.5) batched on binned lists, 300 steps with rebuilds: each member's
+    state is bitwise that of the member run alone on the batch's list structure (the rebuild under
+    ``vmap`` prunes with each member's own radii and bins on the shared cells)."""
+    from jaxdem.engine.ensemble import Batch, run_batch
+    rows, x, r = relaxed_packing(200, 3, 0.58, seed=12, iters=0, box_rows=SHEARED[3])
+    scenes = [make_scene(dim=3, position=x, radius=r, species=[0] * len(r), species_names=["glass"],
+                         materials=glass(friction=mu, restitution=0.5, young_modulus=1.0e8), box_rows=rows,
+                         damping=20.0, neighbor_build="binned") for mu in (0.1, 0.5)]
+    batch = Batch.of(scenes)
+    out = run_batch(batch, 300, 50, progress=False)
+    finals = []
+    for k in range(2):
+        alone = run(batch.member(k), 300, 50, progress=False)
+        assert int(alone.scene.state.rebuilds) > 0
+        mine = out.members[k].scene.state
+        np.testing.assert_array_equal(np.asarray(mine.position), np.asarray(alone.scene.state.position))
+        np.testing.assert_array_equal(np.asarray(mine.pair_history), np.asarray(alone.scene.state.pair_history))
+        finals.append(np.asarray(mine.position))
+    assert np.max(np.abs(finals[0] - finals[1])) > 0     # the members differ
