@@ -113,9 +113,10 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
                  capacity_k: int, capacity: int, row_capacity: int = 0, count_only: bool = False):
     """The pairs closer than R_i + R_j + skin, packed in ``(2, capacity)`` slots (padding n, the
     last slot always padding), their count, the largest cell count (above ``capacity_k``: some
-    were missed) and whether a chunk found more pairs than its ``chunk × row_capacity`` buffer
-    (``row_capacity``: the most pairs one particle may take part in, the slot map's width; 0:
-    the chunk's candidates, never too few).
+    were missed), whether a chunk found more pairs than its ``chunk × row_capacity`` buffer
+    (``row_capacity``: at least the most pairs found from one particle, e.g. the slot map's
+    width; 0: the chunk's candidates, never too few) and the most pairs found from one particle
+    (``count_only`` gives it for the allocation's ``row_capacity``).
 
     Each chunk's kept candidates are compacted by a binary search of their running count
     (a gather per kept pair) and written as one block: on the CPU a scatter of every candidate
@@ -136,7 +137,7 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
     disp = jax.vmap(displacement, (0, 0, None))
 
     def body(k, carry):
-        idx, total, spill = carry
+        idx, total, spill, row_max = carry
         p = k * chunk + jnp.arange(chunk, dtype=jnp.int32)
         live = p < n
         i = order[jnp.minimum(p, n - 1)]
@@ -149,9 +150,10 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
         reach = (radius[i][:, None] + radius[cc] + skin).reshape(-1)
         near = (jnp.sum(dr * dr, axis=-1) < reach * reach).reshape(chunk, width)
         keep = live[:, None] & real & near & jnp.where(self_cell[None, :], cand > i[:, None], cand != i[:, None])
+        row_max = jnp.maximum(row_max, jnp.max(jnp.sum(keep, axis=1, dtype=jnp.int32)))
         keep = keep.reshape(-1)
         if count_only:
-            return idx, total + jnp.sum(keep, dtype=jnp.int32), spill
+            return idx, total + jnp.sum(keep, dtype=jnp.int32), spill, row_max
         running = jnp.cumsum(keep, dtype=jnp.int32)
         kept = running[-1]
         t = jnp.arange(block, dtype=jnp.int32)
@@ -159,15 +161,16 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
         a, b = i[src // width], cand.reshape(-1)[src]
         pair = jnp.where(t < kept, jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]), n)
         idx = lax.dynamic_update_slice(idx, pair.astype(jnp.int32), (jnp.int32(0), jnp.minimum(total, jnp.int32(capacity))))
-        return idx, total + kept, spill | (kept > block)
+        return idx, total + kept, spill | (kept > block), row_max
 
     width_buf = 1 if count_only else capacity + block
     idx0 = jnp.full((2, width_buf), n, jnp.int32)
-    idx, total, spill = lax.fori_loop(0, pieces, body, (idx0, jnp.zeros((), jnp.int32), jnp.asarray(False)))
+    zero = jnp.zeros((), jnp.int32)
+    idx, total, spill, row_max = lax.fori_loop(0, pieces, body, (idx0, zero, jnp.asarray(False), zero))
     if not count_only:   # the slots from the pair count on (and always the last) are padding
         slot = jnp.arange(capacity, dtype=jnp.int32)
         idx = jnp.where(slot < jnp.minimum(total, capacity - 1), idx[:, :capacity], n)
-    return idx, total, max_count, spill
+    return idx, total, max_count, spill, row_max
 
 
 _binned_jit = jax.jit(binned_pairs, static_argnames=("displacement", "skin", "cells", "capacity_k", "capacity",

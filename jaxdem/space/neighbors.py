@@ -314,10 +314,13 @@ class BinnedPairListFns:
         capacity_k = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
-        _, count, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, 1, count_only=True)
+        _, count, _, _, row_max = self._build(position, count_at, radius, cells, cell_size, capacity_k, 1,
+                                              count_only=True)
         capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
-        idx, _, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, capacity)
-        degree = int(_max_degree(idx, n)) if n else 0
+        # each chunk's block holds its particles' rows at the longest row: no spill, and a small block
+        idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, capacity,
+                                      row_capacity=max(1, int(row_max)))
+        degree = int(np.bincount(np.asarray(idx).reshape(-1), minlength=n + 1)[:n].max()) if n else 0
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
         slots, _ = _slot_map_jit(idx, n, width)
         grid = binned.BinnedGrid(partition.PartitionError(jnp.zeros((), jnp.uint8)), cells, capacity_k,
@@ -333,8 +336,8 @@ class BinnedPairListFns:
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
         capacity = pairs.idx.shape[1]
         width = pairs.slots.shape[1]
-        idx, count, most, spill = self._build(position, box_now, radius, grid.cells, tuple(grid.cell_size),
-                                              grid.max_occupancy, capacity, row_capacity=width, jit=False)
+        idx, count, most, spill, _ = self._build(position, box_now, radius, grid.cells, tuple(grid.cell_size),
+                                                 grid.max_occupancy, capacity, row_capacity=width, jit=False)
         pec = partition.PartitionErrorCode
         error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(pec.CELL_LIST_OVERFLOW,
                                                                         most > grid.max_occupancy)
