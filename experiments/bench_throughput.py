@@ -162,7 +162,7 @@ def _plot(rows, meta, path: Path, note: str = "") -> None:
                 axes[0].loglog(n, [r["particle_steps_per_s"] for r in sel], **style)
                 axes[1].loglog(n, [r["peak_rss_mb"] / 1024 for r in sel], **style)
                 axes[2].loglog(n, [r["rebuild_ms"] / r["ms_per_step"] for r in sel], **style)
-    for ax, label in zip(axes, ("particle-steps per second", "peak resident memory (GB)",
+    for ax, label in zip(axes, ("particle-steps per second", "peak resident memory (GiB)",
                                 "one rebuild, in steps")):
         ax.set_xlabel("particles N")
         ax.set_ylabel(label)

@@ -51,13 +51,13 @@ def half_stencil(cells: tuple[int, ...]) -> np.ndarray:
     return np.array([(0,) * len(cells)] + half, np.int32).reshape(-1, len(cells))
 
 
-def cells_for(widths, r_list: float, n: int, free_extent=None) -> tuple[int, ...]:
+def cells_for(widths, r_list: float, n: int) -> tuple[int, ...]:
     """Cells per axis: as many as fit ``widths`` (perpendicular widths of the box, or free-space
     extents) at ``r_list`` each, an axis with fewer than 3 being one cell, and no more cells in
     all than ``max(4 n, 27)`` (a sparse free-space domain gets coarser cells)."""
     g = [int(max(1, math.floor(float(w) / r_list))) for w in widths]
     total_cap = max(4 * n, 27)
-    while np.prod([x for x in g]) > total_cap:
+    while np.prod(g) > total_cap:
         g = [max(1, x // 2) if x >= 6 else x for x in g]
         if all(x < 6 for x in g):
             break
@@ -85,13 +85,17 @@ class BinnedGrid:
     format: object = dataclasses.static_field()
 
 
+def _strides(cells: tuple[int, ...]) -> np.ndarray:
+    """Row-major strides of the cell grid (flat id = Σ c_k · stride_k)."""
+    return np.cumprod((1,) + tuple(cells[:0:-1]))[::-1].astype(np.int32)
+
+
 def _cell_ids(position, cells: tuple[int, ...], scale):
-    """Flat cell id of every particle (``scale``: cells per unit of ``position`` along each axis)."""
-    g = jnp.asarray(cells, jnp.int32)
+    """Cell coordinates and flat cell id of every particle (``scale``: cells per unit of
+    ``position`` along each axis; coordinates wrap, so every position has a cell)."""
     u = jnp.clip(jnp.floor(position * scale), -2.0**30, 2.0**30).astype(jnp.int32)
-    c = u % g
-    strides = np.cumprod((1,) + tuple(cells[:0:-1]))[::-1].astype(np.int32)   # row-major
-    return c, jnp.sum(c * jnp.asarray(strides), axis=1), strides
+    c = u % jnp.asarray(cells, jnp.int32)
+    return c, jnp.sum(c * jnp.asarray(_strides(cells)), axis=1)
 
 
 def bin_particles(position, cells: tuple[int, ...], scale, capacity_k: int):
@@ -99,7 +103,7 @@ def bin_particles(position, cells: tuple[int, ...], scale, capacity_k: int):
     (padding n), largest cell count)``."""
     n = position.shape[0]
     ncell = int(np.prod(cells))
-    c, cid, _ = _cell_ids(position, cells, scale)
+    c, cid = _cell_ids(position, cells, scale)
     order = jnp.argsort(cid, stable=True).astype(jnp.int32)
     start = jnp.searchsorted(cid[order], jnp.arange(ncell + 1, dtype=jnp.int32), side="left").astype(jnp.int32)
     count = start[1:] - start[:-1]
@@ -128,7 +132,7 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
     stencil = half_stencil(cells)
     s = stencil.shape[0]
     g = jnp.asarray(cells, jnp.int32)
-    strides = np.cumprod((1,) + tuple(cells[:0:-1]))[::-1].astype(np.int32)
+    strides = _strides(cells)
     width = s * capacity_k
     chunk = int(max(1, min(max(n, 1), CHUNK_CANDIDATES // width)))
     pieces = -(-n // chunk)

@@ -283,8 +283,7 @@ class BinnedPairListFns:
     def _cells(self, position, box):
         n, d = position.shape
         if self.periodic:
-            inv = np.linalg.inv(np.asarray(box, float))
-            widths = 1.0 / np.sqrt(np.sum(inv * inv, axis=1))
+            widths = np.asarray(binned.perpendicular_widths(jnp.asarray(box)), float)
             cells = binned.cells_for(widths, self.r_list, n)
             return cells, tuple(1.0 / g for g in cells)
         if self.extent is not None:
