@@ -69,7 +69,8 @@ def _violations(text: str, name: str, is_package: bool) -> list[str]:
     return bad
 
 
-FILES = sorted(PACKAGE.rglob("*.py"))
+# the package's sources (not the fused pass's generated handler modules cached under __pycache__)
+FILES = sorted(p for p in PACKAGE.rglob("*.py") if "__pycache__" not in p.parts)
 
 
 def test_every_unit_has_a_rank():
