@@ -179,3 +179,4 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
 
 _binned_jit = jax.jit(binned_pairs, static_argnames=("displacement", "skin", "cells", "capacity_k", "capacity",
                                                      "row_capacity", "count_only"))
+_bin_jit = jax.jit(bin_particles, static_argnums=(1, 3))

@@ -309,7 +309,7 @@ class BinnedPairListFns:
         box_now = jnp.eye(d, dtype=position.dtype) if box is None else jnp.asarray(box, position.dtype)
         cells, cell_size = self._cells(position, box_now)
         scale = 1.0 / jnp.asarray(cell_size, position.dtype)
-        _, _, _, most = jax.jit(binned.bin_particles, static_argnums=(1, 3))(position, cells, scale, 1)
+        _, _, _, most = binned._bin_jit(position, cells, scale, 1)
         capacity_k = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
