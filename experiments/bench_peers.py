@@ -14,7 +14,14 @@ absent gets a "not installed" row (apt-get install yade liggghts lammps on Debia
 
 jaxdem runs twice: "jaxdem" with its default sphere-sphere pass (run.pair_kernel = "auto": the
 fused CPU loop of jaxdem/engine/fused.py) and "jaxdem-xla" with the jax.numpy pass; the ratios of
-the peers are those of the "jaxdem" row (the "jaxdem-xla" row's ratio is fused over xla).
+the peers are those of the "jaxdem" row (the "jaxdem-xla" row's ratio is fused over xla). Both
+take the scene as a user's explicit scene: renumbered along space inside the engine
+(neighbors.order = "auto"); "jaxdem-input" runs it in the numbering it was given.
+
+--numbering sets that numbering for every code: "generated" (the lattice row by row, the packing
+along a Z-order curve), "shuffled" (a random permutation, --seed), "space" (a Z-order curve).
+LIGGGHTS and LAMMPS sort their atoms in space themselves (atom_modify sort, on by default: every
+1,000 steps).
 
 Checks printed beside the speed: contacts per particle as each code counts them (lattice: 3, i.e.
 6 neighbours) and the mean pressure over the Hertz value F/a^2, F = 4/3 E* sqrt(R*) delta^1.5.
@@ -22,6 +29,8 @@ Checks printed beside the speed: contacts per particle as each code counts them 
     .venv/bin/python experiments/bench_peers.py                      # N = 8000, ~3 min on a quiet machine
     .venv/bin/python experiments/bench_peers.py --n 1000 --steps 200 --only jaxdem lammps
     .venv/bin/python experiments/bench_peers.py --scene random --rounds 3 --only jaxdem liggghts lammps
+    .venv/bin/python experiments/bench_peers.py --numbering shuffled --rounds 3 \
+        --only jaxdem jaxdem-input liggghts lammps
 
 Writes experiments/results/peers.json and peers.png (with --only: peers_<codes>.*); generated
 input files go to a temporary folder (--keep prints and keeps it).
@@ -54,9 +63,14 @@ ROOT = HERE.parent
 CONFIG = ROOT / "configs" / "bench" / "periodic_3d.toml"
 RANDOM_CONFIG = ROOT / "configs" / "bench" / "random_3d.toml"
 
-CODES = ("jaxdem", "jaxdem-xla", "yade", "liggghts", "lammps")
+CODES = ("jaxdem", "jaxdem-xla", "jaxdem-input", "yade", "liggghts", "lammps")
 #: run.pair_kernel of each jaxdem row: the default (the fused CPU pass) and the jax.numpy pass
-JAXDEM_KERNELS = {"jaxdem": "auto", "jaxdem-xla": "xla"}
+JAXDEM_KERNELS = {"jaxdem": "auto", "jaxdem-xla": "xla", "jaxdem-input": "auto"}
+#: neighbors.order of each jaxdem row: "auto" renumbers the given scene along space inside the engine
+#: (what a [particles] table gets), "input" runs it in the numbering it was given
+JAXDEM_ORDERS = {"jaxdem": "auto", "jaxdem-xla": "auto", "jaxdem-input": "input"}
+#: --numbering: how the scene's particles are numbered when handed to every code
+NUMBERINGS = ("generated", "shuffled", "space")
 BINARIES = {"yade": ("yade", "yadedaily", "yade-double"), "liggghts": ("liggghts", "lmp_liggghts"),
             "lammps": ("lmp", "lmp_serial", "lmp_mpi", "lammps")}
 DEBIAN_PACKAGE = {"yade": "yade", "liggghts": "liggghts", "lammps": "lammps"}
@@ -174,20 +188,34 @@ def _jaxdem_initial_state(position, radius, lengths, cfg) -> tuple[float, float]
     return float(np.sum(np.asarray(c.pairs.active))), abs(float(np.trace(stress))) / 3.0
 
 
+def renumbered(s: dict, numbering: str, seed: int) -> dict:
+    """The scene with its particles numbered by ``numbering`` (:data:`NUMBERINGS`)."""
+    if numbering == "generated":
+        return s
+    if numbering == "shuffled":
+        order = np.random.default_rng(1000 + seed).permutation(s["n"])
+    else:
+        from jaxdem.space.order import spatial_order
+        order = spatial_order(s["position"], 2.0 * float(np.max(s["radius"])), np.diag(s["box"]))
+    return dict(s, **{k: np.asarray(s[k])[order] for k in ("position", "radius", "velocity")})
+
+
 # ----------------------------------------------------------------------------- jaxdem
-def jaxdem_case(scene_file: str, steps: int, kernel: str = "auto") -> dict:
-    """Run jaxdem on the scene in this process (called in a subprocess by the driver)."""
+def jaxdem_case(scene_file: str, steps: int, kernel: str = "auto", order: str = "auto") -> dict:
+    """Run jaxdem on the scene in this process (called in a subprocess by the driver), as a
+    ``[particles]`` scene: ``order`` is its ``neighbors.order``."""
     import jax
     import jaxdem
-    from jaxdem.app.scenes import scene_kwargs
+    from jaxdem.app.scenes import particle_order, scene_kwargs
     from jaxdem.engine import make_scene, run
     s = json.loads(Path(scene_file).read_text())
     cfg = jaxdem.load_config(CONFIG, [f"sample.n_particles={s['n']}", f"run.steps={steps}",
-                                      f"run.pair_kernel={kernel}"])
+                                      f"run.pair_kernel={kernel}", f"neighbors.order={order}"])
     data = np.load(Path(scene_file).with_suffix(".npz"))
     n = len(data["radius"])
     scene = make_scene(position=data["position"], radius=data["radius"], species=np.zeros(n, np.int32),
-                       velocity=data["velocity"], box_rows=np.diag(s["box"]), **scene_kwargs(cfg))
+                       velocity=data["velocity"], box_rows=np.diag(s["box"]),
+                       order=particle_order(cfg, n, users=True), **scene_kwargs(cfg))
     out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
     h = out.history
     stress = np.asarray(h["stress"][-1])
@@ -202,6 +230,7 @@ def jaxdem_case(scene_file: str, steps: int, kernel: str = "auto") -> dict:
                        f"{scene.dtype.__name__ if hasattr(scene.dtype, '__name__') else scene.dtype}, "
                        f"{'fused' if scene.features.fused_pairs else 'xla'} pair pass",
             "pair_kernel": "fused" if scene.features.fused_pairs else "xla",
+            "engine_numbering": "input" if scene.order is None else "space",
             "device": str(jax.devices()[0])}
 
 
@@ -457,13 +486,15 @@ def run_yade(exe: str, s: dict, steps: int, blocks: int, threads: int, work: Pat
     return r
 
 
-def run_jaxdem(s: dict, steps: int, threads: int, work: Path, timeout: float, kernel: str = "auto") -> dict:
-    d = work / f"jaxdem-{kernel}"
+def run_jaxdem(s: dict, steps: int, threads: int, work: Path, timeout: float, kernel: str = "auto",
+               order: str = "auto") -> dict:
+    d = work / f"jaxdem-{kernel}-{order}"
     d.mkdir()
     meta = {"n": s["n"], "box": s["box"]}
     (d / "scene.json").write_text(json.dumps(meta))
     np.savez(d / "scene.npz", position=s["position"], radius=s["radius"], velocity=s["velocity"])
-    cmd = _pin([sys.executable, __file__, "--jaxdem-case", str(d / "scene.json"), str(steps), kernel], threads)
+    cmd = _pin([sys.executable, __file__, "--jaxdem-case", str(d / "scene.json"), str(steps), kernel, order],
+               threads)
     try:
         p = _run(cmd, timeout)
     except subprocess.TimeoutExpired:
@@ -525,8 +556,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     xs = np.arange(len(rows))
     vals = [r.get("particle_steps_per_s") or np.nan for r in rows]
-    ax.bar(xs, vals, width=0.6, color=["tab:red" if r["code"] == "jaxdem" else "tab:orange" if r["code"] == "jaxdem-xla" else "tab:blue"
-                                      for r in rows])
+    colour = {"jaxdem": "tab:red", "jaxdem-xla": "tab:orange", "jaxdem-input": "tab:pink"}
+    ax.bar(xs, vals, width=0.6, color=[colour.get(r["code"], "tab:blue") for r in rows])
     lattice = meta["scene"].get("name", "lattice") == "lattice"  # the issue's numbers are for the lattice
     ref = [ISSUE_REFERENCE.get(r["code"], np.nan) if lattice else np.nan for r in rows]
     ax.set_yscale("log")
@@ -554,7 +585,8 @@ def plot(rows: list[dict], meta: dict, path: Path) -> None:
     ax.set_xlabel("code (processes x threads)", fontsize=8)
     m = meta["machine"]
     loads = [r["load_before"][0] for r in rows if r.get("load_before")]
-    what = "lattice" if lattice else "dense random packing"
+    what = ("lattice" if lattice else "dense random packing") + (
+        f", numbered {meta['numbering']}" if meta.get("numbering", "generated") != "generated" else "")
     ax.set_title(f"N = {meta['scene']['n']} periodic Hertz-Mindlin {what}, {meta['threads']} cores, "
                  f"{meta['date'][:10]}\n{m.get('model_name', '?')}, load average "
                  f"{min(loads) if loads else '?'}-{max(loads) if loads else '?'}", fontsize=9)
@@ -589,22 +621,28 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per code")
     ap.add_argument("--out", help="output stem (default experiments/results/peers[_CODES])")
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs and logs")
-    ap.add_argument("--jaxdem-case", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--numbering", choices=NUMBERINGS, default="generated",
+                    help="how the scene's particles are numbered when handed to every code (see above)")
+    ap.add_argument("--jaxdem-case", nargs=4, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.jaxdem_case:
-        print(json.dumps(jaxdem_case(a.jaxdem_case[0], int(a.jaxdem_case[1]), a.jaxdem_case[2])))
+        print(json.dumps(jaxdem_case(a.jaxdem_case[0], int(a.jaxdem_case[1]), a.jaxdem_case[2], a.jaxdem_case[3])))
         return 0
 
     codes = list(a.only) if a.only else list(CODES)
     stem = "peers" if a.scene == "lattice" else "peers_random"
+    if a.numbering != "generated":
+        stem += "_" + a.numbering
     out = Path(a.out) if a.out else HERE / "results" / (stem if not a.only else stem + "_" + "_".join(codes))
     s = lattice_scene(a.n, a.v0, a.seed) if a.scene == "lattice" else random_scene(a.n, a.v0, a.seed, random_packing_path(a.n))
+    s = renumbered(s, a.numbering, a.seed)
     work = Path(tempfile.mkdtemp(prefix="jaxdem_bench_peers_"))
     meta = {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "machine": machine_info(),
             "jaxdem_git": git_state(),
             "threads": a.threads, "steps_per_block": a.steps, "mpi_blocks": a.mpi_blocks, "polite": a.polite,
             "rounds": a.rounds,
             "scene": {k: v for k, v in s.items() if k not in ("position", "radius", "velocity")},
+            "numbering": a.numbering,
             "description": s["description"] + ", Hertz + Mindlin tangential history, "
                            "mu 0.5, no damping, no gravity, dt = 0.25 Rayleigh; random initial velocities "
                            "(v0 per component, zero mean), no initial spin; only the stepping is timed",
@@ -644,7 +682,7 @@ def _measure(code: str, s: dict, a, work: Path) -> dict:
     t0 = time.perf_counter()
     try:
         if code in JAXDEM_KERNELS:
-            r = run_jaxdem(s, a.steps, a.threads, work, a.timeout, JAXDEM_KERNELS[code])
+            r = run_jaxdem(s, a.steps, a.threads, work, a.timeout, JAXDEM_KERNELS[code], JAXDEM_ORDERS[code])
         else:
             exe = next((shutil.which(b) for b in BINARIES[code] if shutil.which(b)), None)
             if exe is None:

@@ -136,7 +136,8 @@ def test_spec_scene_loads_and_fills_defaults(tmp_path):
     assert run["record_every"] == 1 and run["trajectory_every"] == 1 and run["trajectory"] is True
     assert run["damping"] == 0.0 and run["local_damping"] == 0.0 and run["gravity"] == [0.0, 0.0, -9.81]
     assert run["chunk_steps"] == 2000 and run["progress"] is True and run["checkpoint_every"] == 0
-    assert cfg["neighbors"] == {"skin": 0.1, "capacity_multiplier": 1.5, "format": "ordered_sparse", "build": "auto"}
+    assert cfg["neighbors"] == {"skin": 0.1, "capacity_multiplier": 1.5, "format": "ordered_sparse", "build": "auto",
+                                "order": "auto"}
     assert cfg["servo"] == {"gain": 20.0, "max_strain_rate": 1.0}
     assert cfg["output"] == {"residual_fraction": 0.2}
     assert cfg["stages"] == []

@@ -6,7 +6,7 @@ import numpy as np
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_scene, final_arrays
 from jaxdem.engine.record import kinetic_energy
-from jaxdem.engine.runner import RunInterrupted, SimulationError
+from jaxdem.engine.runner import TRAJECTORY_FIELDS, RunInterrupted, SimulationError
 from jaxdem.engine.runner import run as run_scene
 from jaxdem.io.checkpoint import check_resume_config, load_checkpoint, read_checkpoint, save_checkpoint
 from jaxdem.io.config import dump_toml
@@ -76,9 +76,9 @@ def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict,
 
 
 def _explicit_result(base, scene, h, traj, steps, wall, compile_time, session_steps, extra):
-    if traj is not None:
-        traj = dict(traj)
-        traj["radius"] = np.asarray(scene.params.radius)
+    if traj is not None:   # per particle along axis 1 (frames, particles, ...), in the config's numbering
+        traj = {k: scene.to_user(v, axis=1) if k in TRAJECTORY_FIELDS else v for k, v in traj.items()}
+        traj["radius"] = scene.to_user(scene.params.radius)
     summary = dict(base)
     summary.update({
         "steps": steps, "simulated_time_s": float(scene.state.time),

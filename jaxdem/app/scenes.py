@@ -5,6 +5,7 @@ import numpy as np
 
 from jaxdem.engine import Material, Wall, make_scene
 from jaxdem.lab.sample import cubic_lattice, generate_sample
+from jaxdem.space.order import resolve_order
 
 
 def materials_from_config(cfg: dict):
@@ -40,14 +41,30 @@ def sample_arrays(cfg: dict):
                            s["solid_fraction"], cfg["seed"])
 
 
+def particle_order(cfg: dict, n: int, users: bool) -> str:
+    """``make_scene``'s ``order`` for ``neighbors.order``: ``"auto"`` renumbers along space a scene in
+    the user's numbering (``users``: a ``[particles]`` table) from
+    :data:`jaxdem.space.order.ORDER_FROM` particles on, and keeps the numbering of a sample jaxdem
+    generated (along space already)."""
+    order = cfg["neighbors"]["order"]
+    if order == "auto" and not users:
+        return "input"
+    return resolve_order(order, n)
+
+
 def build_scene(cfg: dict):
-    """Scene of an explicit config: ``[particles]``, or a generated ``[sample]`` in its periodic cell."""
+    """Scene of an explicit config: ``[particles]``, or a generated ``[sample]`` in its periodic cell.
+
+    With ``neighbors.order`` resolving to ``"space"`` the scene is renumbered
+    (:attr:`jaxdem.engine.scene.Scene.order`); :func:`final_arrays` and the run's outputs are in
+    the config's numbering."""
     if "sample" in cfg:
         box, position, radius = sample_arrays(cfg)
         names = list(cfg["materials"])
         species = np.full(len(radius), names.index(cfg["sample"]["material"]), np.int32)
         return make_scene(position=position, radius=radius, species=species, box_rows=box,
-                          thickness=cfg["sample"].get("thickness"), **scene_kwargs(cfg))
+                          thickness=cfg["sample"].get("thickness"), order=particle_order(cfg, len(radius), False),
+                          **scene_kwargs(cfg))
     p = cfg["particles"]
     names = list(cfg["materials"])
     n = len(p["radius"])
@@ -57,7 +74,7 @@ def build_scene(cfg: dict):
     return make_scene(position=np.asarray(p["position"], float), radius=np.asarray(p["radius"], float),
                       species=species, velocity=np.asarray(p["velocity"], float),
                       angular_velocity=np.asarray(p["angular_velocity"], float), box_rows=box,
-                      **scene_kwargs(cfg))
+                      order=particle_order(cfg, n, True), **scene_kwargs(cfg))
 
 
 def build_lab_scene(cfg: dict):
@@ -80,9 +97,10 @@ def build_lab_scene(cfg: dict):
 
 
 def final_arrays(scene) -> dict:
-    """``/final/*`` datasets of a scene's state."""
+    """``/final/*`` datasets of a scene's state, in the caller's numbering (:meth:`Scene.to_user`)."""
     st = scene.state
-    return {"position": np.asarray(scene.space.real_position(st.position, st.box)),
-            "radius": np.asarray(scene.params.radius), "velocity": np.asarray(st.velocity),
-            "angular_velocity": np.asarray(st.angular_velocity), "cell": np.asarray(st.box).T,
-            "species": np.asarray(scene.params.species)}
+    user = scene.to_user
+    return {"position": user(scene.space.real_position(st.position, st.box)),
+            "radius": user(scene.params.radius), "velocity": user(st.velocity),
+            "angular_velocity": user(st.angular_velocity), "cell": np.asarray(st.box).T,
+            "species": user(scene.params.species)}

@@ -103,7 +103,8 @@ def critical_note(scene: Scene) -> str:
 
 def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
     """The first record of ``rows`` that fails a runtime guard, as
-    ``(index, message, details)``, or None. ``details`` has step, particle, quantity, value."""
+    ``(index, message, details)``, or None. ``details`` has step, particle, quantity, value;
+    particles are named by the caller's ids (:meth:`Scene.user_id`)."""
     ke = np.asarray(rows["kinetic_energy"])
     m = ke.shape[0]
     if m == 0:
@@ -125,7 +126,7 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
     last = f"; last good state at step {int(steps[j - 1])}" if j > 0 else ""
     if bad[j]:
         if not finite[j]:
-            p = int(rows["_bad_particle"][j])
+            p = scene.user_id(int(rows["_bad_particle"][j]))
             q = QUANTITIES[int(rows["_bad_quantity"][j])]
         else:
             p, q = None, "kinetic_energy"
@@ -137,7 +138,7 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
                f"({critical_note(scene)}; time step too large?)")
         return j, msg, {"step": step, "particle": p, "quantity": q, "value": float("nan")}
     if coincide[j]:
-        pi, pj = (int(a) for a in rows["_coincident_pair"][j])
+        pi, pj = (scene.user_id(int(a)) for a in rows["_coincident_pair"][j])
         count = int(rows["_coincident"][j])
         more = f" (and {count - 1} more pairs)" if count > 1 else ""
         msg = (f"particles {pi} and {pj} have coincident centres at step {step}{more}{last}: their contact "
@@ -149,20 +150,20 @@ def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
                f"than its {scene.features.segment_capacity} slots){last}: raise neighbors.capacity_multiplier")
         return j, msg, {"step": step, "particle": None, "quantity": "segments", "value": float(e)}
     if through[j]:
-        p = int(rows["_wall_particle"][j])
+        p = scene.user_id(int(rows["_wall_particle"][j]))
         w = int(rows["_wall_index"][j])
         d = float(rows["_wall_depth"][j])
         msg = (f"particle {p} passed through wall {w} at step {step} (its surface is {d:.3e} m behind the "
                f"wall plane){last}: time step too large or impact too fast ({critical_note(scene)})")
         return j, msg, {"step": step, "particle": p, "quantity": "wall", "value": d, "wall": w}
     if fast[j]:
-        p = int(rows["_travel_particle"][j])
+        p = scene.user_id(int(rows["_travel_particle"][j]))
         t = float(rows["_travel"][j])
         msg = (f"particle {p} moves {t:.2f} of its radius per step at step {step} (limit {MAX_TRAVEL}){last}: "
                f"too fast for the time step, it could pass through a partner before the contact acts "
                f"({critical_note(scene)}; reduce the time step or the speeds)")
         return j, msg, {"step": step, "particle": p, "quantity": "velocity", "value": t}
-    p = int(rows["_ke_particle"][j]) if "_ke_particle" in rows else None
+    p = scene.user_id(int(rows["_ke_particle"][j])) if "_ke_particle" in rows else None
     pv = float(rows["_ke_particle_value"][j]) if "_ke_particle_value" in rows else float("nan")
     who = f" (particle {p} carries the most, {pv:.3e} J)" if p is not None else ""
     msg = (f"kinetic energy blew up to {ke[j]:.3e} J (limit {ke_limit:.3e} J) at step {step}{who}{last}: "
@@ -177,7 +178,7 @@ def check_state(scene: Scene, state: State, rows: dict, ke_limit: float | None):
             arr = np.asarray(getattr(state, name))
             bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=-1)
             if bad.any():
-                p = int(np.argmax(bad))
+                p = scene.user_id(int(np.argmax(bad)))
                 raise SimulationError(
                     f"non-finite {name.replace('_', ' ')} of particle {p} by step {int(state.step)} "
                     f"({critical_note(scene)}; time step too large?)", step=int(state.step), particle=p,
@@ -192,6 +193,7 @@ def check_state(scene: Scene, state: State, rows: dict, ke_limit: float | None):
         through = sphere_plane(x, np.asarray(p.radius), np.asarray(p.wall_point), np.asarray(p.wall_normal)).depth > 0
         if through.any():
             p, w = np.argwhere(through)[0]
+            p = scene.user_id(int(p))
             raise SimulationError(f"particle {p} passed through wall {w} by step {int(state.step)} "
                                   f"(time step too large or impact too fast)", step=int(state.step),
                                   particle=int(p), quantity="wall")

@@ -23,6 +23,7 @@ from jaxdem.physics.restitution import min_restitution
 from jaxdem.physics.vector import angular_size, zeros_angular
 from jaxdem.space.cell import make_space
 from jaxdem.space.neighbors import NeighborSetup, allocate, resolve_neighbor_build
+from jaxdem.space.order import spatial_order
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,11 @@ def segment_partners(starts, ends, tol: float):
 
 @dataclass
 class Scene:
-    """Everything needed to step a system; ``params`` and ``state`` are pytrees."""
+    """Everything needed to step a system; ``params`` and ``state`` are pytrees.
+
+    ``order``: None when the particles are numbered as given; else the permutation the
+    scene renumbered them by (``make_scene(order="space")``): the scene's particle k is the
+    caller's particle ``order[k]``. :meth:`to_user` and :meth:`user_id` map back."""
 
     features: Features
     space: object
@@ -107,6 +112,22 @@ class Scene:
     dtype: object
     alloc_box_factor: float = 1.0
     info: dict = field(default_factory=dict)
+    order: object = None
+
+    def to_user(self, a, axis: int = 0) -> np.ndarray:
+        """Per-particle values ``a`` (along ``axis``, in the scene's numbering) in the caller's numbering."""
+        a = np.asarray(a)
+        if self.order is None:
+            return a
+        out = np.empty_like(a)
+        where = [slice(None)] * a.ndim
+        where[axis] = self.order
+        out[tuple(where)] = a
+        return out
+
+    def user_id(self, k):
+        """The caller's id of the scene's particle ``k`` (None stays None)."""
+        return k if self.order is None or k is None else int(self.order[int(k)])
 
     @property
     def n(self) -> int:
@@ -187,7 +208,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
                precision="float64", alloc_box_factor=1.0, pair_kernel="auto", segments=(),
                capillary: Capillary | None = None, exit_level=None, park_position=None, domain=None,
-               min_pair_capacity: int = 0, min_pair_width: int = 0, neighbor_build: str = "auto") -> Scene:
+               min_pair_capacity: int = 0, min_pair_width: int = 0, neighbor_build: str = "auto",
+               order: str = "input") -> Scene:
     """Build a scene from plain arrays (SI units).
 
     Args:
@@ -225,6 +247,12 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             (coordinates in [0, domain)): sizes the neighbor cell grid.
         neighbor_build: ``"jax_md"``, ``"binned"`` or ``"auto"`` (``neighbors.build``; see
             :func:`jaxdem.space.neighbors.resolve_neighbor_build`).
+        order: ``"input"`` numbers the particles as given; ``"space"`` renumbers them along a
+            Z-order curve of cells (:func:`jaxdem.space.order.spatial_order`), so that
+            neighbours sit close in memory. The scene's state, params and lists are then in
+            the new numbering; :attr:`Scene.order` holds the permutation, and
+            :meth:`Scene.to_user` / :meth:`Scene.user_id` map back (the runner's guards name
+            the caller's ids).
         min_pair_capacity, min_pair_width: the neighbor list's pair capacity and slot-map width at
             least (a scene that will densify, such as a filling, allocates for its packed state
             once instead of growing, and recompiling, several times).
@@ -242,6 +270,18 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
     n = position.shape[0]
     radius = np.asarray(radius, float).reshape(n)
     species = np.asarray(species, np.int32).reshape(n)
+    perm = None
+    if order == "space":
+        perm = spatial_order(position, 2.0 * float(radius.max()), box_rows)
+        position, radius, species = position[perm], radius[perm], species[perm]
+        if velocity is not None:
+            velocity = np.asarray(velocity, float).reshape(n, dim)[perm]
+        if angular_velocity is not None:
+            angular_velocity = np.asarray(angular_velocity, float).reshape((n,) if dim == 2 else (n, 3))[perm]
+        if park_position is not None:
+            park_position = np.asarray(park_position, float).reshape(n, dim)[perm]
+    elif order != "input":
+        raise ValueError(f"order must be 'input' or 'space', got {order!r}")
     mats = [materials[name] for name in species_names]
     density = np.array([m.density for m in mats])[species]
     mass = 4.0 / 3.0 * np.pi * radius**3 * density
@@ -376,4 +416,4 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                                   "extra_capacity": 0, "count_box": np.asarray(box_j),
                                   "min_capacity": int(min_pair_capacity), "min_width": int(min_pair_width)}
     return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
-                 info=info)
+                 info=info, order=perm)

@@ -119,6 +119,8 @@ def _write_scene(g, scene) -> None:
         sub = g.create_group(group)
         for k, a in enumerate(leaves):
             sub.create_dataset(f"leaf_{k:03d}", data=a)
+    if scene.order is not None:   # the scene's renumbering (make_scene(order="space"))
+        g.create_dataset("particle_order", data=np.asarray(scene.order))
     alloc = scene.info.get("neighbor_alloc")
     if alloc is not None:
         sub = g.create_group("neighbor_alloc")
@@ -194,6 +196,7 @@ def _read_scene(g) -> dict:
     for group in ("state", "params"):
         sub = g[group]
         out[group] = [np.asarray(sub[f"leaf_{k:03d}"][()]) for k in range(len(sub))]
+    out["particle_order"] = np.asarray(g["particle_order"][()]) if "particle_order" in g else None
     if "neighbor_alloc" in g:
         sub = g["neighbor_alloc"]
         out["neighbor_alloc"] = {"position": np.asarray(sub["position"][()]), "box": np.asarray(sub["box"][()]),
@@ -266,6 +269,13 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
     meta = data["meta"]
     if int(meta["n_particles"]) != scene.n:
         raise CheckpointError(f"{path}: the checkpoint has {meta['n_particles']} particles, this scene {scene.n}")
+    stored, own = data.get("particle_order"), scene.order
+    if (stored is None) != (own is None) or (own is not None and not np.array_equal(stored, own)):
+        raise CheckpointError(f"{path}: the checkpoint's particles are numbered "
+                              f"{'as given' if stored is None else 'along space'}, this scene's "
+                              f"{'as given' if own is None else 'along space'}"
+                              f"{' in another order' if stored is not None and own is not None else ''}: "
+                              f"it was written for a different scene (neighbors.order)")
     alloc = data["neighbor_alloc"]
     if alloc is not None:
         import jax.numpy as jnp

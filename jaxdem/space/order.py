@@ -11,6 +11,11 @@ the numbering is the particles' ids, so it is chosen once where ids are arbitrar
 a generated sample (:func:`jaxdem.lab.sample.generate_sample`) is numbered this way, and
 :func:`spatial_order` is public for samples built elsewhere.
 
+A scene given in the user's numbering (an explicit ``[particles]`` table, or
+:func:`jaxdem.engine.make_scene` with ``order="space"``) is renumbered inside the engine:
+the scene keeps the permutation (:attr:`jaxdem.engine.scene.Scene.order`) and every
+output maps back to the user's ids (``neighbors.order``, :func:`resolve_order`).
+
 The curve is the Morton (Z-order) curve of a grid of cells of side about ``cell_size``:
 the bits of the cell's integer coordinates are interleaved, so ids run through one
 small block of cells before the next.
@@ -21,6 +26,22 @@ import numpy as np
 
 #: Bits per axis of the Morton key (3 × 21 = 63 bits fit an int64).
 _BITS = 21
+
+#: ``neighbors.order = "auto"`` renumbers a user's scene along space from this many particles on:
+#: below it the particle data fit the CPU's caches whatever the numbering.
+ORDER_FROM = 1000
+
+ORDERS = ("auto", "space", "input")
+
+
+def resolve_order(order: str, n: int) -> str:
+    """``"space"`` or ``"input"`` for a scene of ``n`` particles in the user's numbering
+    (``order``: either, or ``"auto"``: ``"space"`` from :data:`ORDER_FROM` particles on)."""
+    if order not in ORDERS:
+        raise ValueError(f"neighbors.order must be one of {ORDERS}, got {order!r}")
+    if order == "auto":
+        return "space" if n >= ORDER_FROM else "input"
+    return order
 
 
 def morton_key(cells: np.ndarray) -> np.ndarray:

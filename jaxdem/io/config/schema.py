@@ -778,6 +778,12 @@ class Neighbors(Table):
         "How the list is built: 'jax_md' (jax-md's cell list, pruned per pair), 'binned' (particles "
         "sorted into cells, candidates in bounded chunks: memory O(N)), or 'auto' ('binned' from "
         "20,000 particles on).", "auto")
+    order: Annotated[str, Text(choices=("auto", "space", "input"))] = key(
+        "Particle numbering inside the engine: 'space' renumbers the particles along a Z-order curve of "
+        "cells (neighbours close in memory: the contact pass gathers less from afar), 'input' keeps the "
+        "given numbering, 'auto' is 'space' for a [particles] table of 1,000 particles or more and 'input' "
+        "otherwise (a generated sample is numbered along space already). Outputs are always in the given "
+        "numbering. Explicit experiments only.", "auto")
 
 
 class Servo(Table):
@@ -1301,6 +1307,10 @@ class Config(Table):
         self._material_names()
         if self.experiment == "explicit" and self.run.duration is None and self.run.steps is None:
             raise Invalid("run.steps", "required key is missing (give run.duration or run.steps)")
+        if self.experiment != "explicit" and self.neighbors.order == "space":
+            raise Invalid("neighbors.order", f"'space' renumbers the scene of an explicit experiment only; "
+                          f"experiment '{self.experiment}' generates its sample numbered along space already "
+                          f"(use 'auto' or 'input')", self.neighbors.order)
         self._stage_rules()
         self._ensemble_rules()
         self._calibration_rules()
