@@ -11,6 +11,8 @@ experiments/results/throughput.json and throughput.png.
     .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 --precisions float32 float64
     .venv/bin/python experiments/bench_throughput.py --dims 3 --sizes 10000 100000 1000000 \
         --precisions float64 --builds jax_md binned --out experiments/results/throughput_builds
+    .venv/bin/python experiments/bench_throughput.py --scene random --dims 3 --sizes 1000000 \
+        --precisions float64 --builds binned --out experiments/results/throughput_random_1e6
     .venv/bin/python experiments/bench_throughput.py --from-json experiments/results/throughput_fused.json \
         experiments/results/throughput_fused_1e6.json --out experiments/results/throughput_fused_all
 """
@@ -28,8 +30,29 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
-def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto") -> dict:
-    """Run one case in this process and return its measurements."""
+def random_packing_scene(n: int, cfg):
+    """The committed dense random packing of 8,000 spheres (experiments/results/
+    peers_random_packing.npz, configs/bench/random_3d.toml) tiled k × k × k, k = round((n / 8000)^⅓):
+    a dense random packing of about n spheres in its periodic cell, numbered along space."""
+    import numpy as np
+    from jaxdem.app.scenes import scene_kwargs
+    from jaxdem.engine import make_scene
+    from jaxdem.space.order import spatial_order
+    data = np.load(HERE / "results" / "peers_random_packing.npz")
+    lengths = np.diag(data["cell"])
+    k = max(1, round((n / len(data["radius"])) ** (1.0 / 3.0)))
+    shifts = np.stack(np.meshgrid(*[np.arange(k)] * 3, indexing="ij"), -1).reshape(-1, 3) * lengths
+    position = (np.mod(data["position"], lengths)[None] + shifts[:, None]).reshape(-1, 3)
+    radius = np.tile(data["radius"], len(shifts))
+    box = np.diag(lengths * k)
+    order = spatial_order(position, 2.0 * float(radius.max()), box)
+    return make_scene(position=position[order], radius=radius[order], species=np.zeros(len(radius), np.int32),
+                      box_rows=box, **scene_kwargs(cfg))
+
+
+def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto", scene_kind: str = "lattice") -> dict:
+    """Run one case in this process and return its measurements (``scene_kind``: ``lattice``, or
+    ``random``: :func:`random_packing_scene`, 3D only)."""
     import resource
     import time
 
@@ -40,7 +63,7 @@ def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto") 
                              [f"sample.n_particles={n}", f"precision=\"{precision}\"", f"run.steps={steps}",
                               f"neighbors.build=\"{build}\""])
     t0 = time.perf_counter()
-    scene = build_scene(cfg)
+    scene = build_scene(cfg) if scene_kind == "lattice" else random_packing_scene(n, cfg)
     build_s = time.perf_counter() - t0
     out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
     contacts = float(out.history["contacts"][-1])
@@ -56,7 +79,8 @@ def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto") 
         times.append(time.perf_counter() - t1)
     rebuild_ms = 1e3 * sorted(times)[len(times) // 2]
     from jaxdem.space.neighbors import resolve_neighbor_build
-    return {"dim": dim, "n": scene.n, "precision": precision, "neighbor_build": resolve_neighbor_build(build, scene.n),
+    return {"dim": dim, "n": scene.n, "scene": scene_kind, "precision": precision,
+            "neighbor_build": resolve_neighbor_build(build, scene.n),
             "steps": out.steps, "build_s": build_s,
             "compile_s": out.compile_time_s, "run_s": out.run_time_s,
             "ms_per_step": 1e3 * out.run_time_s / out.steps,
@@ -79,10 +103,14 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "results" / "throughput"))
     ap.add_argument("--from-json", nargs="+", metavar="JSON",
                     help="no runs: draw the rows of these result files in one figure (--out: its name)")
-    ap.add_argument("--case", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--scene", choices=("lattice", "random"), default="lattice",
+                    help="lattice: the cubic lattice of configs/bench/periodic_{2,3}d.toml; random: the 8,000-sphere "
+                         "dense random packing of experiments/results/peers_random_packing.npz tiled to about N "
+                         "(3D only)")
+    ap.add_argument("--case", nargs=6, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
-        print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]), a.case[4])))
+        print(json.dumps(one_case(int(a.case[0]), int(a.case[1]), a.case[2], int(a.case[3]), a.case[4], a.case[5])))
         return
     if a.from_json:
         parts = [json.loads(Path(f).read_text()) for f in a.from_json]
@@ -92,6 +120,8 @@ def main() -> None:
                                          for f, part in zip(a.from_json, parts)))
         print(f"wrote {Path(a.out).with_suffix('.png')}")
         return
+    if a.scene == "random" and a.dims != [3]:
+        ap.error("--scene random is a 3D packing: give --dims 3")
     import jax
     from jaxdem.app.run import source_revision
     revision = source_revision()   # at the start: the code that runs
@@ -106,7 +136,8 @@ def main() -> None:
                 for build in a.builds:
                     steps = int(max(50, min(5000, a.particle_steps / n)))
                     env = dict(os.environ)
-                    p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps), build],
+                    p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps), build,
+                                        a.scene],
                                        capture_output=True, text=True, env=env)
                     if p.returncode != 0:
                         print(f"{dim:>3} {n:>8} {prec:>9} {build:>6}  failed: {p.stderr.strip().splitlines()[-1:]}")
@@ -124,7 +155,9 @@ def main() -> None:
             "machine": platform.processor() or platform.machine(), "cpu_model": _cpu_model(), "cpus": os.cpu_count(),
             "git": revision,
             "python": platform.python_version(), "jax": jax.__version__, "device": str(jax.devices()[0]),
-            "scene": "periodic cubic lattice, overlap 0.1 % d, Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
+            "scene": ("periodic cubic lattice, overlap 0.1 % d" if a.scene == "lattice" else
+                      "dense random packing (peers_random_packing.npz) tiled k^3") +
+                     ", Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
@@ -159,6 +192,9 @@ def _plot(rows, meta, path: Path, note: str = "") -> None:
                     continue
                 n = [r["n"] for r in sel]
                 style = dict(marker="o", ls="-" if build == "binned" else "--", label=f"{dim}D {prec} {build}")
+                kinds = sorted({r.get("scene", "lattice") for r in sel})
+                if kinds != ["lattice"]:
+                    style["label"] += " " + "/".join(kinds)
                 axes[0].loglog(n, [r["particle_steps_per_s"] for r in sel], **style)
                 axes[1].loglog(n, [r["peak_rss_mb"] / 1024 for r in sel], **style)
                 axes[2].loglog(n, [r["rebuild_ms"] / r["ms_per_step"] for r in sel], **style)

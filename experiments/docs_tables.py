@@ -562,6 +562,37 @@ def perf_peers() -> str:
               f"LAMMPS {versions['lammps']} (Debian); YADE {versions['yade']} (Debian); {versions['mpi']}.")
 
 
+NUMBERING_FILES = [("lattice", "shuffled", "peers_shuffled_jaxdem_jaxdem-input_liggghts_lammps.json"),
+                   ("random", "shuffled", "peers_random_shuffled_jaxdem_jaxdem-input_liggghts_lammps.json"),
+                   ("lattice", "row by row (x-major)", "peers_xmajor_jaxdem_jaxdem-input_liggghts_lammps.json")]
+
+
+def perf_numbering() -> str:
+    """Explicit scenes in the numbering they were given: jaxdem renumbered along space inside the
+    engine (the default) and not (neighbors.order = "input"), beside the peers, per round."""
+    rows = []
+    for scene, numbering, path in NUMBERING_FILES:
+        d = load_json(path)
+        by = {r["code"]: r for r in d["rows"]}
+        jx, given = by["jaxdem"], by["jaxdem-input"]
+        per_round = [a / b for a, b in zip(jx["rounds_particle_steps_per_s"], given["rounds_particle_steps_per_s"])]
+        git = d["meta"]["jaxdem_git"]
+        rows.append([scene, numbering, f"{date_of(d['meta']['date'])} (`{RES}/{path}`), jaxdem {git[:7]}"
+                     f"{' with local changes' if git.endswith('+dirty') else ''}", str(d["meta"]["rounds"]),
+                     sci(jx["particle_steps_per_s"]), sci(given["particle_steps_per_s"]),
+                     ", ".join(f"{x:.2f}" for x in per_round),
+                     sci(by["liggghts"]["particle_steps_per_s"]), sci(by["lammps"]["particle_steps_per_s"]),
+                     ", ".join(f"{x:.2f}" for x in by["liggghts"]["jaxdem_over_peer_rounds"]),
+                     ", ".join(f"{x:.2f}" for x in by["lammps"]["jaxdem_over_peer_rounds"])])
+        machine = d["meta"]["machine"]
+    header = ["scene", "numbering given", "run", "rounds", "jaxdem (renumbered)", "jaxdem, given numbering",
+              "renumbered / given per round", "LIGGGHTS", "LAMMPS", "× LIGGGHTS per round", "× LAMMPS per round"]
+    return (table(header, rows)
+            + f"\n\nSource: the result files named in each row; rates in particle-steps/s. Machine: {machine['model_name']}, {machine['cpus']} cores, "
+              f"{machine['memory_gib']} GiB. LIGGGHTS and LAMMPS sort their atoms themselves (`atom_modify sort`, "
+              f"their default).")
+
+
 # ---------------------------------------------------------------------------------------------
 # docs/validation.md
 
@@ -949,6 +980,7 @@ BLOCKS = {
     "perf_1e7": ("docs/performance.md", perf_1e7),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
+    "perf_numbering": ("docs/performance.md", perf_numbering),
     "val_impacts": ("docs/validation.md", val_impacts),
     "val_triaxial": ("docs/validation.md", val_triaxial),
     "val_stability_dt": ("docs/validation.md", val_stability_dt),
