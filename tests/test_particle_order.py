@@ -10,7 +10,7 @@ import pytest
 from jaxdem.app.explicit import run_explicit
 from jaxdem.app.scenes import build_scene, particle_order
 from jaxdem.engine import runner as R
-from jaxdem.io.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from jaxdem.io.checkpoint import CheckpointError, load_checkpoint
 from jaxdem.io.config import ConfigError, validate_config
 from jaxdem.lab.sample import cubic_lattice
 from jaxdem.space.order import ORDER_FROM, resolve_order

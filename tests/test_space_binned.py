@@ -191,3 +191,28 @@ def test_a_batch_on_binned_lists_is_its_members_run_alone():
         np.testing.assert_array_equal(np.asarray(mine.pair_history), np.asarray(alone.scene.state.pair_history))
         finals.append(np.asarray(mine.position))
     assert np.max(np.abs(finals[0] - finals[1])) > 0     # the members differ
+
+
+@pytest.mark.parametrize("cells", [(5, 4, 3), (3, 6), (4, 1), (3, 1, 5), (1, 1, 1)])
+def test_a_run_is_the_three_cells_around_a_particles_cell(cells):
+    """The laid-out rows (ghost copies of a row's end cells at both ends): the run of every cell
+    holds exactly the particles of the three cells around it along the last axis, periodic
+    neighbours included (the whole row when the last axis is one cell)."""
+    rng = np.random.default_rng(len(cells) * 10 + cells[-1])
+    d = len(cells)
+    n = 40 * int(np.prod(cells))
+    u = jnp.asarray(rng.random((n, d)))
+    scale = jnp.asarray([float(g) for g in cells])
+    runs = binned.sort_into_runs(u, cells, scale, pad=4)
+    c = np.minimum(np.floor(np.asarray(u) * np.asarray(cells)).astype(int), np.asarray(cells) - 1)
+    g_last = cells[-1]
+    rows = np.ravel_multi_index(tuple(c[:, :-1].T), cells[:-1]) if d > 1 else np.zeros(n, int)
+    ext = np.asarray(runs.ext)
+    assert np.sum(ext < n) == n + (np.sum((c[:, -1] == 0) | (c[:, -1] == g_last - 1)) if g_last >= 3 else 0)
+    for r in range(int(np.prod(cells[:-1]))):
+        for cl in range(g_last):
+            b, e = binned.run_bounds(runs, jnp.int32(r), jnp.int32(cl), g_last)
+            got = sorted(ext[int(b):int(e)].tolist())
+            near = {(cl + k) % g_last for k in (-1, 0, 1)} if g_last >= 3 else {0}
+            want = sorted(np.flatnonzero((rows == r) & np.isin(c[:, -1], list(near))).tolist())
+            assert got == want, (r, cl)

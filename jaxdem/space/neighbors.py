@@ -267,8 +267,9 @@ class BinnedPairListFns:
     """``allocate``/``update`` of a :class:`PairList` built by :mod:`jaxdem.space.binned`, with the
     calling convention of :class:`PairListFns` (and of jax-md's lists).
 
-    Its ``grid`` is a :class:`jaxdem.space.binned.BinnedGrid`: the cells per axis, the cell
-    capacity (``max_occupancy``) and the cell size, fixed at allocation."""
+    Its ``grid`` is a :class:`jaxdem.space.binned.BinnedGrid`: the cells per axis, the run
+    capacity (``max_occupancy``: the most particles three neighbouring cells of a row may hold)
+    and the cell size, fixed at allocation."""
 
     def __init__(self, displacement, radius, skin: float, r_list: float, capacity_multiplier: float,
                  periodic: bool, extent=None):
@@ -294,35 +295,35 @@ class BinnedPairListFns:
         cells = binned.cells_for(extent, self.r_list, n)
         return cells, tuple(float(e) / g for e, g in zip(extent, cells))
 
-    def _build(self, position, box, radius, cells, cell_size, capacity_k, capacity, row_capacity=0,
+    def _build(self, position, box, radius, cells, cell_size, run_capacity, capacity, row_capacity=0,
                count_only=False, jit=True):
         scale = 1.0 / jnp.asarray(cell_size, position.dtype)
         fn = binned._binned_jit if jit else binned.binned_pairs
-        return fn(self.displacement, position, box, radius, self.skin, cells, scale, capacity_k, capacity,
+        return fn(self.displacement, position, box, radius, self.skin, cells, scale, run_capacity, capacity,
                   row_capacity, count_only)
 
     def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
                  min_width: int = 0) -> PairList:
         """A new list; the arguments as for :meth:`PairListFns.allocate` (``box`` sizes the
-        cells; ``extra_capacity`` is added to the cell capacity)."""
+        cells; ``extra_capacity`` is added to the run capacity)."""
         n, d = position.shape
         box_now = jnp.eye(d, dtype=position.dtype) if box is None else jnp.asarray(box, position.dtype)
         cells, cell_size = self._cells(position, box_now)
         scale = 1.0 / jnp.asarray(cell_size, position.dtype)
-        _, _, _, most = binned._bin_jit(position, cells, scale, 1)
-        capacity_k = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
+        most = binned._longest_run_jit(position, cells, scale)
+        run_capacity = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
-        _, count, _, _, row_max = self._build(position, count_at, radius, cells, cell_size, capacity_k, 1,
+        _, count, _, _, row_max = self._build(position, count_at, radius, cells, cell_size, run_capacity, 1,
                                               count_only=True)
         capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
         # each chunk's block holds its particles' rows at the longest row: no spill, and a small block
-        idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, capacity_k, capacity,
+        idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, run_capacity, capacity,
                                       row_capacity=max(1, int(row_max)))
         degree = int(np.bincount(np.asarray(idx).reshape(-1), minlength=n + 1)[:n].max()) if n else 0
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
         slots, _ = _slot_map_jit(idx, n, width)
-        grid = binned.BinnedGrid(partition.PartitionError(jnp.zeros((), jnp.uint8)), cells, capacity_k,
+        grid = binned.BinnedGrid(partition.PartitionError(jnp.zeros((), jnp.uint8)), cells, run_capacity,
                                  _ValueArray(np.asarray(cell_size, float)), None, partition.OrderedSparse)
         return PairList(idx, slots, grid, jnp.asarray(False))
 
