@@ -17,7 +17,9 @@ do, and visits the candidates in bounded chunks:
    half of the neighbouring rows (4 of 8 in 3D, 1 of 2 in 2D: every pair of rows once),
    ``run_capacity`` entries each, and keeps the partners closer than R_i + R_j + skin,
    written as (min, max) into the next free slots of the ``(2, capacity)`` pair list.
-   Peak memory is the list, the laid-out particles and one chunk. A run of three cells
+   Positions and radii are laid out as the runs once per build, so a run's candidates
+   are read from contiguous memory. Peak memory is the list, the laid-out particles and
+   one chunk. A run of three cells
    holds on average three cells' particles, where a per-cell table pads every cell to the
    fullest one: on the benchmark lattice a particle reads 5 runs of 24 entries instead of
    14 cells of 12.
@@ -107,6 +109,26 @@ def _cell_ids(position, cells: tuple[int, ...], scale):
     return c, jnp.sum(c * jnp.asarray(_strides(cells)), axis=1)
 
 
+def sort_by_owner(owner, n: int, packed: bool | None = None):
+    """Stable sort of int32 particle ids ``owner`` (values 0..n): ``(sorted ids, positions)``.
+
+    Packed: one sort of integer keys id × m + position (m = len(owner)), 6× faster on
+    the CPU than a stable ``argsort``; it needs (n + 1) m < 2⁶³ with 64-bit integers, or
+    < 2³¹ when jax runs without x64 (float32 scenes), and falls back to a stable
+    two-operand ``lax.sort`` otherwise (``packed`` forces either path, for tests).
+    """
+    m = owner.shape[0]
+    wide = jax.dtypes.canonicalize_dtype(jnp.int64) == np.dtype(np.int64)
+    if packed is None:
+        packed = (n + 1) * m < (2**62 if wide else 2**31 - 1)
+    if packed:
+        dt = jnp.int64 if wide else jnp.int32
+        key = jnp.sort(owner.astype(dt) * m + jnp.arange(m, dtype=dt))
+        return (key // m).astype(jnp.int32), (key % m).astype(jnp.int32)
+    s, order = lax.sort((owner.astype(jnp.int32), jnp.arange(m, dtype=jnp.int32)), num_keys=1, is_stable=True)
+    return s, order
+
+
 class Runs(NamedTuple):
     """Particles sorted by cell and laid out row by row (:func:`sort_into_runs`)."""
 
@@ -134,8 +156,7 @@ def sort_into_runs(position, cells: tuple[int, ...], scale, pad: int = 0) -> Run
     rows = int(np.prod(cells[:-1]))
     ghosts = g_last >= 3
     c, cid = _cell_ids(position, cells, scale)
-    order = jnp.argsort(cid, stable=True).astype(jnp.int32)
-    scid = cid[order]
+    scid, order = sort_by_owner(cid, rows * g_last)
     start = jnp.searchsorted(scid, jnp.arange(rows * g_last + 1, dtype=jnp.int32), side="left").astype(jnp.int32)
     row_start = start[::g_last]
     row_len = row_start[1:] - row_start[:-1]
@@ -221,6 +242,10 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
     own_row = (jnp.arange(s) == 0)[None, :, None]
     disp = jax.vmap(displacement, (0, 0, None))
     top = runs.ext.shape[0] - 1
+    # positions and radii laid out as the runs: a run's candidates are read from contiguous memory
+    ext_real = runs.ext < n
+    ext_at = jnp.where(ext_real, runs.ext, 0)
+    ext_pos, ext_rad = position[ext_at], radius[ext_at]
 
     def body(k, carry):
         idx, total, spill, row_max, most = carry
@@ -233,14 +258,13 @@ def binned_pairs(displacement, position, box, radius, skin: float, cells: tuple[
                        axis=-1)                                                 # (chunk, s)
         begin, end = run_bounds(runs, rows, cq[:, -1:], g_last)
         most = jnp.maximum(most, jnp.max(jnp.where(live[:, None], end - begin, 0)))
-        at = begin[..., None] + t                                               # (chunk, s, L)
-        cand = jnp.where(at < end[..., None], runs.ext[jnp.minimum(at, top)], n)
-        after = jnp.where(own_row, at > runs.own[q][:, None, None], True)
-        cand = jnp.where(after, cand, n).reshape(chunk, width)
+        at = jnp.minimum(begin[..., None] + t, top)                             # (chunk, s, L)
+        inside = (begin[..., None] + t < end[..., None]) & jnp.where(own_row, at > runs.own[q][:, None, None], True)
+        cand = jnp.where(inside, runs.ext[at], n).reshape(chunk, width)
         real = cand < n
-        cc = jnp.where(real, cand, 0)
-        dr = disp(position[cc].reshape(-1, d), jnp.repeat(position[i], width, axis=0), box)
-        reach = (radius[i][:, None] + radius[cc] + skin).reshape(-1)
+        at = at.reshape(-1)
+        dr = disp(ext_pos[at], jnp.repeat(position[i], width, axis=0), box)
+        reach = (radius[i][:, None] + ext_rad[at].reshape(chunk, width) + skin).reshape(-1)
         near = (jnp.sum(dr * dr, axis=-1) < reach * reach).reshape(chunk, width)
         keep = live[:, None] & real & near
         row_max = jnp.maximum(row_max, jnp.max(jnp.sum(keep, axis=1, dtype=jnp.int32)))

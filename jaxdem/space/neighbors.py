@@ -44,6 +44,7 @@ from jaxdem.jaxmd import dataclasses, partition
 
 from jaxdem.physics.vector import safe_norm
 from jaxdem.space import binned
+from jaxdem.space.binned import sort_by_owner
 from jaxdem.space.cell import small_inverse
 
 #: Our own error bit, beside jax-md's: the pruned pair list (or its slot map) overflowed.
@@ -349,26 +350,6 @@ class BinnedPairListFns:
         grid = std_dataclasses.replace(grid, error=error)
         # a chunk's block spills only if some particle has more than `width` pairs: too_many then too
         return PairList(idx, slots, grid, (count >= capacity) | too_many | spill)
-
-
-def sort_by_owner(owner, n: int, packed: bool | None = None):
-    """Stable sort of int32 particle ids ``owner`` (values 0..n): ``(sorted ids, positions)``.
-
-    Packed: one sort of integer keys id × m + position (m = len(owner)), 6× faster on
-    the CPU than a stable ``argsort``; it needs (n + 1) m < 2⁶³ with 64-bit integers, or
-    < 2³¹ when jax runs without x64 (float32 scenes), and falls back to a stable
-    two-operand ``lax.sort`` otherwise (``packed`` forces either path, for tests).
-    """
-    m = owner.shape[0]
-    wide = jax.dtypes.canonicalize_dtype(jnp.int64) == np.dtype(np.int64)
-    if packed is None:
-        packed = (n + 1) * m < (2**62 if wide else 2**31 - 1)
-    if packed:
-        dt = jnp.int64 if wide else jnp.int32
-        key = jnp.sort(owner.astype(dt) * m + jnp.arange(m, dtype=dt))
-        return (key // m).astype(jnp.int32), (key % m).astype(jnp.int32)
-    s, order = lax.sort((owner.astype(jnp.int32), jnp.arange(m, dtype=jnp.int32)), num_keys=1, is_stable=True)
-    return s, order
 
 
 def slot_map(idx, n: int, width: int):
