@@ -216,3 +216,51 @@ def test_a_run_is_the_three_cells_around_a_particles_cell(cells):
             near = {(cl + k) % g_last for k in (-1, 0, 1)} if g_last >= 3 else {0}
             want = sorted(np.flatnonzero((rows == r) & np.isin(c[:, -1], list(near))).tolist())
             assert got == want, (r, cl)
+
+
+@pytest.mark.parametrize("dim,where", [(2, "sheared_cell"), (3, "sheared_cell"), (3, "free_domain"),
+                                       (2, "free_no_domain"), (3, "far_outside"), (2, "one_cell")])
+def test_the_host_search_gives_the_xla_programs_list_entry_for_entry(dim, where):
+    """The compiled host loop (space.binned_host) and the XLA program walk the same runs in the same
+    order: the allocation's list, the update's list, its slot map, its error bits and its overflow
+    flag are equal, in the allocated cells and in a box squeezed below them (CELL_SIZE_TOO_SMALL)."""
+    import copy
+    n = 12 if where == "one_cell" else 800
+    rows, x, r = relaxed_packing(n, dim, 0.5, seed=21 + dim, iters=0, box_rows=SHEARED[dim])
+    box = np.asarray(rows, float).T if where in ("sheared_cell", "one_cell") else None
+    extent = None
+    if where in ("free_domain", "far_outside"):
+        x = x - np.min(x, 0)
+        extent = np.max(x, 0) + 1e-3
+    if where == "far_outside":
+        x[::5] += np.array([13.7, -29.1, 4.2][:dim])
+        extent = extent / 2
+    nb, _, fns = lists(x, r, box, "binned", extent=extent)
+    assert fns.host                                    # on the CPU with numba: the host search
+    xla = copy.copy(fns)
+    xla.host = False
+    periodic = box is not None
+    pos = jnp.asarray(np.linalg.solve(box, x.T).T % 1.0 if periodic else x)
+    allocated = {name: f.allocate(pos, jnp.asarray(box) if periodic else None) for name, f in
+                 (("host", fns), ("xla", xla))}
+    for field in ("idx", "slots"):
+        np.testing.assert_array_equal(np.asarray(getattr(allocated["host"], field)),
+                                      np.asarray(getattr(allocated["xla"], field)), err_msg=field)
+    update = {name: jax.jit(lambda p, nb, b, f=f: f.update(p, nb, box=b)) for name, f in
+              (("host", fns), ("xla", xla))}
+    boxes = [None] if not periodic else [jnp.asarray(box), jnp.asarray(0.8 * box)]
+    for b in boxes:
+        out = {name: u(pos, nb, b) for name, u in update.items()}
+        h, a = out["host"], out["xla"]
+        np.testing.assert_array_equal(np.asarray(h.idx), np.asarray(a.idx))
+        np.testing.assert_array_equal(np.asarray(h.slots), np.asarray(a.slots))
+        assert int(h.grid.error.code) == int(a.grid.error.code) and bool(h.overflow) == bool(a.overflow)
+        if b is None or b is boxes[0]:
+            assert int(h.error.code) == 0 and not bool(h.overflow)
+        elif nb.grid.cells != (1,) * dim:
+            assert int(h.error.code) & int(partition.PartitionErrorCode.CELL_SIZE_TOO_SMALL)
+    # a run capacity below the longest run: both flag the overflow
+    import dataclasses
+    tight = dataclasses.replace(nb, grid=dataclasses.replace(nb.grid, max_occupancy=1))
+    codes = [int(u(pos, tight, boxes[0]).error.code) for u in update.values()]
+    assert codes[0] == codes[1] and codes[0] & int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)

@@ -24,6 +24,10 @@ do, and visits the candidates in bounded chunks:
    fullest one: on the benchmark lattice a particle reads 5 runs of 24 entries instead of
    14 cells of 12.
 
+On the CPU the same search runs as one compiled loop on the host
+(:mod:`jaxdem.space.binned_host`), which stops at each run's end instead of reading the
+padding, and gives this program's list entry for entry.
+
 The list it gives has the layout of :class:`jaxdem.space.neighbors.PairList` (pairs i < j
 in the first slots, padding ``n`` after them), ordered by cell: partners that are close in
 space are close in the list, whatever the order the particles were given in.

@@ -43,7 +43,7 @@ from jax import lax
 from jaxdem.jaxmd import dataclasses, partition
 
 from jaxdem.physics.vector import safe_norm
-from jaxdem.space import binned
+from jaxdem.space import binned, binned_host
 from jaxdem.space.binned import sort_by_owner
 from jaxdem.space.cell import small_inverse
 
@@ -270,10 +270,14 @@ class BinnedPairListFns:
 
     Its ``grid`` is a :class:`jaxdem.space.binned.BinnedGrid`: the cells per axis, the run
     capacity (``max_occupancy``: the most particles three neighbouring cells of a row may hold)
-    and the cell size, fixed at allocation."""
+    and the cell size, fixed at allocation.
+
+    ``host``: search on the host CPU (:mod:`jaxdem.space.binned_host`: the same pairs and slot
+    map as the XLA program, without its padding) rather than with the XLA program; None: on the
+    host when jax runs on the CPU and Numba is installed."""
 
     def __init__(self, displacement, radius, skin: float, r_list: float, capacity_multiplier: float,
-                 periodic: bool, extent=None):
+                 periodic: bool, extent=None, host: bool | None = None):
         self.displacement = displacement
         self.radius = radius
         self.skin = skin
@@ -281,6 +285,29 @@ class BinnedPairListFns:
         self.capacity_multiplier = capacity_multiplier
         self.periodic = periodic
         self.extent = None if extent is None else np.asarray(extent, float).reshape(-1)
+        if host is None:
+            host = jax.default_backend() == "cpu" and binned_host.available()
+        if host and not binned_host.available():
+            raise ValueError("the host neighbor build needs numba (pip install numba)")
+        self.host = bool(host)
+
+    def _host_search(self, position, box, radius, cells, cell_size, run_capacity, capacity, width):
+        """:func:`jaxdem.space.binned_host.search` from inside a traced program (``pure_callback``;
+        under ``vmap`` one call per member). Returns ``(idx, slots, count, longest run, too_many)``."""
+        n = position.shape[0]
+        scale = 1.0 / np.asarray(cell_size, float)
+        stencil = binned.row_stencil(cells)
+
+        def on_host(pos, box_, rad):
+            idx, slots, count, most, _, too_many = binned_host.search(
+                pos, box_, rad, self.skin, cells, scale, self.periodic, stencil, run_capacity, capacity, width)
+            return idx, slots, count, most, too_many
+
+        shapes = (jax.ShapeDtypeStruct((2, capacity), jnp.int32), jax.ShapeDtypeStruct((n, width), jnp.int32),
+                  jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), jnp.int32),
+                  jax.ShapeDtypeStruct((), jnp.bool_))
+        stop = lax.stop_gradient
+        return jax.pure_callback(on_host, shapes, stop(position), stop(box), stop(radius), vmap_method="sequential")
 
     def _cells(self, position, box):
         n, d = position.shape
@@ -315,12 +342,19 @@ class BinnedPairListFns:
         run_capacity = max(1, math.ceil(int(most) * self.capacity_multiplier)) + int(extra_capacity)
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
-        _, count, _, _, row_max = self._build(position, count_at, radius, cells, cell_size, run_capacity, 1,
-                                              count_only=True)
-        capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
-        # each chunk's block holds its particles' rows at the longest row: no spill, and a small block
-        idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, run_capacity, capacity,
-                                      row_capacity=max(1, int(row_max)))
+        if self.host:   # the counting and filling passes on the host (the same list)
+            args = (np.asarray(position), np.asarray(count_at), np.asarray(radius), self.skin, cells,
+                    1.0 / np.asarray(cell_size, float), self.periodic, binned.row_stencil(cells), run_capacity)
+            count = binned_host.search(*args, 0, 0)[2]
+            capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
+            idx = jnp.asarray(binned_host.search(*args, capacity, 1)[0])
+        else:
+            _, count, _, _, row_max = self._build(position, count_at, radius, cells, cell_size, run_capacity, 1,
+                                                  count_only=True)
+            capacity = max(int(int(count) * self.capacity_multiplier), int(min_capacity), int(count) + 1)
+            # each chunk's block holds its particles' rows at the longest row: no spill, and a small block
+            idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, run_capacity, capacity,
+                                          row_capacity=max(1, int(row_max)))
         degree = int(np.bincount(np.asarray(idx).reshape(-1), minlength=n + 1)[:n].max()) if n else 0
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
         slots, _ = _slot_map_jit(idx, n, width)
@@ -337,8 +371,15 @@ class BinnedPairListFns:
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
         capacity = pairs.idx.shape[1]
         width = pairs.slots.shape[1]
-        idx, count, most, spill, _ = self._build(position, box_now, radius, grid.cells, tuple(grid.cell_size),
-                                                 grid.max_occupancy, capacity, row_capacity=width, jit=False)
+        if self.host:   # the same list as the XLA program's; a particle's pairs never spill a block here
+            idx, slots, count, most, too_many = self._host_search(position, box_now, radius, grid.cells,
+                                                                  tuple(grid.cell_size), grid.max_occupancy,
+                                                                  capacity, width)
+            spill = jnp.asarray(False)
+        else:
+            idx, count, most, spill, _ = self._build(position, box_now, radius, grid.cells, tuple(grid.cell_size),
+                                                     grid.max_occupancy, capacity, row_capacity=width, jit=False)
+            slots, too_many = slot_map(idx, n, width)
         pec = partition.PartitionErrorCode
         error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(pec.CELL_LIST_OVERFLOW,
                                                                         most > grid.max_occupancy)
@@ -346,7 +387,6 @@ class BinnedPairListFns:
             across = binned.perpendicular_widths(box_now) * jnp.asarray(np.asarray(grid.cell_size), box_now.dtype)
             split = jnp.asarray(np.asarray(grid.cells) >= 3)
             error = error.update(pec.CELL_SIZE_TOO_SMALL, jnp.any(split & (across < self.r_list)))
-        slots, too_many = slot_map(idx, n, width)
         grid = std_dataclasses.replace(grid, error=error)
         # a chunk's block spills only if some particle has more than `width` pairs: too_many then too
         return PairList(idx, slots, grid, (count >= capacity) | too_many | spill)
