@@ -456,20 +456,27 @@ def perf_throughput() -> str:
 
 
 def perf_builds() -> str:
-    """The two neighbor builds side by side (bench_throughput.py --builds jax_md binned)."""
+    """The two neighbor builds side by side (bench_throughput.py --builds jax_md binned), and the
+    binned build on the dense random packing (--scene random) when its result file is there."""
     d = load_json("throughput_builds.json")
+    parts = [("throughput_builds.json", d)]
+    if (RESULTS / "throughput_random_1e6.json").exists():
+        parts.append(("throughput_random_1e6.json", load_json("throughput_random_1e6.json")))
     rows = []
-    for r in sorted(d["rows"], key=lambda r: (r["dim"], r["n"], r["precision"], r["neighbor_build"])):
-        rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"], f"{r['build_s']:.1f}",
-                     f"{r['ms_per_step']:.3g}", f"{r['particle_steps_per_s'] / 1e6:.2f}",
-                     f"{ms(r['rebuild_ms'])} ({r['rebuild_ms'] / r['ms_per_step']:.0f})", f"{r['peak_rss_mb']:,.0f}",
-                     f"{r['peak_rss_mb'] * 1024 / r['n']:,.1f}"])
-    m = d["meta"]
-    git = m.get("git", {})
-    return (table(["dim", "N", "precision", "build", "scene set-up (s)", "ms/step", "M particle-steps/s",
+    for _, part in parts:
+        for r in sorted(part["rows"], key=lambda r: (r["dim"], r["n"], r["precision"], r["neighbor_build"])):
+            rows.append([r.get("scene", "lattice"), f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"],
+                         f"{r['build_s']:.1f}", f"{r['ms_per_step']:.3g}", f"{r['particle_steps_per_s'] / 1e6:.2f}",
+                         f"{ms(r['rebuild_ms'])} ({r['rebuild_ms'] / r['ms_per_step']:.1f})",
+                         f"{r['peak_rss_mb']:,.0f}", f"{r['peak_rss_mb'] * 1024 / r['n']:,.1f}"])
+    sources = []
+    for name, part in parts:
+        git = part["meta"].get("git", {})
+        sources.append(f"{_throughput_source(name, part)}; {part['meta'].get('cpu_model', '')}; "
+                       f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')})")
+    return (table(["scene", "dim", "N", "precision", "build", "scene set-up (s)", "ms/step", "M particle-steps/s",
                    "one rebuild, ms (steps)", "peak RSS (MiB)", "KiB per particle"], rows)
-            + f"\n\nSource: {_throughput_source('throughput_builds.json', d)}; {m.get('cpu_model', '')}; "
-            f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}).")
+            + "\n\nSources: " + "; ".join(sources) + ".")
 
 
 def perf_1e7() -> str:
@@ -483,7 +490,7 @@ def perf_1e7() -> str:
             rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"], f"{r['build_s']:.0f}",
                          f"{r['compile_s']:.1f}", f"{r['ms_per_step'] / 1e3:.2f}",
                          f"{r['particle_steps_per_s'] / 1e6:.2f}",
-                         f"{r['rebuild_ms'] / 1e3:.1f} ({r['rebuild_ms'] / r['ms_per_step']:.0f})",
+                         f"{r['rebuild_ms'] / 1e3:.1f} ({r['rebuild_ms'] / r['ms_per_step']:.1f})",
                          f"{r['peak_rss_mb'] / 1024:.1f}", f"{r['peak_rss_mb'] * 1024 / r['n']:,.2f}"])
         git = d["meta"].get("git", {})
         sources.append(f"{_throughput_source(name, d)}; {d['meta'].get('cpu_model', '')}; commit "
