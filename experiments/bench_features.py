@@ -96,6 +96,7 @@ def build(dim: int, n: int, precision: str):
     box_rows, position, radius = sample_arrays(cfg)
     kw = scene_kwargs(cfg)
     kw["materials"] = {k: replace(m, restitution=0.5) for k, m in kw["materials"].items()}
+    kw["dashpot"] = True   # a restitution below 1 needs the dashpot compiled in; the cases switch it
     side = np.diag(np.asarray(box_rows))
     walls = []
     for axis in range(dim):
