@@ -124,7 +124,8 @@ def build(dim: int, n: int, precision: str):
                        thickness=cfg["sample"].get("thickness"), **kw, **extra)
     if dim == 2:   # the capillary scene runs the jax.numpy pass; the baseline is the fused one where it exists
         from jaxdem.engine.scene import use_fused_pairs
-        scene = replace(scene, features=replace(scene.features, fused_pairs=use_fused_pairs(kw["pair_kernel"])))
+        scene = replace(scene, features=replace(scene.features, fused_pairs=use_fused_pairs(kw["pair_kernel"]),
+                                                capillary=""))
     dt = scene.dtype
     ones = jnp.ones(dim, dt)
     control = Control(ones, 1.0e5 * ones, jnp.zeros(dim, dt), jnp.asarray(20.0, dt), jnp.asarray(1.0, dt),
