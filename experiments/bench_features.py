@@ -284,6 +284,7 @@ def main() -> None:
         jax.config.update("jax_enable_x64", True)
     load0 = os.getloadavg()
     t0 = time.perf_counter()
+    revision = git_state()   # at the start: the code that runs
     rows = []
     for dim in a.dims:
         rows += bench_dim(dim, a.n, a.precision, a.steps, a.repeats)
@@ -291,7 +292,7 @@ def main() -> None:
     from jaxdem.app.run import versions
     meta = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
             "machine": platform.processor() or platform.machine(), "platform": platform.platform(),
-            "cpus": os.cpu_count(), "versions": versions(), "git": git_state(),
+            "cpus": os.cpu_count(), "versions": versions(), "git": revision,
             "load_average_start": list(load0), "load_average_end": list(os.getloadavg()),
             "wall_time_s": time.perf_counter() - t0,
             "steps_per_call": a.steps, "repeats": a.repeats, "statistic": "median over repeats of wall time (compile excluded); min and median process CPU time too",
