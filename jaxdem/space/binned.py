@@ -179,7 +179,7 @@ def sort_into_runs(position, cells: tuple[int, ...], scale, pad: int = 0) -> Run
     ext = jnp.full((size + pad,), n, jnp.int32).at[own].set(order)
     if ghosts:
         after = jnp.where(cl == 0, own + row_len[r], size + pad)
-        before = jnp.where(cl == g_last - 1, sec[r] + q - start[jnp.maximum(scid, 0)], size + pad)
+        before = jnp.where(cl == g_last - 1, sec[r] + q - start[scid], size + pad)
         ext = ext.at[after].set(order, mode="drop").at[before].set(order, mode="drop")
     return Runs(ext, own, c[order], order, sec, base, start)
 

@@ -91,15 +91,13 @@ if HAVE_NUMBA:
         most = 0
         row_max = 0
         s_rows = stencil.shape[0]
-        lead = np.empty(max(d - 1, 1), np.int64)
         for q in range(n):
             i = order[q]
             kept_here = 0
             for s in range(s_rows):
                 row = 0
                 for k in range(d - 1):
-                    lead[k] = (coord[i, k] + stencil[s, k]) % cells[k]
-                    row = row * cells[k] + lead[k]
+                    row = row * cells[k] + (coord[i, k] + stencil[s, k]) % cells[k]
                 cl = coord[i, d - 1]
                 if ghosts:
                     begin = sec[row] if cl == 0 else base[row] + start[row * g_last + cl - 1]
