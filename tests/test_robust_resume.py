@@ -8,15 +8,18 @@ object, so that compilations are reused.
 from __future__ import annotations
 
 import signal
+import tomllib
 
 import numpy as np
 import pytest
+import tomli_w
 
 from jaxdem.app.budget import energy_budget
 from jaxdem.app.scenes import build_scene
 from jaxdem.engine import runner as R
-from jaxdem.io.checkpoint import (CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint)
-from jaxdem.io.config import validate_config
+from jaxdem.io.checkpoint import (CheckpointError, check_resume_config, load_checkpoint, read_checkpoint,
+                                  save_checkpoint)
+from jaxdem.io.config import dump_toml, validate_config
 from test_robust_common import approach_scene, pair_scene
 
 STEPS, EVERY, TRAJ = 3000, 7, 21
@@ -213,3 +216,19 @@ def test_sample_seed_reproducible():
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
     assert not np.array_equal(a[1], c[1])
+
+
+def test_a_key_added_to_the_schema_after_a_checkpoint_is_compared_at_its_default():
+    """A checkpoint's stored config that lacks a key added to the schema later resumes when the
+    run leaves that key at its default, and is refused, naming the key, when it does not."""
+    cfg = validate_config(pair_scene())
+    stored = tomllib.loads(dump_toml(cfg))
+    assert stored["neighbors"].pop("order") == "auto"   # the key as a checkpoint written before it existed
+    old = tomli_w.dumps(stored)
+    check_resume_config(old, cfg, "old.ckpt.h5")        # default: accepted
+    other = validate_config({**pair_scene(), "neighbors": {"order": "input"}})
+    with pytest.raises(CheckpointError, match=r"differs in neighbors\.order\)"):
+        check_resume_config(old, other, "old.ckpt.h5")
+    # a key the stored config has is compared as it is, default or not
+    with pytest.raises(CheckpointError, match=r"differs in neighbors\.order\)"):
+        check_resume_config(dump_toml(other), cfg, "new.ckpt.h5")

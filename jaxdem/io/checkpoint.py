@@ -48,7 +48,7 @@ import tomllib
 
 from jaxdem.engine.snapshot import RunSnapshot
 from jaxdem.io import output
-from jaxdem.io.config import dump_toml
+from jaxdem.io.config import ConfigError, dump_toml, validate_config
 from jaxdem.space.neighbors import allocate
 
 FORMAT = "jaxdem-checkpoint"
@@ -80,9 +80,18 @@ def check_resume_config(stored_text: str, cfg: dict, path) -> None:
     """Refuse a checkpoint written for another config (only :data:`RESUME_MAY_CHANGE` may differ)."""
     if not stored_text:
         return
-    a, b = _flat(tomllib.loads(stored_text)), _flat(tomllib.loads(dump_toml(cfg)))
+    stored = tomllib.loads(stored_text)
+    a, b = _flat(stored), _flat(tomllib.loads(dump_toml(cfg)))
     missing = object()
     diff = sorted(k for k in set(a) | set(b) if a.get(k, missing) != b.get(k, missing) and k not in RESUME_MAY_CHANGE)
+    if any(k not in a for k in diff):
+        # a key the stored config lacks was added to the schema after the checkpoint was written:
+        # that run ran with what the key's default means now, so the default is what it is compared with
+        try:
+            filled = _flat(tomllib.loads(dump_toml(validate_config(stored))))
+        except ConfigError:
+            filled = {}
+        diff = [k for k in diff if k in a or filled.get(k, missing) != b.get(k, missing)]
     if diff:
         raise CheckpointError(f"cannot resume from {path}: it was written for a different config "
                               f"(differs in {', '.join(diff)}); only {', '.join(RESUME_MAY_CHANGE)} may change")
