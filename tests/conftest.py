@@ -2,7 +2,17 @@ import os
 import shutil
 import tempfile
 
-import jax
+# The suite compiles with XLA's classic CPU emitters. Its programs are many, small and run few steps,
+# and these compile in about two thirds of the time: the whole suite, caches warm, ran in 404 s
+# against 606 s with the default emitters. The library never sets this flag: for long runs the
+# default emitters step faster (a 10,000-disc 2D step about 1.5x), and the benchmarks and experiments
+# run with them. Set XLA_FLAGS with this flag yourself to test on the other emitters. Read when
+# JAX starts its CPU backend, so before anything here computes.
+_EMITTERS = "--xla_cpu_use_fusion_emitters"
+if _EMITTERS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_EMITTERS}=false".strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

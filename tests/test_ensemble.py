@@ -211,7 +211,7 @@ def test_sharded_over_two_host_devices_equals_one_device():
     device count is fixed when JAX starts), against all on this process's one device: the same
     per-member program, bitwise; the members stop at their own goals."""
     import jax
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
     code = SHARDED.format(tests=os.path.dirname(__file__))
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)

@@ -303,7 +303,15 @@ def anisotropy_magnitude(a):
     else:
         raise ValueError(f"anisotropy_magnitude: dimension must be 2 or 3, got {d}")
     dev = deviatoric_part(a)
-    return safe_sqrt(factor * jnp.sum(dev * dev, axis=(-2, -1)))
+    # the d x d terms added one by one, in a fixed order: a batched program (an ensemble) then gives
+    # the single run's value bit for bit, whichever reduction the XLA backend would emit for a sum
+    square = dev * dev
+    total = square[..., 0, 0]
+    for i in range(d):
+        for j in range(d):
+            if i or j:
+                total = total + square[..., i, j]
+    return safe_sqrt(factor * total)
 
 
 def _fabric_factor(d: int) -> float:

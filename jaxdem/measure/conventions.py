@@ -123,7 +123,9 @@ def deviatoric_part(tensor):
     """
     tensor = jnp.asarray(tensor)
     d = tensor.shape[-1]
-    trace = jnp.trace(tensor, axis1=-2, axis2=-1)
+    trace = tensor[..., 0, 0]
+    for k in range(1, d):            # added in a fixed order (see contacts.anisotropy_magnitude)
+        trace = trace + tensor[..., k, k]
     return tensor - (trace / d)[..., None, None] * jnp.eye(d, dtype=tensor.dtype)
 
 
