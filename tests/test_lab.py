@@ -22,8 +22,10 @@ def _cfg(dim, n=60, stages=()):
 
 
 #: The 2D tests share the sample (n, seed, solid fraction) and so its compiled programs, found in the
-#: session's compilation cache (tests/conftest.py) when they run one after the other on one worker.
-LAB_2D = pytest.mark.xdist_group("lab_2d")
+#: session's compilation cache (tests/conftest.py) when they run one after the other on one worker;
+#: they share the fused pass's compiled feature sets with tests/test_ensemble.py's runs, whose
+#: worker they join.
+LAB_2D = pytest.mark.xdist_group("ensemble_runs")
 #: The 3D test shares its sample and compiled step with tests/test_true_triaxial.py's small paths.
 LAB_3D = pytest.mark.xdist_group("lab_3d")
 
