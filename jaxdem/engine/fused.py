@@ -70,10 +70,9 @@ from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
     import numba
-    from llvmlite import ir
     from numba import carray, literally, njit, prange, types
     from numba.core import cgutils
-    from numba.extending import intrinsic
+    from numba.extending import intrinsic, overload
 
     HAVE_NUMBA = True
     # Numba's TBB layer hangs when XLA's threads call a parallel loop (a new caller thread
@@ -193,16 +192,30 @@ def available() -> bool:
 if HAVE_NUMBA:
 
     @intrinsic
-    def _stack(typingctx, count):
-        """A scratch block of ``count`` (a constant) floats on the stack. The compiler knows
-        that no argument array can overlap it, which is what lets it vectorise a loop that
-        gathers from the particle arrays and stores into the block."""
+    def _stack(typingctx, count, like):
+        """A scratch block of ``count`` (a constant) floats on the stack, of the floating type of
+        the array ``like``. The compiler knows that no argument array can overlap it, which is
+        what lets it vectorise a loop that gathers from the particle arrays and stores into the
+        block."""
         if not isinstance(count, types.IntegerLiteral):
             return None
+        real = like.dtype
 
         def codegen(context, builder, signature, args):
-            return cgutils.alloca_once(builder, ir.DoubleType(), size=count.literal_value)
-        return types.CPointer(types.float64)(count), codegen
+            return cgutils.alloca_once(builder, context.get_value_type(real), size=count.literal_value)
+        return types.CPointer(real)(count, like), codegen
+
+    def _real(value, like):
+        """``value`` in the floating type of the array ``like`` (compiled: see the overload)."""
+        raise NotImplementedError("compiled only")
+
+    @overload(_real, inline="always")
+    def _real_overload(value, like):
+        """Every constant of the loops is cast to the scene's floating type, so that float32
+        scenes compute in float32 (a float64 literal would promote each operation it meets);
+        for float64 the cast is the identity."""
+        kind = like.dtype
+        return lambda value, like: kind(value)
 
     @intrinsic
     def _wide_vectors(typingctx):
@@ -239,15 +252,18 @@ if HAVE_NUMBA:
         want_virial = (flags & FLAG_VIRIAL) != 0
         moments = tangential and rotation
         _wide_vectors()
+        # the constants in the scene's floating type (math.sqrt would return float64: np.sqrt)
+        zero, one, half, two = _real(0.0, pos), _real(1.0, pos), _real(0.5, pos), _real(2.0, pos)
+        four_thirds, three_halves = _real(4.0 / 3.0, pos), _real(1.5, pos)
         n = pos.shape[0]
         d = 3 if three else 2
         mcol = d                      # columns of packed: f, then n × F_t, then δ/2
         hcol = d + (3 if three else 1)
         n_species = int(math.sqrt(e_star.shape[0]) + 0.5)
-        out = carray(_stack(_SCRATCH), (_SCRATCH,))
+        out = carray(_stack(_SCRATCH, pos), (_SCRATCH,))
         b00, b01, b10, b11 = box[0, 0], box[0, 1], box[1, 0], box[1, 1]
         l00, l01, l10, l11 = lgrad[0, 0], lgrad[0, 1], lgrad[1, 0], lgrad[1, 1]
-        b02 = b12 = b20 = b21 = b22 = l02 = l12 = l20 = l21 = l22 = 0.0
+        b02 = b12 = b20 = b21 = b22 = l02 = l12 = l20 = l21 = l22 = zero
         if three:
             b02, b12, b20, b21, b22 = box[0, 2], box[1, 2], box[2, 0], box[2, 1], box[2, 2]
             l02, l12, l20, l21, l22 = lgrad[0, 2], lgrad[1, 2], lgrad[2, 0], lgrad[2, 1], lgrad[2, 2]
@@ -260,7 +276,7 @@ if HAVE_NUMBA:
                 j = idx[1, slot] if valid else 0
                 dx = pos[j, 0] - pos[i, 0]
                 dy = pos[j, 1] - pos[i, 1]
-                dz = pos[j, 2] - pos[i, 2] if three else 0.0
+                dz = pos[j, 2] - pos[i, 2] if three else zero
                 if periodic:   # minimum image in fractional coordinates, then B s
                     dx -= np.rint(dx)
                     dy -= np.rint(dy)
@@ -271,42 +287,42 @@ if HAVE_NUMBA:
                 else:
                     bx, by, bz = dx, dy, dz
                 dist2 = bx * bx + by * by + bz * bz
-                dist = math.sqrt(dist2 if dist2 > 0 else 1.0) if dist2 > 0 else 0.0
-                inv = 1.0 / dist if dist > 0 else 1.0
+                dist = np.sqrt(dist2 if dist2 > 0 else one) if dist2 > 0 else zero
+                inv = one / dist if dist > 0 else one
                 nx, ny, nz = bx * inv, by * inv, bz * inv
                 ri, rj = radius[i], radius[j]
                 overlap = ri + rj - dist
                 on = valid and overlap > 0
-                depth = overlap if on else 0.0
+                depth = overlap if on else zero
                 q = 0 if one_species else species[i] * n_species + species[j]
                 r_star = ri * rj / (ri + rj)
                 vx = vel[i, 0] - vel[j, 0]
                 vy = vel[i, 1] - vel[j, 1]
-                vz = vel[i, 2] - vel[j, 2] if three else 0.0
+                vz = vel[i, 2] - vel[j, 2] if three else zero
                 if deforming:   # homogeneous part of the velocity: L (x_i − x_j)
                     vx -= l00 * bx + l01 * by + l02 * bz
                     vy -= l10 * bx + l11 * by + l12 * bz
                     vz -= l20 * bx + l21 * by + l22 * bz
                 rate = vx * nx + vy * ny + vz * nz
-                root = math.sqrt(depth)
+                root = np.sqrt(depth)
                 if hertz:
-                    k = 4.0 / 3.0 * e_star[q] * math.sqrt(r_star)
+                    k = four_thirds * e_star[q] * np.sqrt(r_star)
                     fn = k * (depth * root)
-                    kt_el = 1.5 * k * root
+                    kt_el = three_halves * k * root
                 else:
-                    k = lin_k if lin_k > 0 else 2.0 * e_star[q] * r_star
+                    k = lin_k if lin_k > 0 else two * e_star[q] * r_star
                     fn = k * depth
                     kt_el = k
                 if damped:
                     mi, mj = mass[i], mass[j]
-                    shape = math.sqrt(root) if hertz else 1.0
-                    fn = max(fn + damping[q] * math.sqrt(mi * mj / (mi + mj) * k) * shape * rate, 0.0)
-                fn = fn if on else 0.0
-                tx, ty, tz = 0.0, 0.0, 0.0
+                    shape = np.sqrt(root) if hertz else one
+                    fn = max(fn + damping[q] * np.sqrt(mi * mj / (mi + mj) * k) * shape * rate, zero)
+                fn = fn if on else zero
+                tx, ty, tz = zero, zero, zero
                 if tangential:
                     cx, cy, cz = vx, vy, vz
                     if rotation:   # ω × (lever n) at both ends, levers R − δ/2
-                        li, lj = ri - 0.5 * depth, rj - 0.5 * depth
+                        li, lj = ri - half * depth, rj - half * depth
                         if three:
                             sx = li * omega[i, 0] + lj * omega[j, 0]
                             sy = li * omega[i, 1] + lj * omega[j, 1]
@@ -320,33 +336,33 @@ if HAVE_NUMBA:
                             cy += w * nx
                     vn = cx * nx + cy * ny + cz * nz
                     hx, hy = history[slot, 0], history[slot, 1]
-                    hz = history[slot, 2] if three else 0.0
+                    hz = history[slot, 2] if three else zero
                     hn = hx * nx + hy * ny + hz * nz
                     px, py, pz = hx - hn * nx, hy - hn * ny, hz - hn * nz
                     old2 = hx * hx + hy * hy + hz * hz
                     new2 = px * px + py * py + pz * pz
                     # rotate onto the contact plane keeping |F_t| (the quotient guarded for new2 = 0)
-                    keep = math.sqrt(old2 / (new2 if new2 > 0 else 1.0)) if new2 > 0 else 0.0
+                    keep = np.sqrt(old2 / (new2 if new2 > 0 else one)) if new2 > 0 else zero
                     ktdt = kratio[q] * kt_el * dt
                     tx = px * keep - ktdt * (cx - vn * nx)
                     ty = py * keep - ktdt * (cy - vn * ny)
                     tz = pz * keep - ktdt * (cz - vn * nz)
                     size2 = tx * tx + ty * ty + tz * tz
                     limit = friction[q] * fn
-                    scale = limit / math.sqrt(size2 if size2 > 0 else 1.0) if size2 > 0 else 1.0
-                    scale = scale if size2 >= limit * limit else 1.0   # the Coulomb slider
-                    tx = tx * scale if on else 0.0
-                    ty = ty * scale if on else 0.0
-                    tz = tz * scale if on else 0.0
+                    scale = limit / np.sqrt(size2 if size2 > 0 else one) if size2 > 0 else one
+                    scale = scale if size2 >= limit * limit else one   # the Coulomb slider
+                    tx = tx * scale if on else zero
+                    ty = ty * scale if on else zero
+                    tz = tz * scale if on else zero
                 if contacts or want_virial:
-                    out[_BX * BLOCK + b] = bx if valid else 0.0
-                    out[_BY * BLOCK + b] = by if valid else 0.0
-                    out[_BZ * BLOCK + b] = bz if valid else 0.0
+                    out[_BX * BLOCK + b] = bx if valid else zero
+                    out[_BY * BLOCK + b] = by if valid else zero
+                    out[_BZ * BLOCK + b] = bz if valid else zero
                 if contacts:
-                    out[_NX * BLOCK + b] = nx if valid else 0.0
-                    out[_NY * BLOCK + b] = ny if valid else 0.0
-                    out[_NZ * BLOCK + b] = nz if valid else 0.0
-                    out[_OVERLAP * BLOCK + b] = overlap if valid else 0.0
+                    out[_NX * BLOCK + b] = nx if valid else zero
+                    out[_NY * BLOCK + b] = ny if valid else zero
+                    out[_NZ * BLOCK + b] = nz if valid else zero
+                    out[_OVERLAP * BLOCK + b] = overlap if valid else zero
                     out[_FN * BLOCK + b] = fn
                 out[_TX * BLOCK + b] = tx
                 out[_TY * BLOCK + b] = ty
@@ -360,8 +376,8 @@ if HAVE_NUMBA:
                     out[_MX * BLOCK + b] = ny * tz - nz * ty
                     out[_MY * BLOCK + b] = nz * tx - nx * tz
                     out[_MZ * BLOCK + b] = nx * ty - ny * tx
-                    out[_HALF * BLOCK + b] = 0.5 * depth
-            w00 = w01 = w02 = w10 = w11 = w12 = w20 = w21 = w22 = 0.0
+                    out[_HALF * BLOCK + b] = half * depth
+            w00 = w01 = w02 = w10 = w11 = w12 = w20 = w21 = w22 = zero
             for b in range(m):
                 s = first - lo + b
                 fx, fy, fz = out[_FX * BLOCK + b], out[_FY * BLOCK + b], out[_FZ * BLOCK + b]
@@ -424,10 +440,11 @@ if HAVE_NUMBA:
         mcol, hcol = d, d + a
         width = slots.shape[1]
         last = n_slots - 1            # always padding (see jaxdem.space.neighbors.slot_map)
+        zero, one = _real(0.0, packed), _real(1.0, packed)     # sums in the scene's floating type
         for p in range(lo, hi):
             q = p - lo
-            fx, fy, fz = 0.0, 0.0, 0.0
-            mx, my, mz = 0.0, 0.0, 0.0
+            fx, fy, fz = zero, zero, zero
+            mx, my, mz = zero, zero, zero
             rp = radius[p]
             for c in range(width):
                 code = slots[p, c]
@@ -435,7 +452,7 @@ if HAVE_NUMBA:
                     break
                 on_j = code < 0
                 s = ~code if on_j else code
-                sign = -1.0 if on_j else 1.0          # the force on j is the opposite
+                sign = -one if on_j else one          # the force on j is the opposite
                 fx += sign * packed[s, 0]
                 fy += sign * packed[s, 1]
                 if d == 3:
