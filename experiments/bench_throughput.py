@@ -13,6 +13,8 @@ experiments/results/throughput.json and throughput.png.
         --precisions float64 --builds jax_md binned --out experiments/results/throughput_builds
     .venv/bin/python experiments/bench_throughput.py --scene random --dims 3 --sizes 1000000 \
         --precisions float64 --builds binned --out experiments/results/throughput_random_1e6
+    .venv/bin/python experiments/bench_throughput.py --dims 2 3 --sizes 10000 100000 --rounds 3 \
+        --out experiments/results/throughput_precision      # float32 against float64, interleaved
     .venv/bin/python experiments/bench_throughput.py --from-json experiments/results/throughput_fused.json \
         experiments/results/throughput_fused_1e6.json --out experiments/results/throughput_fused_all
 """
@@ -107,6 +109,10 @@ def main() -> None:
                     help="lattice: the cubic lattice of configs/bench/periodic_{2,3}d.toml; random: the 8,000-sphere "
                          "dense random packing of experiments/results/peers_random_packing.npz tiled to about N "
                          "(3D only)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="run every case this many times, one round of all cases after another (interleaved: "
+                         "the machine's drift spreads over all cases); the figure and the summary give medians, "
+                         "and the float64/float32 time ratio of each (dim, N) per round")
     ap.add_argument("--case", nargs=6, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.case:
@@ -130,26 +136,26 @@ def main() -> None:
              f"{'ms/step':>9} {'Mpart-steps/s':>13} {'Mcontact-steps/s':>16} {'rebuilds':>8} {'rebuild ms':>10} " \
              f"{'rebuild/step':>12} {'peak MB':>8}"
     print(header)
-    for dim in a.dims:
-        for n in a.sizes:
-            for prec in a.precisions:
-                for build in a.builds:
-                    steps = int(max(50, min(5000, a.particle_steps / n)))
-                    env = dict(os.environ)
-                    p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps), build,
-                                        a.scene],
-                                       capture_output=True, text=True, env=env)
-                    if p.returncode != 0:
-                        print(f"{dim:>3} {n:>8} {prec:>9} {build:>6}  failed: {p.stderr.strip().splitlines()[-1:]}")
-                        continue
-                    r = json.loads(p.stdout.strip().splitlines()[-1])
-                    rows.append(r)
-                    print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['neighbor_build']:>6} {r['steps']:>6} "
-                          f"{r['build_s']:>7.1f} {r['compile_s']:>9.1f} "
-                          f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
-                          f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['rebuild_ms']:>10.2f} "
-                          f"{r['rebuild_ms'] / r['ms_per_step']:>12.1f} {r['peak_rss_mb']:>8.0f}",
-                          flush=True)
+    cases = [(dim, n, prec, build) for dim in a.dims for n in a.sizes for prec in a.precisions for build in a.builds]
+    for rnd in range(a.rounds):
+        for dim, n, prec, build in cases:
+            steps = int(max(50, min(5000, a.particle_steps / n)))
+            env = dict(os.environ)
+            p = subprocess.run([sys.executable, __file__, "--case", str(dim), str(n), prec, str(steps), build,
+                                a.scene],
+                               capture_output=True, text=True, env=env)
+            if p.returncode != 0:
+                print(f"{dim:>3} {n:>8} {prec:>9} {build:>6}  failed: {p.stderr.strip().splitlines()[-1:]}")
+                continue
+            r = json.loads(p.stdout.strip().splitlines()[-1])
+            r["round"] = rnd
+            rows.append(r)
+            print(f"{r['dim']:>3} {r['n']:>8} {r['precision']:>9} {r['neighbor_build']:>6} {r['steps']:>6} "
+                  f"{r['build_s']:>7.1f} {r['compile_s']:>9.1f} "
+                  f"{r['ms_per_step']:>9.3f} {r['particle_steps_per_s'] / 1e6:>13.2f} "
+                  f"{r['contact_steps_per_s'] / 1e6:>16.2f} {r['rebuilds']:>8} {r['rebuild_ms']:>10.2f} "
+                  f"{r['rebuild_ms'] / r['ms_per_step']:>12.1f} {r['peak_rss_mb']:>8.0f}",
+                  flush=True)
     import datetime
     meta = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "load_average": os.getloadavg(),
             "machine": platform.processor() or platform.machine(), "cpu_model": _cpu_model(), "cpus": os.cpu_count(),
@@ -158,11 +164,45 @@ def main() -> None:
             "scene": ("periodic cubic lattice, overlap 0.1 % d" if a.scene == "lattice" else
                       "dense random packing (peers_random_packing.npz) tiled k^3") +
                      ", Hertz-Mindlin, mu = 0.5, dt = 0.25 Rayleigh"}
+    meta["rounds"] = a.rounds
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
-    _plot(rows, meta, out.with_suffix(".png"))
+    ratios = precision_ratios(rows)
+    for (dim, n), per_round in sorted(ratios.items()):
+        print(f"{dim}D N={n}: float64/float32 time per step {_median(per_round):.2f} (rounds: "
+              f"{', '.join(f'{x:.2f}' for x in per_round)})")
+    out.with_suffix(".json").write_text(json.dumps(
+        {"meta": meta, "rows": rows, "precision_ratios": [{"dim": d, "n": n, "per_round": v, "median": _median(v)}
+                                                          for (d, n), v in sorted(ratios.items())]}, indent=1))
+    _plot(median_rows(rows), meta, out.with_suffix(".png"))
     print(f"wrote {out.with_suffix('.json')} and {out.with_suffix('.png')}")
+
+
+def _median(values):
+    v = sorted(values)
+    return 0.5 * (v[(len(v) - 1) // 2] + v[len(v) // 2])
+
+
+def _key(r):
+    return r["dim"], r["n"], r["precision"], r.get("neighbor_build", "jax_md"), r.get("scene", "lattice")
+
+
+def median_rows(rows):
+    """One row per case: the round of median time per step (rows without rounds pass through)."""
+    groups = {}
+    for r in rows:
+        groups.setdefault(_key(r), []).append(r)
+    return [sorted(g, key=lambda r: r["ms_per_step"])[(len(g) - 1) // 2] for g in groups.values()]
+
+
+def precision_ratios(rows):
+    """(dim, N) -> the float64/float32 ratio of the time per step in each round that ran both."""
+    at = {(r["dim"], r["n"], r["precision"], r.get("round", 0)): r["ms_per_step"] for r in rows}
+    out = {}
+    for (dim, n, prec, rnd), t in at.items():
+        if prec == "float64" and (dim, n, "float32", rnd) in at:
+            out.setdefault((dim, n), []).append(t / at[(dim, n, "float32", rnd)])
+    return out
 
 
 def _cpu_model() -> str:
