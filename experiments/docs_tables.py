@@ -479,6 +479,25 @@ def perf_builds() -> str:
             + "\n\nSources: " + "; ".join(sources) + ".")
 
 
+def perf_precision() -> str:
+    """float32 against float64 (bench_throughput.py --rounds 3): median time per step of each
+    precision and the float64/float32 ratio of each round, run round after round."""
+    d = load_json("throughput_precision.json")
+    med = {}
+    for r in d["rows"]:
+        med.setdefault((r["dim"], r["n"], r["precision"]), []).append(r["ms_per_step"])
+    rows = []
+    for q in d["precision_ratios"]:
+        t64, t32 = (sorted(med[(q["dim"], q["n"], p)]) for p in ("float64", "float32"))
+        rows.append([f"{q['dim']}D", f"{q['n']:,}", f"{t64[(len(t64) - 1) // 2]:.3g}", f"{t32[(len(t32) - 1) // 2]:.3g}",
+                     f"{q['median']:.2f}", span(q["per_round"], 2)])
+    git = d["meta"].get("git", {})
+    return (table(["dim", "N", "float64 ms/step", "float32 ms/step", "float64/float32", "per round"], rows)
+            + f"\n\nSource: {_throughput_source('throughput_precision.json', d)}; {d['meta'].get('cpu_model', '')}; "
+              f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}); {d['meta']['rounds']} rounds, "
+              "medians.")
+
+
 def perf_1e7() -> str:
     """Ten million spheres (bench_throughput.py --sizes 10000000, binned build), float32 and float64."""
     rows, sources = [], []
@@ -985,6 +1004,7 @@ BLOCKS = {
     "perf_throughput_xla": ("docs/performance.md", perf_throughput_xla),
     "perf_builds": ("docs/performance.md", perf_builds),
     "perf_1e7": ("docs/performance.md", perf_1e7),
+    "perf_precision": ("docs/performance.md", perf_precision),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
     "perf_numbering": ("docs/performance.md", perf_numbering),
