@@ -329,3 +329,43 @@ def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
     monkeypatch.setattr(fused, "INPUTS", tuple(wrong))
     with pytest.raises(ValueError, match="operand radius has shape"):
         fused.fused_pair_sums(sc.features, sc.params, st)
+
+
+def _one_pair_operands(real):
+    """Loop 1's arguments for one 3D pair (frictional, spinning, damped Hertz) and a padded block."""
+    n, cap = 2, fused.BLOCK
+    idx = np.full((2, cap), n, np.int32)
+    idx[:, 0] = (0, 1)
+    arr = lambda *v: np.array(v, real)
+    history = np.zeros((cap, 3), real)
+    history[0] = (0.01, -0.02, 0.005)
+    return (idx, arr([0.0, 0.0, 0.0], [0.95, 0.1, 0.05]), arr([0.1, 0.0, 0.02], [-0.1, 0.03, 0.0]),
+            arr([0.0, 0.0, 1.0], [0.5, 0.0, 0.0]), np.eye(3, dtype=real), np.zeros((3, 3), real), arr(0.5, 0.5),
+            arr(1.0, 1.2), np.zeros(2, np.int32), arr(1e3), arr(0.3), arr(0.5), arr(0.8), real(0.0), real(1e-3),
+            history, np.zeros((cap, 3), real), np.zeros((cap, 8), real), np.zeros((1, 9), real),
+            np.zeros((cap, 3), real), np.zeros((cap, 3), real), np.zeros(cap, real), np.zeros(cap, real))
+
+
+@pytest.mark.skipif(not fused.available(), reason="numba not installed")
+def test_a_float32_scene_computes_loop_one_in_float32():
+    """Loop 1 compiled for float32 arrays types its arithmetic float32 (no float64 constant promotes
+    it), and its outputs are the float64 loop's to float32 round-off."""
+    flags = (fused.FLAG_HERTZ | fused.FLAG_DAMPED | fused.FLAG_TANGENTIAL | fused.FLAG_ROTATION | fused.FLAG_3D
+             | fused.FLAG_ONE_SPECIES | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL)
+    from numba import njit
+    options = {k: v for k, v in fused.slot_pass.targetoptions.items() if k != "nopython"}
+    loop = njit(**{**options, "cache": False})(fused.slot_pass.py_func)   # compiled (and typed) here
+    outs = {}
+    for real in (np.float32, np.float64):
+        ops = _one_pair_operands(real)
+        loop(flags, 0, fused.BLOCK, *ops)
+        outs[real] = ops
+    sig = next(s for s in loop.signatures if s[4].dtype == fused.types.float32)
+    typemap = loop.overloads[sig].type_annotation.typemap
+    names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit")
+    kinds = {name: {str(t) for v, t in typemap.items() if v.split(".")[0] == name} for name in names}
+    assert all(kinds[name] == {"float32"} for name in names), kinds
+    f32, f64 = outs[np.float32], outs[np.float64]
+    for k in (16, 17, 19, 20, 21):                          # ft_out, packed, branch, normal, fn_out
+        assert np.any(f64[k][0] != 0)
+        np.testing.assert_allclose(f32[k][0], f64[k][0], rtol=2e-6, atol=1e-6 * np.max(np.abs(f64[k][0])))
