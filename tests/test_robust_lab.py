@@ -113,6 +113,18 @@ def test_reference_run_and_its_energy_guard(lab):
     assert set(ref["fabric"]) >= {"rose_after_compaction_density", "rose_end_of_loading_density"}
 
 
+def test_each_stage_shows_its_goal_as_it_runs(lab, tmp_path, capsys):
+    """The bar of each stage words its goal (not the stage's step cap), and says how far it is."""
+    cfg, ref, starts = lab
+    shown = load_config(CONFIG, [o for o in SMALL if o != "run.progress=false"] + ["run.progress=true"])
+    assert api.run(shown, out=tmp_path / "shown.h5")["complete"] is True
+    err = capsys.readouterr().err
+    for text in ("stage 0 compaction: e ", "stage 1 compaction: p ", " kPa, UFI ", "stage 2 equilibrate: UFI ",
+                 "stage 3 shear: ε2 ", " / 10.0 %, φ ", "stage 4 unload: q "):
+        assert text in err, (text, err[-2000:])
+    assert "/2000" not in err and "step/s" not in err
+
+
 @pytest.mark.parametrize("at, how, stage", [(600, "sigint", 0), (1200, "ctrl-c", 0), (3000, "sigterm", 3)],
                          ids=["in-first-stage", "chunk-ending-a-stage", "in-shear"])
 def test_interrupt_then_resume_is_bitwise(lab, tmp_path, monkeypatch, capsys, at, how, stage):
