@@ -929,13 +929,11 @@ def test_rolling_and_rotation_blocked_keys():
     bad["contact"].update(rotation=False, rotation_blocked=True)
     e = err(bad)
     assert e.key == "contact.rotation_blocked" and "contact.rotation = true" in str(e)
-    # the fused pass has no rolling law: 'fused' is an error naming the key, 'auto' and 'xla' pass
-    bad = copy.deepcopy(raw)
-    bad["run"]["pair_kernel"] = "fused"
-    e = err(bad)
-    assert e.key == "run.pair_kernel" and "rolling" in str(e)
-    bad["run"]["pair_kernel"] = "xla"
-    validate_config(bad)
+    # both pair passes have the rolling law
+    for kernel in ("fused", "xla"):
+        ok = copy.deepcopy(raw)
+        ok["run"]["pair_kernel"] = kernel
+        validate_config(ok)
     bad = copy.deepcopy(raw)
     bad["materials"]["glass"]["rolling_friction"] = -0.1
     assert err(bad).key == "materials.glass.rolling_friction"
@@ -944,12 +942,20 @@ def test_rolling_and_rotation_blocked_keys():
     assert str(err(bad)) == "config error: contact.rolling = 1: must be true or false"
 
 
-def test_fused_pass_refuses_rolling():
+def test_fused_pass_refuses_liquid_bridges():
+    import jax
+
+    from jaxdem.engine import Material, fused, make_scene
     from jaxdem.engine.scene import use_fused_pairs
 
-    assert use_fused_pairs("auto", rolling=True) is False and use_fused_pairs("xla", rolling=True) is False
-    with pytest.raises(ValueError, match="run.pair_kernel = 'fused' does not implement rolling"):
-        use_fused_pairs("fused", rolling=True)
+    assert use_fused_pairs("auto", capillary=True) is False and use_fused_pairs("xla", capillary=True) is False
+    with pytest.raises(ValueError, match="run.pair_kernel = 'fused' does not implement capillary"):
+        use_fused_pairs("fused", capillary=True)
+    if fused.available():   # rolling resistance is in the fused pass
+        scene = make_scene(dim=2, position=[[0.0, 0.0], [1.9e-3, 0.0]], radius=[1e-3, 1e-3], species=[0, 0],
+                           materials={"g": Material(1e9, 0.2, 2500.0, friction=0.5, rolling_friction=0.1)},
+                           species_names=["g"], rolling=True)
+        assert scene.features.rolling and scene.features.fused_pairs is (jax.default_backend() == "cpu")
 
 
 # --------------------------------------------------------------------------- reference page and `jaxdem config`

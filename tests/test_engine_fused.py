@@ -44,10 +44,11 @@ FULL_CASES = ("3d_hertz", "2d_hertz_damped", "2d_walls_free_space")
 
 
 def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=True, deforming=False,
-           two_species=False, precision="float64", walls=False, pair_kernel="xla", n=None, seed=3, tangential=True):
+           two_species=False, precision="float64", walls=False, pair_kernel="xla", n=None, seed=3, tangential=True,
+           rolling=False):
     n = n or (120 if dim == 2 else 150)
     rows, x, r = relaxed_packing(n, dim, 0.9 if dim == 2 else 0.66, seed=seed + dim, iters=0)
-    mats = {"a": Material(**GLASS, friction=friction, restitution=restitution)}
+    mats = {"a": Material(**GLASS, friction=friction, restitution=restitution, rolling_friction=0.1)}
     names = ["a"]
     species = np.zeros(n, np.int32)
     if two_species:
@@ -63,8 +64,7 @@ def _scene(dim, model="hertz_mindlin", restitution=1.0, friction=0.4, rotation=T
         rows = None
     sc = make_scene(dim=dim, position=x, radius=r, species=species, materials=mats, species_names=names,
                     box_rows=rows, model=model, rotation=rotation, tangential=tangential, deforming=deforming,
-                    precision=precision,
-                    pair_kernel=pair_kernel, **kw)
+                    precision=precision, pair_kernel=pair_kernel, rolling=rolling, **kw)
     rng = np.random.default_rng(seed)
     st = sc.state
     a = st.angular_velocity.shape
@@ -230,7 +230,8 @@ def _poisoned(sc, st, off):
     """``(params, state)`` with ``value`` in what only the feature ``off`` reads, for NaN and 0.
     Rotation: the angular velocities; tangential springs: the pairs' histories (padded slots
     hold zeros, the list's invariant), the friction and the stiffness ratios; the dashpot: its
-    damping coefficients; a deforming cell: the velocity gradient."""
+    damping coefficients; a deforming cell: the velocity gradient; rolling resistance: the
+    rolling friction and the pairs' rolling moments."""
     pairs = (st.neighbors.idx[0] < sc.n)[:, None]
 
     def fill(value):
@@ -245,13 +246,16 @@ def _poisoned(sc, st, off):
             pt = pt.set(damping=full(pt.damping))
         elif off == "deforming":
             s = s.set(strain_rate=full(s.strain_rate))
+        elif off == "rolling":
+            s = s.set(pair_rolling=jnp.where(pairs, full(s.pair_rolling), 0.0))
+            pt = pt.set(rolling_friction=full(pt.rolling_friction))
         return sc.params.set(pairs=pt), s
 
     return fill(jnp.nan), fill(0.0)
 
 
 @pytest.mark.parametrize("off,dim", [("rotation", 3), ("rotation", 2), ("tangential", 3), ("normal_damping", 3),
-                                     ("deforming", 3)])
+                                     ("deforming", 3), ("rolling", 3), ("rolling", 2)])
 def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     """With a feature switched off, NaN in the inputs only that feature reads changes nothing.
 
@@ -260,7 +264,7 @@ def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     behaviour: the forces stay finite, equal bit for bit to those with zeros in the same
     inputs, and equal to the jax.numpy pass with the feature off (which never sees NaN: its
     code for the feature is not compiled in). The same NaN with the feature on does show."""
-    sc, st = _scene(dim=dim, restitution=0.6, deforming=True)
+    sc, st = _scene(dim=dim, restitution=0.6, deforming=True, rolling=off == "rolling")
     (params, state), (clean_params, clean) = _poisoned(sc, st, off)
     assert any(np.isnan(np.asarray(x)).any() for x in jax.tree_util.tree_leaves((params, state)))
     off_features = sc.with_features(**{off: False})
@@ -278,7 +282,8 @@ def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
         assert rel <= 2e-14, name   # measured at most 3.9e-15 (pair_history, rotation off in 2D)
     on = sc.with_features(fused_pairs=True).features   # the same poison with the feature on does show
     hit = jax.jit(functools.partial(evaluate, on, sc.space))(params, state)
-    assert not np.all(np.isfinite(np.asarray(hit.force))), "the poisoned input is not read at all"
+    shows = hit.torque if off == "rolling" else hit.force     # a rolling moment turns, it does not push
+    assert not np.all(np.isfinite(np.asarray(shows))), "the poisoned input is not read at all"
 
 
 def test_a_cached_handler_is_named_by_everything_it_was_compiled_from(monkeypatch):
@@ -332,18 +337,21 @@ def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
 
 
 def _one_pair_operands(real):
-    """Loop 1's arguments for one 3D pair (frictional, spinning, damped Hertz) and a padded block."""
+    """Loop 1's arguments for one 3D pair (frictional, spinning, rolling, damped Hertz) and a padded block."""
     n, cap = 2, fused.BLOCK
     idx = np.full((2, cap), n, np.int32)
     idx[:, 0] = (0, 1)
     arr = lambda *v: np.array(v, real)
     history = np.zeros((cap, 3), real)
     history[0] = (0.01, -0.02, 0.005)
+    rolling = np.zeros((cap, 3), real)
+    rolling[0] = (1e-6, 2e-6, -1e-6)
     return (idx, arr([0.0, 0.0, 0.0], [0.95, 0.1, 0.05]), arr([0.1, 0.0, 0.02], [-0.1, 0.03, 0.0]),
             arr([0.0, 0.0, 1.0], [0.5, 0.0, 0.0]), np.eye(3, dtype=real), np.zeros((3, 3), real), arr(0.5, 0.5),
-            arr(1.0, 1.2), np.zeros(2, np.int32), arr(1e3), arr(0.3), arr(0.5), arr(0.8), real(0.0), real(1e-3),
-            history, np.zeros((cap, 3), real), np.zeros((cap, 8), real), np.zeros((1, 9), real),
-            np.zeros((cap, 3), real), np.zeros((cap, 3), real), np.zeros(cap, real), np.zeros(cap, real))
+            arr(1.0, 1.2), np.zeros(2, np.int32), arr(1e3), arr(0.3), arr(0.5), arr(0.8), arr(0.1), real(0.0),
+            real(1e-3), history, rolling, np.zeros((cap, 3), real), np.zeros((cap, 3), real),
+            np.zeros((cap, 8), real), np.zeros((1, 9), real), np.zeros((cap, 3), real), np.zeros((cap, 3), real),
+            np.zeros(cap, real), np.zeros(cap, real))
 
 
 @pytest.mark.skipif(not fused.available(), reason="numba not installed")
@@ -351,7 +359,7 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     """Loop 1 compiled for float32 arrays types its arithmetic float32 (no float64 constant promotes
     it), and its outputs are the float64 loop's to float32 round-off."""
     flags = (fused.FLAG_HERTZ | fused.FLAG_DAMPED | fused.FLAG_TANGENTIAL | fused.FLAG_ROTATION | fused.FLAG_3D
-             | fused.FLAG_ONE_SPECIES | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL)
+             | fused.FLAG_ONE_SPECIES | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL | fused.FLAG_ROLLING)
     from numba import njit
     options = {k: v for k, v in fused.slot_pass.targetoptions.items() if k != "nopython"}
     loop = njit(**{**options, "cache": False})(fused.slot_pass.py_func)   # compiled (and typed) here
@@ -362,10 +370,11 @@ def test_a_float32_scene_computes_loop_one_in_float32():
         outs[real] = ops
     sig = next(s for s in loop.signatures if s[4].dtype == fused.types.float32)
     typemap = loop.overloads[sig].type_annotation.typemap
-    names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit")
+    names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit",
+             "krdt", "turn", "ux", "cap", "cut")
     kinds = {name: {str(t) for v, t in typemap.items() if v.split(".")[0] == name} for name in names}
     assert all(kinds[name] == {"float32"} for name in names), kinds
     f32, f64 = outs[np.float32], outs[np.float64]
-    for k in (16, 17, 19, 20, 21):                          # ft_out, packed, branch, normal, fn_out
+    for k in (18, 19, 20, 22, 23, 24):                      # ft_out, mr_out, packed, branch, normal, fn_out
         assert np.any(f64[k][0] != 0)
         np.testing.assert_allclose(f32[k][0], f64[k][0], rtol=2e-6, atol=1e-6 * np.max(np.abs(f64[k][0])))

@@ -2,19 +2,21 @@
 
 The sphere–sphere law exists twice (:mod:`jaxdem.engine.fused` and
 :func:`jaxdem.engine.forces.pair_contacts`); every feature switch selects other code in
-both. The full product of the switches below is 2^11 feature sets, each a compiled loop,
+both. The full product of the switches below is 2^12 feature sets, each a compiled loop,
 so the cases are a pairwise covering array: every value of every switch meets every value
 of every other switch in at least one case (built greedily here, and checked). Rotation
 without tangential springs is not a case (``make_scene`` never builds it: there is no
-moment to turn a sphere), so the pairs that need it are not required.
+moment to turn a sphere), nor rolling resistance without rotation, so the pairs that need
+them are not required.
 
 Each case is a small random scene: 40 spheres of random radii and species placed one
 by one in contact with an earlier one, overlaps random in 0.1–1 % of the smaller radius
 (in a sheared periodic cell, contacts cross its faces), with random velocities, spins,
-a random tangential history on every pair and, in a deforming cell, a random velocity
-gradient; at these speeds some dashpots pull a contact's force to zero, and some
-contacts slide while others stick. Compared: net forces and moments, the new tangential
-history, the contact virial and the per-slot contact set when the case asks for them.
+a random tangential history on every pair (and a rolling moment of 0 to 1.6 times its cap)
+and, in a deforming cell, a random velocity gradient; at these speeds some dashpots pull a
+contact's force to zero, and some contacts slide (or roll) while others stick. Compared: net
+forces and moments, the new tangential history and rolling moments, the contact virial and
+the per-slot contact set when the case asks for them.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ SWITCHES = {
     "dashpot": (False, True),
     "tangential": (False, True),
     "rotation": (False, True),
+    "rolling": (False, True),
     "deforming": (False, True),
     "periodic": (False, True),
     "species": (1, 3),
@@ -47,7 +50,10 @@ SWITCHES = {
 
 
 def allowed(case: dict) -> bool:
-    """Whether a (partial) case can be built: rotation needs the tangential springs."""
+    """Whether a (partial) case can be built: rotation needs the tangential springs, rolling
+    resistance needs rotation."""
+    if case.get("rolling") is True and (case.get("rotation") is False or case.get("tangential") is False):
+        return False
     return not (case.get("rotation") is True and case.get("tangential") is False)
 
 
@@ -89,15 +95,18 @@ def pairwise_cases(switches=SWITCHES):
 
 CASES = pairwise_cases()
 #: Worst relative difference |fused − reference|_max / |reference|_max over the cases and the
-#: compared quantities, measured: 6.3e-14 in float64 (the new tangential forces of the 3D case
-#: with every feature on), 3.1e-5 in float32 (net forces; the jax.numpy pass takes the overlaps,
-#: 1e-6 to 1e-5 m, as differences of float32 centre distances of ~2.5e-3 m, the fused loops
-#: compute in float64 from the float32 inputs). Tolerances a few times above.
+#: compared quantities, measured: 1.1e-13 in float64 (the new rolling moments of the 3D case
+#: with every feature on), 2.6e-5 in float32 (net forces; the jax.numpy pass takes the overlaps,
+#: 1e-6 to 1e-5 m, as differences of float32 centre distances of ~2.5e-3 m, as do the fused
+#: loops, each in its own order of operations). Tolerances a few times above.
 TOLERANCE = {"float64": 3e-13, "float32": 1e-4}
 N_SPHERES = 40   # one size for every case: the neighbor list's eager build compiles once per shape
-MATERIALS = [Material(young_modulus=4.8e10, poisson_ratio=0.2, density=2800.0, friction=0.4, restitution=0.6),
-             Material(young_modulus=7.0e10, poisson_ratio=0.3, density=2500.0, friction=0.25, restitution=0.8),
-             Material(young_modulus=2.0e10, poisson_ratio=0.25, density=1900.0, friction=0.6, restitution=0.5)]
+MATERIALS = [Material(young_modulus=4.8e10, poisson_ratio=0.2, density=2800.0, friction=0.4, restitution=0.6,
+                      rolling_friction=0.1),
+             Material(young_modulus=7.0e10, poisson_ratio=0.3, density=2500.0, friction=0.25, restitution=0.8,
+                      rolling_friction=0.05),
+             Material(young_modulus=2.0e10, poisson_ratio=0.25, density=1900.0, friction=0.6, restitution=0.5,
+                      rolling_friction=0.2)]
 
 
 def _case_id(case):
@@ -165,20 +174,23 @@ def _random_scene(case, seed):
     x, r = _cluster(n, dim, rng, rows)
     species = rng.integers(case["species"], size=n)
     species[:case["species"]] = np.arange(case["species"])        # every species present
-    mats = {f"m{k}": m if case["dashpot"] else Material(m.young_modulus, m.poisson_ratio, m.density, m.friction)
+    mats = {f"m{k}": m if case["dashpot"] else Material(m.young_modulus, m.poisson_ratio, m.density, m.friction,
+                                                         rolling_friction=m.rolling_friction)
             for k, m in enumerate(MATERIALS[:case["species"]])}
     sc = make_scene(dim=dim, position=x, radius=r, species=species, materials=mats, species_names=list(mats),
                     box_rows=rows, model=case["law"], rotation=case["rotation"], tangential=case["tangential"],
                     dashpot=case["dashpot"], deforming=case["deforming"], precision=case["precision"],
-                    pair_kernel="xla")
+                    pair_kernel="xla", rolling=case["rolling"])
     f = sc.features
-    assert (f.law.value, f.normal_damping, f.tangential, f.rotation, f.deforming, f.periodic, f.dim) == (
-        case["law"], case["dashpot"], case["tangential"], case["rotation"], case["deforming"], case["periodic"], dim)
+    assert (f.law.value, f.normal_damping, f.tangential, f.rotation, f.rolling, f.deforming, f.periodic, f.dim) == (
+        case["law"], case["dashpot"], case["tangential"], case["rotation"], case["rolling"], case["deforming"],
+        case["periodic"], dim)
     assert not f.fused_pairs and (sc.params.pairs.effective_young.size == 1) == (case["species"] == 1)
     st = sc.state
     valid = np.asarray(st.neighbors.idx[0]) < n
     reference = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=True, virial=True))
-    fn_scale = float(jnp.max(reference(sc.params, st).pairs.normal_force))
+    fn0 = np.asarray(reference(sc.params, st).pairs.normal_force, np.float64)
+    fn_scale = float(fn0.max())
     history = 0.3 * fn_scale * rng.standard_normal(st.pair_history.shape)
     history[~valid] = 0.0   # padded slots hold zeros, as every rebuild leaves them
     # speeds log-uniform over 1 mm/s – 100 m/s, spins alike (ω R): slow contacts stick, fast ones
@@ -190,6 +202,14 @@ def _random_scene(case, seed):
     w = w * (speed(n) / r / np.linalg.norm(w.reshape(n, -1), axis=1)).reshape((n,) + (1,) * (w.ndim - 1))
     st = st.set(velocity=jnp.asarray(v, sc.dtype), angular_velocity=jnp.asarray(w, sc.dtype),
                 pair_history=jnp.asarray(history, sc.dtype))
+    if case["rolling"]:   # rolling moments of 0-1.6 times their caps μ_r R* F_n at rest: some roll, some stick
+        i, j = (np.minimum(np.asarray(st.neighbors.idx[k]), n - 1) for k in (0, 1))
+        mu_r = np.asarray(sc.params.pairs.rolling_friction, np.float64)[species[i], species[j]]
+        cap = mu_r * r[i] * r[j] / (r[i] + r[j]) * fn0
+        u = rng.normal(size=st.pair_rolling.shape)
+        rolling = (rng.uniform(0.0, 1.6, len(cap)) * cap / np.linalg.norm(u, axis=1))[:, None] * u
+        rolling[~valid] = 0.0
+        st = st.set(pair_rolling=jnp.asarray(rolling, sc.dtype))
     if case["deforming"]:   # |L x| ~ 1 m/s over a contact's branch
         st = st.set(strain_rate=jnp.asarray(rng.normal(0.0, 500.0, (dim, dim)), sc.dtype))
     return sc, st, reference
@@ -207,6 +227,8 @@ def compare(sc, st, reference, contact_set=True, virial=True):
     got = jax.jit(functools.partial(evaluate, fused_features, sc.space, contact_set=contact_set,
                                     virial=virial))(sc.params, st)
     rel = {name: _relative(getattr(ref, name), getattr(got, name)) for name in ("force", "pair_history")}
+    if sc.features.rolling:
+        rel["pair_rolling"] = _relative(ref.pair_rolling, got.pair_rolling)
     if sc.features.rotation:
         rel["torque"] = _relative(ref.torque, got.torque)
     else:
@@ -244,12 +266,22 @@ def test_fused_pass_matches_the_jax_numpy_pass(k):
         assert 0 < clipped < active.sum()
     if case["tangential"]:   # sliding and sticking contacts
         assert 0 < sliding < active.sum()
+    rolling_caps = 0
+    if case["rolling"]:   # rolling moments at their caps μ_r R* F_n, and below them
+        i, j = np.minimum(np.asarray(p.i), sc.n - 1), np.minimum(np.asarray(p.j), sc.n - 1)
+        species, radius = np.asarray(sc.params.species), np.asarray(sc.params.radius, np.float64)
+        mu_r = np.asarray(sc.params.pairs.rolling_friction)[species[i], species[j]]
+        cap = (mu_r * radius[i] * radius[j] / (radius[i] + radius[j]) * fn)[active]
+        size = np.linalg.norm(np.asarray(ref.pair_rolling, np.float64).reshape(len(fn), -1), axis=1)[active]
+        rolling_caps = int(np.sum(size >= 0.999 * cap))
+        assert 0 < rolling_caps < active.sum()
     if case["periodic"]:   # contacts across the cell's faces
         s = np.asarray(st.position)
         i, j = np.asarray(p.i)[active], np.asarray(p.j)[active]
         assert np.any(np.abs(s[j] - s[i]) > 0.5)
     worst = max(rel.values())
-    print(f"case {k} {_case_id(case)}: {active.sum()} contacts ({clipped} at F_n = 0, {sliding} sliding), "
+    print(f"case {k} {_case_id(case)}: {active.sum()} contacts ({clipped} at F_n = 0, {sliding} sliding, "
+          f"{rolling_caps} rolling moments at the cap), "
           f"worst {worst:.1e}: "
           + " ".join(f"{name} {v:.1e}" for name, v in rel.items()))
     assert worst <= TOLERANCE[case["precision"]], rel
@@ -259,8 +291,8 @@ def test_zero_friction_with_tangential_springs_gives_the_frictionless_forces():
     """The switch, not the value, compiles a feature out: μ = 0 with tangential springs and
     rotation compiled in is a frictional law at μ = 0, whose forces are those of the scene
     without them, in both passes (bit for bit: the tangential force is the trial force times 0)."""
-    case = dict(law="hertz_mindlin", dashpot=True, tangential=True, rotation=True, deforming=True, periodic=True,
-                species=3, dim=3, precision="float64")
+    case = dict(law="hertz_mindlin", dashpot=True, tangential=True, rotation=True, rolling=False, deforming=True,
+                periodic=True, species=3, dim=3, precision="float64")
     sc, st, _ = _random_scene(case, seed=7)
     pt = sc.params.pairs
     params = sc.params.set(pairs=pt.set(friction=jnp.zeros_like(pt.friction)))

@@ -39,7 +39,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from jaxdem.engine import Material, Wall, make_scene
+from jaxdem.engine import Material, Wall, fused, make_scene
 from jaxdem.engine.forces import evaluate
 from jaxdem.physics.contact import rolling_moment
 
@@ -68,7 +68,7 @@ N_PAIRS = {2: 4, 3: 12}      # lattice neighbours
 N_ON_FLOOR = {2: 2, 3: 4}
 
 
-def cluster(dim, rolling=True, blocked=False):
+def cluster(dim, rolling=True, blocked=False, pair_kernel="xla"):
     """The scene of every test: 2^dim spheres of material a (μ_r 0.2) but sphere 1, of b (μ_r 0.1), on
     a rigid floor, under gravity, built as the :func:`lattice` (its neighbor list holds the lattice
     pairs; the 3D lattice is also one whose slot sums XLA:CPU rounds differently if the rolling
@@ -82,7 +82,7 @@ def cluster(dim, rolling=True, blocked=False):
                       species_names=["a", "b"], velocity=v, walls=[Wall(tuple([0.0] * dim),
                                                                          tuple([0.0] * (dim - 1) + [1.0]))],
                       gravity=[0.0] * (dim - 1) + [-G], rolling=rolling, rotation_blocked=blocked,
-                      pair_kernel="xla", dt_factor=0.2)
+                      pair_kernel=pair_kernel, dt_factor=0.2)
 
 
 def _runner(scene, steps=STEPS, every=EVERY):
@@ -118,11 +118,19 @@ def _np(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-@pytest.fixture(scope="module", params=[2, 3], ids=["2d", "3d"])
+FUSED = pytest.mark.skipif(not fused.available(), reason="numba not installed")
+
+
+@pytest.fixture(scope="module", params=[(2, "xla"), (3, "xla"), pytest.param((2, "fused"), marks=FUSED),
+                                        pytest.param((3, "fused"), marks=FUSED)],
+                ids=["2d", "3d", "2d-fused", "3d-fused"])
 def scenes(request):
-    """Per dimension: the cluster with rolling compiled in and without, each with its compiled run."""
-    on, off = cluster(request.param), cluster(request.param, rolling=False)
-    return dict(dim=request.param, on=on, off=off, run_on=_runner(on), run_off=_runner(off))
+    """Per dimension and sphere–sphere pass (the ``jax.numpy`` one and the fused CPU loops): the
+    cluster with rolling compiled in and without, each with its compiled run."""
+    dim, kernel = request.param
+    on, off = cluster(dim, pair_kernel=kernel), cluster(dim, rolling=False, pair_kernel=kernel)
+    assert on.features.fused_pairs is off.features.fused_pairs is (kernel == "fused")
+    return dict(dim=dim, kernel=kernel, on=on, off=off, run_on=_runner(on), run_off=_runner(off))
 
 
 # ----------------------------------------------------------------------------- (a) rolling sphere, (d)
@@ -387,7 +395,7 @@ def test_rolling_history_is_checkpointed_after_a_reallocation(tmp_path, realloca
 
 def test_blocked_rotations_stay_zero_on_the_same_compiled_run(scenes):
     off, run = scenes["off"], scenes["run_off"]
-    blocked = cluster(scenes["dim"], rolling=False, blocked=True)
+    blocked = cluster(scenes["dim"], rolling=False, blocked=True, pair_kernel=scenes["kernel"])
     assert blocked.features == off.features
     assert float(off.params.rotation_blocked) == 0.0 and float(blocked.params.rotation_blocked) == 1.0
     _, free = _np(run(off.params, off.state))

@@ -15,7 +15,8 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
    x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block
    out: the new tangential force, and a packed row per slot of what loop 2 sums (the
-   force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`).
+   force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`), and
+   with rolling resistance (:data:`FLAG_ROLLING`) the new rolling moment of the slot.
    The per-slot contact set (branch, normal, normal force, overlap), which records and
    fabric measures read, is written only when asked for (:data:`FLAG_CONTACTS`); a time
    step asks for the sums, and for the contact virial Σ f ⊗ l when a servo needs the
@@ -26,12 +27,13 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    cached afterwards);
 2. per particle: the force and moment sums over its slots (the slot map of
    :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle,
-   reading one packed row per slot. (Vectorising this loop as well, over 64 particles at
-   a time, was slower: 0.47 against 0.31 ms on the bench lattice, since it gathers every
-   entry of the slot map's rows.)
+   reading one packed row per slot (and its rolling moment). (Vectorising this loop as
+   well, over 64 particles at a time, was slower: 0.47 against 0.31 ms on the bench
+   lattice, since it gathers every entry of the slot map's rows.)
 
 The new tangential forces are written over the history operand (an input-output alias),
-so the step carries one history buffer and never copies it. Padded slots are not
+and the new rolling moments over theirs, so the step carries one buffer of each and never
+copies it. Padded slots are not
 written: their history is zero (every rebuild leaves it so, and every pass keeps it).
 
 It is called from the jitted step through ``jax.ffi.ffi_call`` (a typed XLA FFI
@@ -93,12 +95,15 @@ FLAG_ONE_SPECIES = 128
 FLAG_CONTACTS = 256
 #: Sum the contact virial Σ f ⊗ l (for the servo's Love stress).
 FLAG_VIRIAL = 512
+#: Rolling resistance: the elastic–plastic rolling spring of :func:`jaxdem.physics.contact.rolling_moment`,
+#: with its own history (``roll_hist``, overwritten by ``mr_out``) and its own moment sum.
+FLAG_ROLLING = 1024
 
 #: Slots per vector block of loop 1, and the rows of its stack block (one per output column).
 BLOCK = 64
 (_BX, _BY, _BZ, _NX, _NY, _NZ, _OVERLAP, _FN, _TX, _TY, _TZ,
- _FX, _FY, _FZ, _MX, _MY, _MZ, _HALF) = range(18)
-_SCRATCH = 18 * BLOCK
+ _FX, _FY, _FZ, _MX, _MY, _MZ, _HALF, _RX, _RY, _RZ) = range(21)
+_SCRATCH = 21 * BLOCK
 
 
 #: Columns of a slot's row of the packed sums buffer by dimension (index 2 or 3), which loop 1
@@ -146,8 +151,10 @@ INPUTS = (
     Operand("damping", "real", ("species2",)),
     Operand("friction", "real", ("species2",)),
     Operand("kratio", "real", ("species2",)),
+    Operand("rolling_mu", "real", ("species2",)),     # μ_r (read with FLAG_ROLLING only)
     Operand("scalars", "real", (2,)),                 # linear stiffness, dt
     Operand("history", "real", ("capacity", "dim")),  # overwritten by ft_out (an alias)
+    Operand("roll_hist", "real", ("rolling", "angular")),  # rolling moments, overwritten by mr_out
     Operand("slots", "int32", ("n", "width")),        # the slot map
 )
 #: Results of every call.
@@ -157,6 +164,7 @@ OUTPUTS = (
     Operand("torque", "real", ("n", "angular")),
     Operand("packed", "real", ("capacity", "packed")),   # loop 1 → loop 2 (scratch)
     Operand("virial", "real", ("dim2",)),
+    Operand("mr_out", "real", ("rolling", "angular")),   # the new rolling moments (one row without rolling)
 )
 #: Results of a call with :data:`FLAG_CONTACTS` (the per-slot contact set), after
 #: :data:`OUTPUTS`; without it the kernel gets empty arrays in their place.
@@ -166,14 +174,18 @@ CONTACT_OUTPUTS = (
     Operand("fn_out", "real", ("capacity",)),
     Operand("over_out", "real", ("capacity",)),
 )
-#: Input and output that share one buffer: the new tangential forces overwrite the history.
-ALIASES = {[op.name for op in INPUTS].index("history"): [op.name for op in OUTPUTS].index("ft_out")}
+#: Inputs and outputs that share one buffer: the new tangential forces overwrite the history,
+#: the new rolling moments theirs.
+ALIASES = {[op.name for op in INPUTS].index(a): [op.name for op in OUTPUTS].index(b)
+           for a, b in (("history", "ft_out"), ("roll_hist", "mr_out"))}
 
 
-def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int) -> dict:
-    """The sizes operand shapes are written in."""
+def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int, rolling: bool = False) -> dict:
+    """The sizes operand shapes are written in (``rolling``: rows of the rolling history, the
+    capacity with rolling resistance, else 1, a placeholder the loops never read)."""
     return dict(n=n, dim=dim, angular=1 if dim == 2 else 3, capacity=capacity, width=width,
-                species2=n_species * n_species, packed=packed_width(dim), dim2=dim * dim)
+                species2=n_species * n_species, packed=packed_width(dim), dim2=dim * dim,
+                rolling=capacity if rolling else 1)
 
 
 def _shape(op: Operand, sizes: dict) -> tuple:
@@ -231,7 +243,8 @@ if HAVE_NUMBA:
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
-                  kratio, lin_k, dt, history, ft_out, packed, virial, branch, normal, fn_out, over_out):
+                  kratio, rolling_mu, lin_k, dt, history, roll_hist, ft_out, mr_out, packed, virial, branch, normal,
+                  fn_out, over_out):
         """Loop 1 over the slots ``lo ≤ s < hi`` (``lo`` a multiple of :data:`BLOCK`); the
         outputs ``ft_out``, ``packed`` and the contact set are indexed by s − lo, ``virial``
         by the global block number (a block's Σ f ⊗ l, row-major). Arrays are C-ordered;
@@ -250,11 +263,12 @@ if HAVE_NUMBA:
         one_species = (flags & FLAG_ONE_SPECIES) != 0
         contacts = (flags & FLAG_CONTACTS) != 0
         want_virial = (flags & FLAG_VIRIAL) != 0
+        rolling = (flags & FLAG_ROLLING) != 0     # implies tangential and rotation (Features checks it)
         moments = tangential and rotation
         _wide_vectors()
         # the constants in the scene's floating type (math.sqrt would return float64: np.sqrt)
         zero, one, half, two = _real(0.0, pos), _real(1.0, pos), _real(0.5, pos), _real(2.0, pos)
-        four_thirds, three_halves = _real(4.0 / 3.0, pos), _real(1.5, pos)
+        four_thirds, three_halves, nine_quarters = _real(4.0 / 3.0, pos), _real(1.5, pos), _real(2.25, pos)
         n = pos.shape[0]
         d = 3 if three else 2
         mcol = d                      # columns of packed: f, then n × F_t, then δ/2
@@ -354,6 +368,32 @@ if HAVE_NUMBA:
                     tx = tx * scale if on else zero
                     ty = ty * scale if on else zero
                     tz = tz * scale if on else zero
+                if rolling:   # M_r ← rotate(M_r) − k_r Δθ_r, capped at μ_r R* F_n; k_r = 2.25 k_n μ_r² R*²
+                    mur = rolling_mu[q]
+                    krdt = nine_quarters * kt_el * mur * mur * r_star * r_star * dt
+                    if three:   # Δθ_r without its twisting part, the old moment turned onto the contact plane
+                        wx = omega[i, 0] - omega[j, 0]
+                        wy = omega[i, 1] - omega[j, 1]
+                        wz = omega[i, 2] - omega[j, 2]
+                        wn = wx * nx + wy * ny + wz * nz
+                        wx, wy, wz = wx - wn * nx, wy - wn * ny, wz - wn * nz
+                        gx, gy, gz = roll_hist[slot, 0], roll_hist[slot, 1], roll_hist[slot, 2]
+                        gn = gx * nx + gy * ny + gz * nz
+                        qx, qy, qz = gx - gn * nx, gy - gn * ny, gz - gn * nz
+                        old2 = gx * gx + gy * gy + gz * gz
+                        new2 = qx * qx + qy * qy + qz * qz
+                        turn = np.sqrt(old2 / (new2 if new2 > 0 else one)) if new2 > 0 else zero
+                        ux, uy, uz = qx * turn - krdt * wx, qy * turn - krdt * wy, qz * turn - krdt * wz
+                    else:       # scalars about z
+                        ux, uy = zero, zero
+                        uz = roll_hist[slot, 0] - krdt * (omega[i, 0] - omega[j, 0])
+                    size2 = ux * ux + uy * uy + uz * uz
+                    cap = mur * r_star * fn
+                    cut = cap / np.sqrt(size2 if size2 > 0 else one) if size2 > 0 else one
+                    cut = cut if size2 > cap * cap else one
+                    out[_RX * BLOCK + b] = ux * cut if on else zero
+                    out[_RY * BLOCK + b] = uy * cut if on else zero
+                    out[_RZ * BLOCK + b] = uz * cut if on else zero
                 if contacts or want_virial:
                     out[_BX * BLOCK + b] = bx if valid else zero
                     out[_BY * BLOCK + b] = by if valid else zero
@@ -386,6 +426,12 @@ if HAVE_NUMBA:
                 if three:
                     packed[s, 2] = fz
                     ft_out[s, 2] = out[_TZ * BLOCK + b]
+                if rolling:
+                    if three:
+                        mr_out[s, 0], mr_out[s, 1] = out[_RX * BLOCK + b], out[_RY * BLOCK + b]
+                        mr_out[s, 2] = out[_RZ * BLOCK + b]
+                    else:
+                        mr_out[s, 0] = out[_RZ * BLOCK + b]
                 if moments:
                     if three:
                         packed[s, mcol], packed[s, mcol + 1] = out[_MX * BLOCK + b], out[_MY * BLOCK + b]
@@ -431,10 +477,12 @@ if HAVE_NUMBA:
         over_out[:] = 0.0
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def particle_pass(lo, hi, n_slots, moments, slots, radius, packed, force, torque):
+    def particle_pass(lo, hi, n_slots, moments, rolling, slots, radius, packed, mr, force, torque):
         """Loop 2 over the particles ``lo ≤ p < hi`` (outputs indexed by p − lo): the sums over
         each particle's slots, in slot-map order (the same order whatever the split), of the
-        packed rows of loop 1: one gathered row (a cache line in 3D float64) per slot."""
+        packed rows of loop 1: one gathered row (a cache line in 3D float64) per slot; with
+        ``rolling``, the rolling moments ``mr`` (+M_r on i, −M_r on j) in a sum of their own,
+        added last (as the jax.numpy pass does: μ_r = 0 then leaves the moments unchanged)."""
         d = force.shape[1]
         a = torque.shape[1]
         mcol, hcol = d, d + a
@@ -445,6 +493,7 @@ if HAVE_NUMBA:
             q = p - lo
             fx, fy, fz = zero, zero, zero
             mx, my, mz = zero, zero, zero
+            gx, gy, gz = zero, zero, zero
             rp = radius[p]
             for c in range(width):
                 code = slots[p, c]
@@ -465,6 +514,15 @@ if HAVE_NUMBA:
                         mz += lever * packed[s, mcol + 2]
                     else:
                         mz += lever * packed[s, mcol]
+                if rolling:
+                    if a == 3:
+                        gx += sign * mr[s, 0]
+                        gy += sign * mr[s, 1]
+                        gz += sign * mr[s, 2]
+                    else:
+                        gz += sign * mr[s, 0]
+            if rolling:
+                mx, my, mz = mx + gx, my + gy, mz + gz
             force[q, 0], force[q, 1] = fx, fy
             if d == 3:
                 force[q, 2] = fz
@@ -485,7 +543,8 @@ if HAVE_NUMBA:
         unpacked into are checked against the tables when this module loads."""
         literally(flags)
         (chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
-         scalars, history, slots, ft_out, force, torque, packed, virial, branch, normal, fn_out, over_out) = operands
+         rolling_mu, scalars, history, roll_hist, slots, ft_out, force, torque, packed, virial, mr_out, branch, normal,
+         fn_out, over_out) = operands
         lin_k, dt = scalars[0], scalars[1]
         pieces = chunks[0]
         want_virial = (flags & FLAG_VIRIAL) != 0
@@ -500,16 +559,18 @@ if HAVE_NUMBA:
             lo = ((k * n_blocks) // pieces) * BLOCK
             hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
             slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                      friction, kratio, lin_k, dt, history, ft_out[lo:hi], packed[lo:hi], blocks,
-                      branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+                      friction, kratio, rolling_mu, lin_k, dt, history, roll_hist, ft_out[lo:hi], mr_out[lo:hi],
+                      packed[lo:hi], blocks, branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
             if (flags & FLAG_CONTACTS) != 0:
                 lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
                 zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
         moments = (flags & FLAG_TANGENTIAL) != 0 and (flags & FLAG_ROTATION) != 0
+        rolling = (flags & FLAG_ROLLING) != 0
         for k in prange(pieces):   # loop 2 compiles once for all feature sets
             lo = (k * n) // pieces
             hi = ((k + 1) * n) // pieces
-            particle_pass(lo, hi, idx.shape[1], moments, slots, radius, packed, force[lo:hi], torque[lo:hi])
+            particle_pass(lo, hi, idx.shape[1], moments, rolling, slots, radius, packed, mr_out, force[lo:hi],
+                          torque[lo:hi])
         for c in range(d * d):
             virial[c] = 0.0
         if want_virial:
@@ -709,7 +770,8 @@ def flags_of(features) -> int:
     """The static features as the ``flags`` bits the loops branch on."""
     bits = ((features.law is NormalLaw.HERTZ, FLAG_HERTZ), (features.normal_damping, FLAG_DAMPED),
             (features.tangential, FLAG_TANGENTIAL), (features.rotation, FLAG_ROTATION),
-            (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC), (features.dim == 3, FLAG_3D))
+            (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC), (features.dim == 3, FLAG_3D),
+            (features.rolling, FLAG_ROLLING))
     return sum(bit for on, bit in bits if on)
 
 
@@ -723,7 +785,8 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
 
     Returns what :func:`jaxdem.engine.forces._reference_sums` returns for the whole list:
     ``(ContactSet or None, virial (dim, dim) or None, force (n, dim), torque, new history
-    (capacity, dim))``. Without ``contact_set`` the per-slot contact set is not written
+    (capacity, dim))``, the history being the triple ``(tangential forces, rolling moments,
+    None)`` with ``features.rolling``. Without ``contact_set`` the per-slot contact set is not written
     (what a time step runs); ``virial`` adds Σ f ⊗ l over the contacts.
     """
     n, dim = state.position.shape
@@ -735,15 +798,17 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
     flags = (flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
              | (FLAG_CONTACTS if contact_set else 0) | (FLAG_VIRIAL if virial else 0))
-    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0])
+    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling)
     flat = lambda t: jnp.asarray(t).reshape(-1)
     values = dict(
         chunks=np.array([chunks], np.int32), idx=idx, pos=state.position, vel=state.velocity,
         omega=state.angular_velocity.reshape(n, sizes["angular"]), box=state.box, lgrad=state.strain_rate,
         radius=params.radius, mass=params.mass, species=params.species, e_star=flat(pt.effective_young),
         damping=flat(pt.damping), friction=flat(pt.friction), kratio=flat(pt.stiffness_ratio),
+        rolling_mu=flat(pt.rolling_friction),
         scalars=jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)]),
-        history=state.pair_history, slots=slots)
+        history=state.pair_history, slots=slots,
+        roll_hist=state.pair_rolling if features.rolling else jnp.zeros((1, sizes["angular"]), dtype))
     if set(values) != {op.name for op in INPUTS}:
         raise RuntimeError(f"operands {sorted(values)} are not those of fused.INPUTS")
     operands = []
@@ -770,4 +835,6 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
         mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
         pairs = ContactSet(i=i, j=j, active=valid & (overlap > 0), branch=branch, normal=normal,
                            normal_force=fn, tangential_force=ft, friction=mu)
-    return pairs, (w.reshape(dim, dim) if virial else None), force, torque.reshape(state.angular_velocity.shape), ft
+    new_history = (ft, out["mr_out"], None) if features.rolling else ft   # as _reference_sums returns it
+    return (pairs, (w.reshape(dim, dim) if virial else None), force, torque.reshape(state.angular_velocity.shape),
+            new_history)

@@ -172,19 +172,14 @@ def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e
     return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
 
 
-def use_fused_pairs(pair_kernel: str, rolling: bool = False, capillary: bool = False) -> bool:
+def use_fused_pairs(pair_kernel: str, capillary: bool = False) -> bool:
     """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused.
 
-    The fused loops implement neither rolling resistance nor liquid bridges: with ``rolling`` or
-    ``capillary``, ``"auto"`` is the ``jax.numpy`` pass and ``"fused"`` an error."""
+    The fused loops do not implement liquid bridges: with ``capillary``, ``"auto"`` is the
+    ``jax.numpy`` pass and ``"fused"`` an error."""
     if pair_kernel not in ("auto", "fused", "xla"):
         raise ValueError(f"run.pair_kernel must be 'auto', 'fused' or 'xla', got {pair_kernel!r}")
     on_cpu = jax.default_backend() == "cpu"
-    if rolling:
-        if pair_kernel == "fused":
-            raise ValueError("run.pair_kernel = 'fused' does not implement rolling resistance "
-                             "(contact.rolling = true): use 'auto' or 'xla'")
-        return False
     if capillary:
         if pair_kernel == "fused":
             raise ValueError("run.pair_kernel = 'fused' does not implement capillary forces "
@@ -231,8 +226,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             its switch, never because a value is zero: friction 0 with ``tangential``
             on is a frictional law at μ = 0 (a batch or a gradient may move μ off 0).
         rolling: compile rolling resistance in (``contact.rolling``; each material's
-            ``rolling_friction`` μ_r, traced); needs rotation and tangential, and the
-            ``jax.numpy`` pair pass (see :func:`use_fused_pairs`).
+            ``rolling_friction`` μ_r, traced); needs rotation and tangential.
         rotation_blocked: start with rotations blocked (``contact.rotation_blocked``): the
             traced ``Params.rotation_blocked`` (1.0 or 0.0), so blocked and free scenes share one
             compiled step; needs ``rotation``.
@@ -326,7 +320,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         dim=dim, law=law, rotation=rotates, tangential=bool(tangential),
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
-        fused_pairs=use_fused_pairs(pair_kernel, bool(rolling), capillary is not None), rolling=bool(rolling),
+        fused_pairs=use_fused_pairs(pair_kernel, capillary is not None), rolling=bool(rolling),
         n_segments=len(segments), capillary="" if capillary is None else capillary.law,
         discharge=exit_level is not None)
 

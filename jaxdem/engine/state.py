@@ -35,8 +35,7 @@ class Features:
         fused_pairs: the sphere–sphere pass runs as the compiled CPU loops of
             :mod:`jaxdem.engine.fused` (same forces to round-off, same derivatives).
         rolling: rolling resistance (elastic–plastic rolling spring,
-            :func:`jaxdem.physics.contact.rolling_moment`); needs ``rotation``, and the
-            ``jax.numpy`` pair pass (the fused loops do not implement it). Each contact's
+            :func:`jaxdem.physics.contact.rolling_moment`); needs ``rotation``. Each contact's
             rolling moment is history of its own (``State.pair_rolling``, ``wall_rolling``).
         n_segments: number of finite walls (segments, :mod:`jaxdem.engine.segments`; 0 compiles
             them out); ``segment_capacity`` the slots of their candidate list.
@@ -67,8 +66,6 @@ class Features:
     def __post_init__(self):
         if self.rolling and not (self.rotation and self.tangential):
             raise ValueError("rolling resistance needs rotation (and the tangential spring that rotation needs)")
-        if self.rolling and self.fused_pairs:
-            raise ValueError("the fused pair pass does not implement rolling resistance: use the jax.numpy pass")
         if self.capillary and self.fused_pairs:
             raise ValueError("the fused pair pass does not implement capillary forces: use the jax.numpy pass")
         if self.capillary not in ("", "willett", "rabinovich"):

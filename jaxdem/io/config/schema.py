@@ -555,8 +555,7 @@ class Contact(Table):
                         "requested restitution). With false, every material's restitution must be 1.", True)
     rolling: BOOL = key("Compile in rolling resistance: an elastic-plastic rolling spring per contact "
                         "(Iwashita & Oda 1998; Ai et al. 2011, type C, without its dashpot) with the "
-                        "materials' rolling_friction. Needs contact.rotation and contact.tangential; runs on "
-                        "the jax.numpy pair pass (run.pair_kernel = 'auto' or 'xla').", False)
+                        "materials' rolling_friction. Needs contact.rotation and contact.tangential.", False)
     rotation_blocked: BOOL = key("Block particle rotations: angular velocities keep their initial values "
                                  "(contact moments are still computed). A traced value: blocked and free "
                                  "runs share one compiled step. Needs contact.rotation and contact.tangential.",
@@ -746,7 +745,7 @@ class Run(Table):
     pair_kernel: Annotated[str, Text(choices=("auto", "fused", "xla"))] = key(
         "Sphere-sphere pass: 'fused' (one compiled CPU loop, numba), 'xla' (jax.numpy, any device), or 'auto' "
         "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients. The fused pass does "
-        "not implement rolling resistance: with contact.rolling = true, 'auto' is 'xla' and 'fused' an error.",
+        "not implement liquid bridges: with capillary forces, 'auto' is 'xla' and 'fused' an error.",
         "auto")
     progress: BOOL = key("Show a progress bar.", True)
     checkpoint_every: Annotated[int, Int(">= 0")] = key("Steps between checkpoints (0 = off).", 0)
@@ -1412,9 +1411,6 @@ class Config(Table):
                 raise Invalid(join(join("materials", name), "rolling_friction"),
                               "must be 0 with contact.rolling = false (rolling resistance is not compiled in)",
                               m.rolling_friction)
-        if self.contact.rolling and self.run.pair_kernel == "fused":
-            raise Invalid("run.pair_kernel", "the fused pair pass does not implement rolling resistance "
-                          "(contact.rolling = true): use 'auto' or 'xla'", self.run.pair_kernel)
 
     def _material_names(self):
         mats = self.materials
