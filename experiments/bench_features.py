@@ -17,7 +17,10 @@ switched on has real numbers to work with:
   ``jax.numpy`` pair pass, so compare them with the case "baseline, jax.numpy pass";
 * deforming cell: every axis under the stress servo (target 100 kPa, gain 20, ε̇ ≤ 1 s⁻¹);
 * linear law: k_n = the Hertz tangent stiffness 2E*√(R*δ) at the lattice overlap, so the
-  time step stays stable.
+  time step stays stable;
+* rolling resistance: μ_r = 0.1, on a scene of its own (built with ``rolling=True``: its state
+  carries the rolling moments, which a scene without rolling does not have), in the fused and
+  in the ``jax.numpy`` pass.
 
 A scene without walls gets empty wall arrays, as ``make_scene`` gives it. Each case is
 the scene's own compiled step in a ``lax.fori_loop`` of ``--steps`` steps (compile
@@ -73,6 +76,10 @@ CASES = [
      {"n_segments": "all"}),
     ("+ capillarity", "liquid bridges (Willett), in the jax.numpy pair pass",
      {"capillary": "willett", "fused_pairs": False}),
+    ("+ rolling resistance", "elastic-plastic rolling spring, mu_r = 0.1 (its own history and moment sum)",
+     {"rolling": True}),
+    ("+ rolling, jax.numpy pass", "rolling resistance with the jax.numpy pair pass",
+     {"rolling": True, "fused_pairs": False}),
 ]
 
 
@@ -81,8 +88,9 @@ def git_state() -> dict:
     return source_revision()
 
 
-def build(dim: int, n: int, precision: str):
-    """(full scene with every feature's parameters set, baseline Features, config)."""
+def build(dim: int, n: int, precision: str, rolling: bool = False):
+    """(full scene with every feature's parameters set, baseline Features, config); with
+    ``rolling``, rolling resistance compiled in (μ_r = 0.1) and in the baseline Features."""
     import jax.numpy as jnp
     import numpy as np
 
@@ -95,7 +103,9 @@ def build(dim: int, n: int, precision: str):
                              [f"sample.n_particles={n}", f"precision=\"{precision}\""])
     box_rows, position, radius = sample_arrays(cfg)
     kw = scene_kwargs(cfg)
-    kw["materials"] = {k: replace(m, restitution=0.5) for k, m in kw["materials"].items()}
+    kw["materials"] = {k: replace(m, restitution=0.5, rolling_friction=0.1 if rolling else 0.0)
+                       for k, m in kw["materials"].items()}
+    kw["rolling"] = rolling
     kw["dashpot"] = True   # a restitution below 1 needs the dashpot compiled in; the cases switch it
     side = np.diag(np.asarray(box_rows))
     walls = []
@@ -180,6 +190,7 @@ def bench_dim(dim: int, n: int, precision: str, steps: int, repeats: int) -> lis
     scene, base, cfg = build(dim, n, precision)
     print(f"{dim}D: N = {scene.n}, dt = {float(scene.params.dt):.3e} s, built in {time.perf_counter() - t0:.1f} s",
           flush=True)
+    rolling_scene = None
     prepared = []
     for name, what, changes in CASES:
         row = {"dim": dim, "n": scene.n, "precision": precision, "case": name, "what": what}
@@ -187,7 +198,12 @@ def bench_dim(dim: int, n: int, precision: str, steps: int, repeats: int) -> lis
             row.update(implemented=False, note="2D only (segment walls and this benchmark's liquid bridges)")
             prepared.append((row, None, None, None))
             continue
-        sc = case_scene(scene, base, changes)
+        if changes.get("rolling"):   # a scene of its own (its state has the rolling moments)
+            if rolling_scene is None:
+                rolling_scene = build(dim, n, precision, rolling=True)[:2]
+            sc = case_scene(*rolling_scene, {k: v for k, v in changes.items() if k != "rolling"})
+        else:
+            sc = case_scene(scene, base, changes)
         step = sc.step_fn()
         loop = jax.jit(lambda p, s, step=step: lax.fori_loop(0, steps, lambda _, st: step(p, st), s))
         t = time.perf_counter()
