@@ -314,3 +314,33 @@ def test_a_checkpointed_ensemble_resumes_bitwise(runs):
         assert snap.stage == stage and len(snap.groups) == (2 if stage == 1 else 3)
         again = EnsembleProtocol(cfgs, scenes, progress=False).run_all(resume=snap)
         _assert_same_members(ref, again)
+
+
+@RUNS
+def test_an_ensemble_run_writes_one_summary_entry_per_member_and_seed_means(tmp_path):
+    """``jaxdem run`` of an ensemble config: ``members`` (one entry per member, its values and its
+    measures) and ``by_point`` (the seed means and standard errors over the seeds of each point),
+    the history tagged by member, and a rate over the stages' wall time."""
+    from jaxdem import api
+    from jaxdem.io.output import read_result
+    raw = member_cfg(1, 0.3)
+    raw["ensemble"] = {"friction": [0.1, 0.5], "seed": [1, 2]}
+    summary = api.run(validate_config(raw), out=tmp_path / "ens.h5")
+    assert summary["n_members"] == 4 and len(summary["members"]) == 4
+    keys = ("friction", "rolling_friction", "rotation_blocked", "seed", "peak_friction_angle_deg",
+            "residual_friction_angle_deg", "dilatancy_angle_deg", "critical_void_ratio")
+    assert all(all(k in m for k in keys) for m in summary["members"])
+    assert sorted((m["friction"], m["seed"]) for m in summary["members"]) == [(0.1, 1), (0.1, 2), (0.5, 1), (0.5, 2)]
+    peaks = {m["friction"]: [] for m in summary["members"]}
+    for m in summary["members"]:
+        peaks[m["friction"]].append(m["peak_friction_angle_deg"])
+    assert len(summary["by_point"]) == 2
+    for p in summary["by_point"]:
+        v = np.array(peaks[p["friction"]])
+        assert p["n"] == 2 and p["peak_friction_angle_deg"] == pytest.approx(v.mean(), rel=1e-12)
+        assert p["peak_friction_angle_deg_se"] == pytest.approx(v.std(ddof=1) / np.sqrt(2), rel=1e-9)
+    assert len({p["peak_friction_angle_deg"] for p in summary["by_point"]}) == 2   # the frictions differ
+    res = read_result(tmp_path / "ens.h5")
+    assert sorted(np.unique(res["history"]["member"])) == [0, 1, 2, 3]
+    assert summary["particle_steps_per_s"] == pytest.approx(
+        summary["n_particles"] * summary["member_steps"] / summary["stages_wall_time_s"], rel=1e-12)

@@ -167,6 +167,8 @@ def run_ensemble(cfg: dict, *, devices=None, checkpoint_path=None, resume=None):
     wall = time.perf_counter() - started
     n = scenes[0].n
     member_steps = sum(p.steps for p in ens.members)
+    # the stages' wall times add up every session of a resumed ensemble, as the members' steps do
+    stages_wall = float(sum(s.get("wall_time_s", 0.0) for s in ens.stage_stats))
     summary = {
         "experiment": cfg["experiment"], "dim": cfg["dim"], "ensemble": True, "n_members": len(members),
         "n_members_all": n_all, "process": [jax.process_index(), jax.process_count()],
@@ -174,11 +176,10 @@ def run_ensemble(cfg: dict, *, devices=None, checkpoint_path=None, resume=None):
         "members": entries, "by_point": by_point(entries, value_keys), "stages": ens.stage_stats,
         "steps": int(sum(s["batch_steps"] for s in ens.stage_stats)), "member_steps": int(member_steps),
         "critical_dt_s": min(crits), "wall_time_s": wall,
-        # particle-steps of the members' own protocols per second of the batch
-        "particle_steps_per_s": n * member_steps / wall,
+        # particle-steps of the members' own protocols per second of the batch's stages (all sessions)
+        "particle_steps_per_s": n * member_steps / (stages_wall if stages_wall > 0 else wall),
         "complete": all(e["stages_reached"] for e in entries), "interrupted": False,
-        # the stages' wall times add up every session of a resumed ensemble
-        "stages_wall_time_s": float(sum(s.get("wall_time_s", 0.0) for s in ens.stage_stats)),
+        "stages_wall_time_s": stages_wall,
     }
     if snap is not None:
         summary["resumed_in_stage"] = snap.stage
