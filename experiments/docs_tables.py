@@ -763,16 +763,42 @@ SWEEP_COLUMNS = [("peak_friction_angle_deg", "φ_peak (°)", 1), ("residual_fric
 
 
 def sweep_table(name: str, by: str = "friction") -> str:
-    """The ``by_point`` table of experiments/results/<name>.h5, with its source line."""
+    """The ``by_point`` table of experiments/results/<name>.h5, with the share of unbalanced shear
+    records and the largest peak of each point, and its source line."""
     s = summary(name)
-    return (sweep_points(s, by) + f"\n\n{s['n_members']} members of {s['n_particles']} particles in one batched "
-            f"program, {s['wall_time_s'] / 60:.0f} min wall; UFI after the first 1 % of axial strain. "
-            f"Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+    share, top = sweep_unbalanced(name, by)
+    extra = {k: [f"{100 * share[k]:.1f} %", fmt(top[k], 1)] for k in share}
+    wall = s.get("stages_wall_time_s", s["wall_time_s"])
+    return (sweep_points(s, by, extra, ["UFI > 2 % (share)", "largest φ_peak (°)"])
+            + f"\n\n{s['n_members']} members of {s['n_particles']} particles in one batched program, "
+            f"{wall / 3600:.1f} h of wall time over its stages (niced, beside other work on the 2 cores, and "
+            f"resumed from checkpoints). UFI after the first 1 % of axial strain; \"UFI > 2 %\": the share of "
+            "those shear records above the paper's 2 % bound, seed mean; \"largest φ_peak\": the largest peak "
+            f"of the point's seeds. Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
             f"{versions_line(s['versions'])}).")
 
 
-def sweep_points(s: dict, by: str = "friction") -> str:
-    """The ``by_point`` rows of an ensemble's summary ``s``: seed means ± standard errors."""
+def sweep_unbalanced(name: str, by: str = "friction") -> tuple[dict, dict]:
+    """Per point of a sweep: the seed-mean share of its shear records (after the first 1 % of axial
+    strain) whose unbalanced-force index exceeds 2 %, and the largest peak angle of its seeds."""
+    s, c = summary(name), config(name)
+    shear = next(k for k, st in enumerate(c["stages"]) if st["kind"] == "shear")
+    axis = c["stages"][shear].get("axis", c["dim"] - 1)
+    h = history(name, "member", "stage", "strain", "unbalanced_force_index")
+    shares, tops = {}, {}
+    for m in s["members"]:
+        sel = (h["member"] == m["member"]) & (h["stage"] == shear)
+        eps = np.abs(h["strain"][sel][:, axis, axis] - h["strain"][sel][0, axis, axis])
+        ufi = h["unbalanced_force_index"][sel][eps > 0.01]
+        key = (m[by], bool(m["rotation_blocked"]))
+        shares.setdefault(key, []).append(float(np.mean(ufi > 0.02)))
+        tops[key] = max(tops.get(key, -np.inf), m["peak_friction_angle_deg"])
+    return {k: float(np.mean(v)) for k, v in shares.items()}, tops
+
+
+def sweep_points(s: dict, by: str = "friction", extra: dict | None = None, extra_head=()) -> str:
+    """The ``by_point`` rows of an ensemble's summary ``s``: seed means ± standard errors (and the
+    cells of ``extra``, keyed by (value, rotation blocked), under ``extra_head``)."""
     pts = sorted(s["by_point"], key=lambda p: (bool(p["rotation_blocked"]), p[by]))
     rows = []
     for p in pts:
@@ -780,10 +806,12 @@ def sweep_points(s: dict, by: str = "friction") -> str:
         for key, _, d in SWEEP_COLUMNS:
             v, se = p.get(key), p.get(f"{key}_se")
             cells.append("–" if v is None else fmt(v, d) + ("" if se is None else " ± " + fmt(se, d)))
+        if extra is not None:
+            cells += extra[(p[by], bool(p["rotation_blocked"]))]
         cells.append(str(p["n"]))
         rows.append(cells)
-    head = ["μ" if by == "friction" else "μ_r", "rotations"] + [c[1] for c in SWEEP_COLUMNS] + ["seeds"]
-    return table(head, rows)
+    head = ["μ" if by == "friction" else "μ_r", "rotations"] + [c[1] for c in SWEEP_COLUMNS] + list(extra_head)
+    return table(head + ["seeds"], rows)
 
 
 def sweep_overview_row(name: str) -> list[str]:
@@ -797,6 +825,11 @@ def sweep_overview_row(name: str) -> list[str]:
             text.append(f"{'blocked' if blocked else 'free'}: peak φ {fmt(lo['peak_friction_angle_deg'], 1)}° → "
                         f"{fmt(hi['peak_friction_angle_deg'], 1)}°, residual {fmt(lo['residual_friction_angle_deg'], 1)}° "
                         f"→ {fmt(hi['residual_friction_angle_deg'], 1)}° (μ {lo['friction']:g} → {hi['friction']:g})")
+    share, _ = sweep_unbalanced(name)
+    dynamic = sorted({mu for (mu, _), v in share.items() if v > 0.01})
+    if dynamic:
+        text.append(f"not quasi-static from μ {dynamic[0]:g} on (more than 1 % of the shear records above the "
+                    "2 % unbalanced-force bound)")
     return ["friction study, 2D", f"paper §3.2, Figs. 6–7: {s['n_members']} members of {s['n_particles']} discs "
             "(5 μ × rotations free/blocked × 4 seeds), one batched program", "; ".join(text),
             "peak rises with μ, non-linearly; residual angles come together; blocking rotations raises both",
@@ -807,6 +840,8 @@ def sweep_overview_row(name: str) -> list[str]:
 def perf_ensemble() -> str:
     """Per stage of the 2D friction sweep: groups run, steps, and how often the batch rebuilt lists."""
     s = summary("friction_sweep_2d")
+    wall = s.get("stages_wall_time_s", s["wall_time_s"])   # every session of a resumed run
+    rate = s["n_particles"] * s["member_steps"] / wall
     rows = []
     for st in s["stages"]:
         if not st.get("batch_steps"):
@@ -821,8 +856,9 @@ def perf_ensemble() -> str:
                    "rebuilds per member (mean)", "rebuild share, batch", "rebuild share, member", "wall (s)",
                    "compiling (s)"], rows)
             + f"\n\n{s['n_members']} members of {s['n_particles']} discs, {s['member_steps']:,} member-steps in "
-              f"{s['wall_time_s'] / 60:.1f} min: {sci(s['particle_steps_per_s'])} particle-steps/s of the members' "
-              f"own protocols. Source: `{RES}/friction_sweep_2d.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+              f"{wall / 3600:.1f} h of the stages' wall time: {sci(rate)} particle-steps/s of the members' own "
+              "protocols, niced beside other work on the 2 cores (`ensemble_bench.json` above is the measurement "
+              "on a quiet machine). Source: `{RES}/friction_sweep_2d.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
               f"{versions_line(s['versions'])}).")
 
 
@@ -1019,6 +1055,11 @@ BLOCKS = {
 }
 if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
     BLOCKS["silo_cases"] = ("docs/silo.md", silo_cases)
+if (RESULTS / "friction_sweep_2d.h5").exists():
+    BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
+    BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
+if (RESULTS / "rolling_sweep_2d.h5").exists():
+    BLOCKS["lab_rolling_2d"] = ("docs/laboratory.md", lambda: sweep_table("rolling_sweep_2d", "rolling_friction"))
 
 
 def block(name: str) -> str:

@@ -38,14 +38,14 @@ def main(argv=None):
     res = read_result(args.result)
     summary = res["summary"]
     stem = args.result.with_suffix("")
-    stem = args.result.with_suffix("")
     for f in plot_ensemble(res, stem, by=args.by):
         print("wrote", f)
     v = summary.get("versions", {})
     text = (f"# {args.result.name}\n\nCommand: `.venv/bin/python -m jaxdem run <config> --out {args.result}` then "
             f"`.venv/bin/python experiments/friction_study.py {args.result}`.\n\n"
-            f"{summary['n_members']} members of {summary['n_particles']} particles, one batched program: wall "
-            f"{summary['wall_time_s']:.0f} s; commit {v.get('commit')} (dirty: {v.get('dirty')}), jax "
+            f"{summary['n_members']} members of {summary['n_particles']} particles, one batched program: "
+            f"{summary.get('stages_wall_time_s', summary['wall_time_s']):.0f} s of wall time over its stages "
+            f"(every session of a resumed run); commit {v.get('commit')} (dirty: {v.get('dirty')}), jax "
             f"{v.get('jax')}, {v.get('device')}.\n\n" + sweep_points(summary, args.by) + "\n\n" + PAPER + "\n")
     Path(f"{stem}.md").write_text(text)
     print(text)
