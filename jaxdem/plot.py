@@ -168,7 +168,7 @@ def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
     fig.savefig(f"{stem}_curves.png", dpi=130)
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.0))
-    for blocked, marker in ((False, "o"), (True, "s")):
+    for blocked, marker, color in ((False, "o", "tab:blue"), (True, "s", "tab:orange")):   # one colour per mode
         pts = sorted([p for p in summary["by_point"] if bool(p["rotation_blocked"]) == blocked],
                      key=lambda p: p[by])
         if not pts:
@@ -181,6 +181,7 @@ def plot_ensemble(r: dict, stem, by: str | None = None) -> list[str]:
             y = [np.nan if p[key] is None else p[key] for p in pts]
             e = [0.0 if p[f"{key}_se"] is None else p[f"{key}_se"] for p in pts]
             ax.errorbar(mu, y, yerr=e, marker=marker, capsize=3, ls="-" if label != "residual" else ":",
+                        color=color, mfc="white" if label == "residual" else color,
                         label=f"{label}, {tag}" if label else tag)
     axes[0].set_ylabel("friction angle (°)"), axes[1].set_ylabel("max dilatancy angle ψ (°)")
     axes[2].set_ylabel("critical void ratio")
