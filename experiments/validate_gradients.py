@@ -8,8 +8,10 @@ are sheared at every trial point of every estimator in one batched ensemble: the
 central differences at h and h/2 (common random numbers), the antithetic smoothing (σ = h,
 ``--pairs`` pairs), and the truncated pathwise derivative (α = ``--alpha``). Each estimate of
 d(peak angle)/dμ gets a bootstrap 95 % interval over the packings. An estimator agrees at a μ when
-|estimate − reference| ≤ 15 % of |reference| + 2 standard errors. Writes
-``experiments/results/calibration/validate_gradients.{json,md,png}`` and prints the table.
+|estimate − reference| ≤ 15 % of |reference| + 2 standard errors (of both) and its own standard
+error is at most half of |reference| (:func:`agrees`: an estimate too noisy to tell the slope from
+zero agrees with nothing). Writes ``experiments/results/calibration/validate_gradients.{json,md,png}``
+and prints the table; ``--rescore`` rewrites them from the stored rows with the current rule.
 """
 from __future__ import annotations
 
@@ -34,6 +36,54 @@ def bootstrap(per_packing: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[fl
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def agrees(est: dict, ref: dict) -> bool:
+    """Whether an estimate ``{"mean", "se"}`` agrees with the reference ``{"mean", "se"}``."""
+    scale = abs(ref["mean"])
+    return bool(est["se"] <= 0.5 * scale
+                and abs(est["mean"] - ref["mean"]) <= 0.15 * scale + 2 * np.hypot(est["se"], ref["se"]))
+
+
+ESTIMATES = ("fd_h", "fd_h2", "smoothing", "pathwise")
+
+
+def write(result: dict, out: Path) -> None:
+    """The JSON, the Markdown table and the figure of a validation ``result``, scored by :func:`agrees`."""
+    for row in result["rows"]:
+        for name in ESTIMATES:
+            row[name]["agrees"] = agrees(row[name], row["fd_h2"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1))
+    rows, alpha = result["rows"], result["alpha"]
+    lines = ["| μ | peak φ (°) | FD h (°/μ) | FD h/2 (reference) | smoothing | pathwise α = %g |" % alpha,
+             "|---|---|---|---|---|---|"]
+    cell = lambda r, k: f"{r[k]['mean']:.3g} ± {r[k]['se']:.2g}" + ("" if r[k]["agrees"] else " ✗")
+    for r in rows:
+        lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | {cell(r, 'fd_h')} | {cell(r, 'fd_h2')} | "
+                     f"{cell(r, 'smoothing')} | {cell(r, 'pathwise')} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    mus = [r["mu"] for r in rows]
+    ref = np.array([r["fd_h2"]["mean"] for r in rows])
+    for k, (name, label) in enumerate((("fd_h2", "FD h/2 (reference)"), ("fd_h", "FD h"),
+                                       ("smoothing", "antithetic smoothing"), ("pathwise", f"pathwise α={alpha}"))):
+        m = np.array([r[name]["mean"] for r in rows])
+        ci = np.array([r[name]["ci95"] for r in rows])
+        shown = np.abs(m) < 10 * np.max(np.abs(ref))     # a diverged estimate is listed, not drawn
+        x = np.array(mus) + 0.008 * (k - 1.5)
+        ax.errorbar(x[shown], m[shown], yerr=[(m - ci[:, 0])[shown], (ci[:, 1] - m)[shown]], fmt="o", capsize=3,
+                    label=label + ("" if shown.all() else " (diverged points not drawn)"))
+    ax.set_xlabel("friction μ")
+    ax.set_ylabel("d φ_peak / d μ (° per unit μ)")
+    ax.set_title(f"{result['packings']} packings, bootstrap 95 % intervals", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/calibrate_friction_2d.toml")
@@ -44,7 +94,12 @@ def main(argv=None):
     ap.add_argument("--alpha", type=float, default=0.8)
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/calibration/validate_gradients")
+    ap.add_argument("--rescore", action="store_true", help="rewrite the outputs from the stored JSON's rows")
     args = ap.parse_args(argv)
+    out = ROOT / args.out
+    if args.rescore:
+        write(json.loads(out.with_suffix(".json").read_text()), out)
+        return
 
     import jax
     from jaxdem.app.calibrate import packings
@@ -64,58 +119,28 @@ def main(argv=None):
             eps = rng.standard_normal(args.pairs)
             points = [mu + h, mu - h, mu + h / 2, mu - h / 2, *(mu + h * eps), *(mu - h * eps)]
             t0 = time.perf_counter()
-            out = model.evaluate(np.array(points)[:, None])[:, :, 0]            # (K, M): the peak
+            resp = model.evaluate(np.array(points)[:, None])[:, :, 0]           # (K, M): the peak
             t_eval = time.perf_counter() - t0
-            fd_h = (out[0] - out[1]) / (2 * h)
-            fd_h2 = (out[2] - out[3]) / h
+            fd_h = (resp[0] - resp[1]) / (2 * h)
+            fd_h2 = (resp[2] - resp[3]) / h
             k = args.pairs
-            smooth = np.einsum("km,k->m", (out[4:4 + k] - out[4 + k:]) / 2.0, eps / h) / k
+            smooth = np.einsum("km,k->m", (resp[4:4 + k] - resp[4 + k:]) / 2.0, eps / h) / k
             t0 = time.perf_counter()
             _, tangent = model.jvp(np.array([mu]), np.array([1.0]), alpha=args.alpha)
             t_jvp = time.perf_counter() - t0
             path = tangent[:, 0]
-            ref = fd_h2
-            row = {"mu": mu, "peak_deg": float(np.mean(out[:4])), "eval_s": t_eval, "jvp_s": t_jvp}
+            row = {"mu": mu, "peak_deg": float(np.mean(resp[:4])), "eval_s": t_eval, "jvp_s": t_jvp}
             for name, g in (("fd_h", fd_h), ("fd_h2", fd_h2), ("smoothing", smooth), ("pathwise", path)):
-                se = float(np.std(g, ddof=1) / np.sqrt(len(g)))
                 lo, hi = bootstrap(g)
-                row[name] = {"mean": float(np.mean(g)), "se": se, "ci95": [lo, hi],
-                             "agrees": bool(abs(np.mean(g) - np.mean(ref)) <= 0.15 * abs(np.mean(ref)) + 2 * np.hypot(
-                                 se, np.std(ref, ddof=1) / np.sqrt(len(ref))))}
+                row[name] = {"mean": float(np.mean(g)), "se": float(np.std(g, ddof=1) / np.sqrt(len(g))),
+                             "ci95": [lo, hi]}
             rows.append(row)
             print(json.dumps(row), flush=True)
     result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
               "config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
               "alpha": args.alpha, "preparation_s": prep, "rows": rows,
               "command": "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])}
-    out = ROOT / args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".json").write_text(json.dumps(result, indent=1))
-    lines = ["| μ | peak φ (°) | FD h (°/μ) | FD h/2 (reference) | smoothing | pathwise α = %g |" % args.alpha,
-             "|---|---|---|---|---|---|"]
-    cell = lambda r, k: f"{r[k]['mean']:.1f} ± {r[k]['se']:.1f}" + ("" if r[k]["agrees"] else " ✗")
-    for r in rows:
-        lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | {cell(r, 'fd_h')} | {cell(r, 'fd_h2')} | "
-                     f"{cell(r, 'smoothing')} | {cell(r, 'pathwise')} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    mus = [r["mu"] for r in rows]
-    for k, (name, label) in enumerate((("fd_h2", "FD h/2 (reference)"), ("fd_h", "FD h"),
-                                       ("smoothing", "antithetic smoothing"), ("pathwise", f"pathwise α={args.alpha}"))):
-        m = np.array([r[name]["mean"] for r in rows])
-        ci = np.array([r[name]["ci95"] for r in rows])
-        ax.errorbar(np.array(mus) + 0.008 * (k - 1.5), m, yerr=[m - ci[:, 0], ci[:, 1] - m], fmt="o", capsize=3,
-                    label=label)
-    ax.set_xlabel("friction μ")
-    ax.set_ylabel("d φ_peak / d μ (° per unit μ)")
-    ax.set_title(f"{args.packings} packings, bootstrap 95 % intervals", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=120)
+    write(result, out)
 
 
 if __name__ == "__main__":
