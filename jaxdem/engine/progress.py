@@ -49,8 +49,8 @@ class Progress:
         else:
             # smoothing=0: the ETA is the mean rate of progress since the first update, not of the last one
             self.bar = _GoalBar(total=GOAL_UNITS, desc=label, file=sys.stderr, dynamic_ncols=True, mininterval=1.0,
-                            leave=False, smoothing=0.0,
-                            bar_format="{desc} |{bar}| {percentage:3.0f}% [{elapsed}<{remaining}]")
+                                leave=False, smoothing=0.0,
+                                bar_format="{desc} |{bar}| {percentage:3.0f}% [{elapsed}<{remaining}]")
 
     def update(self, steps_done: int, time_s: float, history_parts: list[dict]) -> None:
         """After a chunk: ``steps_done`` steps of this run, simulated time ``time_s``, the rows so far."""
