@@ -972,6 +972,18 @@ SILO_PAPER = {
 }
 
 
+def cal_gradients() -> str:
+    """The gradient-validation table (experiments/validate_gradients.py), with its source line."""
+    d = load_json("calibration/validate_gradients.json")
+    v = d["versions"]
+    table_md = (RESULTS / "calibration" / "validate_gradients.md").read_text().strip()
+    return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {d['pairs']} antithetic "
+            f"pairs, α = {d['alpha']}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
+            f"its value). Command: `{d['command']}`. Source: `{RES}/calibration/validate_gradients.json` "
+            f"({d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
+            f"{versions_line(v)}).")
+
+
 def silo_name(b: str, w: str) -> str:
     return f"silo_2d_b{b}_{w}"
 
@@ -1055,6 +1067,8 @@ BLOCKS = {
 }
 if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
     BLOCKS["silo_cases"] = ("docs/silo.md", silo_cases)
+if (RESULTS / "calibration" / "validate_gradients.json").exists():
+    BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)

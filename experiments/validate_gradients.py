@@ -10,7 +10,7 @@ central differences at h and h/2 (common random numbers), the antithetic smoothi
 d(peak angle)/dμ gets a bootstrap 95 % interval over the packings. An estimator agrees at a μ when
 |estimate − reference| ≤ 15 % of |reference| + 2 standard errors (of both) and its own standard
 error is at most half of |reference| (:func:`agrees`: an estimate too noisy to tell the slope from
-zero agrees with nothing). Writes ``experiments/results/calibration/validate_gradients.{json,md,png}``
+zero agrees with nothing; with a reference that noisy the comparison is undecided, "?"). Writes ``experiments/results/calibration/validate_gradients.{json,md,png}``
 and prints the table; ``--rescore`` rewrites them from the stored rows with the current rule.
 """
 from __future__ import annotations
@@ -36,9 +36,12 @@ def bootstrap(per_packing: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[fl
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def agrees(est: dict, ref: dict) -> bool:
-    """Whether an estimate ``{"mean", "se"}`` agrees with the reference ``{"mean", "se"}``."""
+def agrees(est: dict, ref: dict) -> bool | None:
+    """Whether an estimate ``{"mean", "se"}`` agrees with the reference ``{"mean", "se"}``; None
+    (undecided) when the reference itself is too noisy (its standard error above half its mean)."""
     scale = abs(ref["mean"])
+    if ref["se"] > 0.5 * scale:
+        return None
     return bool(est["se"] <= 0.5 * scale
                 and abs(est["mean"] - ref["mean"]) <= 0.15 * scale + 2 * np.hypot(est["se"], ref["se"]))
 
@@ -56,7 +59,8 @@ def write(result: dict, out: Path) -> None:
     rows, alpha = result["rows"], result["alpha"]
     lines = ["| μ | peak φ (°) | FD h (°/μ) | FD h/2 (reference) | smoothing | pathwise α = %g |" % alpha,
              "|---|---|---|---|---|---|"]
-    cell = lambda r, k: f"{r[k]['mean']:.3g} ± {r[k]['se']:.2g}" + ("" if r[k]["agrees"] else " ✗")
+    mark = {True: "", False: " ✗", None: " ?"}
+    cell = lambda r, k: f"{r[k]['mean']:.3g} ± {r[k]['se']:.2g}" + mark[r[k]["agrees"]]
     for r in rows:
         lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | {cell(r, 'fd_h')} | {cell(r, 'fd_h2')} | "
                      f"{cell(r, 'smoothing')} | {cell(r, 'pathwise')} |")
