@@ -771,8 +771,8 @@ def sweep_table(name: str, by: str = "friction") -> str:
     wall = s.get("stages_wall_time_s", s["wall_time_s"])
     return (sweep_points(s, by, extra, ["UFI > 2 % (share)", "largest φ_peak (°)"])
             + f"\n\n{s['n_members']} members of {s['n_particles']} particles in one batched program, "
-            f"{wall / 3600:.1f} h of wall time over its stages (niced, beside other work on the 2 cores, and "
-            f"resumed from checkpoints). UFI after the first 1 % of axial strain; \"UFI > 2 %\": the share of "
+            f"{wall / 3600:.1f} h of wall time over its stages (niced, beside other work on the 2 cores"
+            f"{', resumed from checkpoints' if 'resumed_in_stage' in s else ''}). UFI after the first 1 % of axial strain; \"UFI > 2 %\": the share of "
             "those shear records above the paper's 2 % bound, seed mean; \"largest φ_peak\": the largest peak "
             f"of the point's seeds. Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
             f"{versions_line(s['versions'])}).")

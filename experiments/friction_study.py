@@ -46,7 +46,8 @@ def main(argv=None):
             f"{summary['n_members']} members of {summary['n_particles']} particles, one batched program: "
             f"{summary.get('stages_wall_time_s', summary['wall_time_s']):.0f} s of wall time over its stages "
             f"(every session of a resumed run); commit {v.get('commit')} (dirty: {v.get('dirty')}), jax "
-            f"{v.get('jax')}, {v.get('device')}.\n\n" + sweep_points(summary, args.by) + "\n\n" + PAPER + "\n")
+            f"{v.get('jax')}, {v.get('device')}.\n\n" + sweep_points(summary, args.by) + ("\n\n" + PAPER if args.by == "friction" else "")
+            + "\n")
     Path(f"{stem}.md").write_text(text)
     print(text)
 
