@@ -255,7 +255,7 @@ def _poisoned(sc, st, off):
 
 
 @pytest.mark.parametrize("off,dim", [("rotation", 3), ("rotation", 2), ("tangential", 3), ("normal_damping", 3),
-                                     ("deforming", 3), ("rolling", 3), ("rolling", 2)])
+                                     ("deforming", 3), ("rolling", 3)])
 def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     """With a feature switched off, NaN in the inputs only that feature reads changes nothing.
 

@@ -316,7 +316,6 @@ def test_a_checkpointed_ensemble_resumes_bitwise(runs):
         _assert_same_members(ref, again)
 
 
-@RUNS
 def test_an_ensemble_run_writes_one_summary_entry_per_member_and_seed_means(tmp_path):
     """``jaxdem run`` of an ensemble config: ``members`` (one entry per member, its values and its
     measures) and ``by_point`` (the seed means and standard errors over the seeds of each point),

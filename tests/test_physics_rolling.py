@@ -26,7 +26,10 @@ moment acts, and one compiled function serves both values.
 Every case is one scene of 2^dim soft spheres and a floor per dimension (same shapes, so its
 neighbor list is allocated with the eager kernels compiled once, and two compiled runs, with
 rolling and without, serve every test), its arrangement set through the state and its
-materials through the traced parameters. Errors measured
+materials through the traced parameters. Each dimension has this scene twice, with the
+``jax.numpy`` pair pass and with the fused CPU loops; the tests whose moments come from
+sphere–sphere contacts, (b) and (c), run on both, the others (sphere–wall contacts, history
+plumbing, blocking: the same code with either pair pass) on the first. Errors measured
 (float64) are in docs/validation.md, "Rolling resistance".
 """
 from __future__ import annotations
@@ -118,6 +121,13 @@ def _np(tree):
     return jax.tree.map(np.asarray, tree)
 
 
+def _pairs_only(scenes):
+    """The fused scenes are for the tests whose moments come from sphere–sphere contacts: the
+    sphere–wall contacts and the history plumbing are the same code with either pair pass."""
+    if scenes["kernel"] == "fused":
+        pytest.skip("no sphere-sphere contact is tested here: the same code with either pair pass")
+
+
 FUSED = pytest.mark.skipif(not fused.available(), reason="numba not installed")
 
 
@@ -157,6 +167,7 @@ def _rolling_start(scene):
 
 
 def test_rolling_sphere_decelerates_at_five_sevenths_mu_r_g(scenes):
+    _pairs_only(scenes)
     dim, scene, run = scenes["dim"], scenes["on"], scenes["run_on"]
     params, state = _params(scene.params, mu_r=MU_R), _rolling_start(scene)
     x0 = np.asarray(state.position)
@@ -186,6 +197,7 @@ def test_derivative_of_the_rolling_sphere_in_mu_r(scenes):
     against dv/dμ_r = −5/7 g t (3D; the 2D law's derivative is checked in the imposed-rotation test)."""
     if scenes["dim"] == 2:
         pytest.skip("3D only")
+    _pairs_only(scenes)
     scene, run = scenes["on"], scenes["run_on"]
     state = _rolling_start(scene)
 
@@ -328,6 +340,7 @@ def loaded(scenes):
     histories are rows per slot whatever the dimension)."""
     if scenes["dim"] == 2:
         pytest.skip("3D only")
+    _pairs_only(scenes)
     on = scenes["on"]
     final, _ = scenes["run_on"](on.params, on.state)
     return dataclasses.replace(on, state=final)
@@ -394,6 +407,7 @@ def test_rolling_history_is_checkpointed_after_a_reallocation(tmp_path, realloca
 
 
 def test_blocked_rotations_stay_zero_on_the_same_compiled_run(scenes):
+    _pairs_only(scenes)
     off, run = scenes["off"], scenes["run_off"]
     blocked = cluster(scenes["dim"], rolling=False, blocked=True, pair_kernel=scenes["kernel"])
     assert blocked.features == off.features
@@ -415,6 +429,7 @@ def test_blocked_rotations_stay_zero_on_the_same_compiled_run(scenes):
 
 def test_blocked_equals_free_without_moments(scenes):
     """Frictionless, undamped, spinning spheres: no moment acts, so blocking changes nothing."""
+    _pairs_only(scenes)
     off, run = scenes["off"], scenes["run_off"]
     free = _params(off.params, friction=0.0)
     spin = 50.0 * np.random.default_rng(1).standard_normal(off.state.angular_velocity.shape)
