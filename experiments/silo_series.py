@@ -59,6 +59,9 @@ def run_member(opening: float, seed: int, overrides: list[str]) -> dict:
     s = res.summary
     radius = np.asarray(scene.params.radius)
     phi = bed_solid_fraction(res.frames, geom, radius, s["fill_time_s"])
+    # every member compiles programs of its own: without this, a series of ~30 members in one process
+    # ran out of memory maps in LLVM ("Cannot allocate memory", vm.max_map_count 65530) at the 27th
+    jax.clear_caches()
     return {"opening_ratio": opening, "seed": seed, "outcome": s["outcome"], "jammed": s["jammed"],
             "discharged": s["discharged"], "grains_left": s["grains_left"], "mass_flow_rate": s["mass_flow_rate"],
             "solid_fraction": phi, "n_particles": scene.n, "wall_time_s": s["wall_time_s"],
