@@ -984,6 +984,23 @@ def cal_gradients() -> str:
             f"{versions_line(v)}).")
 
 
+def silo_jamming() -> str:
+    """The jamming series (experiments/silo_series.py jamming): per opening, jams, grains out and the
+    mean avalanche, with the fit ln s̄ = a + c (b/D0)² and the source line."""
+    d = load_json("silo_jamming.json")
+    f, v = d["fit"], d["versions"]
+    law = lambda b: 1.0 - math.exp(-f["n_particles"] / math.exp(f["a"] + f["c"] * b * b))
+    rows = [[f"{r['opening_ratio']:g}", f"{r['jams']} of {r['members']}", str(r["grains_out"]),
+             "–" if r["mean_avalanche"] is None else fmt(r["mean_avalanche"], 1),
+             "–" if "c" not in f else fmt(law(r["opening_ratio"]), 2)] for r in f["by_opening"]]
+    fit = f"ln s̄ = {f['a']:.2f} + {f['c']:.3f} (b/D0)²" if "c" in f else "no fit (fewer than two openings jammed)"
+    head = ["b/D0", "jams", "grains out (all seeds)", "mean avalanche s̄", "J = 1 − exp(−N/s̄), fitted s̄"]
+    return (table(head, rows)
+            + f"\n\n{f['n_particles']} grains per silo; {fit}. Command: `{d['command']}`, "
+            f"{d['wall_time_s'] / 60:.0f} min. Source: `{RES}/silo_jamming.json` ({d['date'][:16].replace('T', ' ')}, "
+            f"commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+
+
 def silo_name(b: str, w: str) -> str:
     return f"silo_2d_b{b}_{w}"
 
@@ -1067,6 +1084,8 @@ BLOCKS = {
 }
 if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
     BLOCKS["silo_cases"] = ("docs/silo.md", silo_cases)
+if (RESULTS / "silo_jamming.json").exists():
+    BLOCKS["silo_jamming"] = ("docs/silo.md", silo_jamming)
 if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "friction_sweep_2d.h5").exists():
