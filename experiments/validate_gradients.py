@@ -6,7 +6,9 @@
 For every friction μ the same M packings (prepared once, ``configs/calibrate_friction_2d.toml``)
 are sheared at every trial point of every estimator in one batched ensemble: the reference
 central differences at h and h/2 (common random numbers), the antithetic smoothing (σ = h,
-``--pairs`` pairs), and the truncated pathwise derivative (α = ``--alpha``). Each estimate of
+``--pairs`` pairs along the estimator's orthogonal directions, which for one parameter are ±1, so
+that its estimate is the central difference at h; results before that change used Gaussian
+directions), and the truncated pathwise derivative (α = ``--alpha``). Each estimate of
 d(peak angle)/dμ gets a bootstrap 95 % interval over the packings. An estimator agrees at a μ when
 |estimate − reference| ≤ 15 % of |reference| + 2 standard errors (of both) and its own standard
 error is at most half of |reference| (:func:`agrees`: an estimate too noisy to tell the slope from
@@ -107,6 +109,7 @@ def main(argv=None):
 
     import jax
     from jaxdem.app.calibrate import packings
+    from jaxdem.calibrate.estimators import orthogonal_directions
     from jaxdem.app.run import versions
     from jaxdem.io.config import load_config
     cfg = load_config(ROOT / args.config, [f"calibration.seeds={list(range(1, args.packings + 1))}",
@@ -120,7 +123,7 @@ def main(argv=None):
         prep = time.perf_counter() - t0
         for mu in args.mu:
             h = args.h
-            eps = rng.standard_normal(args.pairs)
+            eps = orthogonal_directions(args.pairs, 1, rng)[:, 0]   # the estimator's directions: ±1 in 1D
             points = [mu + h, mu - h, mu + h / 2, mu - h / 2, *(mu + h * eps), *(mu - h * eps)]
             t0 = time.perf_counter()
             resp = model.evaluate(np.array(points)[:, None])[:, :, 0]           # (K, M): the peak

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem.calibrate.estimators import antithetic_smoothing, crn_differences, pathwise
-from jaxdem.calibrate.loop import calibrate, converged, estimated_response, secant, softplus_inverse
+from jaxdem.calibrate.estimators import antithetic_smoothing, crn_differences, orthogonal_directions, pathwise
+from jaxdem.calibrate.loop import calibrate, converged, estimated_response, nelder_mead, secant, softplus_inverse
 from jaxdem.calibrate.objective import peak_bias, residual, soft_peak
 from jaxdem.calibrate.pathwise import run_blocks, truncate_tangent
 
@@ -90,6 +90,33 @@ def test_antithetic_smoothing_averages_to_the_smoothed_gradient():
     # two parameters from one pair: every column is estimated (not only the direction's projection)
     one = antithetic_smoothing(s, THETA, 0.02, 1, np.random.default_rng(2))
     assert one.forward_equivalents == 2 and np.all(one.jacobian != 0)
+
+
+def test_orthogonal_directions_make_a_few_pairs_exact_on_a_linear_response():
+    """A block of d orthogonal directions of length √d averages εεᵀ to the identity, so d pairs
+    give a linear response's gradient exactly (Gaussian directions only on average); with one
+    parameter each direction is ±1 and one pair is the central difference at σ."""
+    rng = np.random.default_rng(3)
+    eps = orthogonal_directions(5, 2, rng)
+    assert eps.shape == (5, 2)
+    np.testing.assert_allclose(np.linalg.norm(eps, axis=1), np.sqrt(2), rtol=1e-12)
+    np.testing.assert_allclose(eps[:2].T @ eps[:2] / 2, np.eye(2), atol=1e-12)
+    np.testing.assert_allclose(eps[2:4].T @ eps[2:4] / 2, np.eye(2), atol=1e-12)
+    assert np.all(np.abs(orthogonal_directions(3, 1, rng)) == 1.0)
+
+    class Linear:   # J_m = a_m + B θ, the same slope on every packing
+        B = np.array([[15.0, 3.0], [4.0, 10.0]])
+
+        def evaluate(self, thetas):
+            a = np.arange(6.0)[None, :, None]
+            return a + np.einsum("nd,kd->kn", self.B, np.atleast_2d(thetas))[:, None, :]
+
+        def forward_equivalents(self, k):
+            return float(k)
+
+    est = antithetic_smoothing(Linear(), THETA, 0.05, 2, np.random.default_rng(4))
+    np.testing.assert_allclose(est.jacobian, Linear.B, rtol=1e-10)
+    np.testing.assert_allclose(est.jacobian_se, 0.0, atol=1e-9)
 
 
 def test_pathwise_is_the_exact_derivative_on_a_smooth_response():
@@ -190,6 +217,28 @@ def test_secant_baseline_recovers_one_parameter():
                    {names[0]: 1e-3}, names, second=0.25)
     assert len(early.iterations) <= len(res.iterations)
     assert abs(mean(early.theta)[0] - target) <= 0.1
+
+
+def test_nelder_mead_baseline_recovers_two_parameters():
+    """The derivative-free baseline for (μ, μ_r) against (peak, residual) on the surrogate: it
+    stops at the first point that meets both targets, one forward run per point, and with too
+    small a budget it returns the best point it saw, not converged."""
+    s = Surrogate()
+    names = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    mean = lambda th: np.mean(np.asarray(s.response(jnp.asarray(th))), axis=0)
+    truth = np.array([0.35, 0.12])
+    targets = dict(zip(names, mean(truth)))
+    res = nelder_mead(lambda th: (mean(th), np.full(2, 0.05)), ["friction", "rolling_friction"], [0.15, 0.05],
+                      targets, dict.fromkeys(names, 0.02), names, edge=0.1, max_iterations=200, se_factor=0.0)
+    assert res.converged and res.final.theta == res.iterations[-1].theta
+    assert np.all(np.abs(mean(res.theta) - mean(truth)) <= 0.02)
+    np.testing.assert_allclose(res.theta, truth, atol=0.01)
+    assert res.forward_equivalents == len(res.iterations) <= 200
+    short = nelder_mead(lambda th: (mean(th), np.full(2, 0.05)), ["friction", "rolling_friction"], [0.15, 0.05],
+                        targets, dict.fromkeys(names, 0.02), names, edge=0.1, max_iterations=4, se_factor=0.0)
+    assert not short.converged and len(short.iterations) == 4
+    assert short.final.loss == min(e.loss for e in short.iterations)
+    np.testing.assert_allclose(short.theta, short.final.theta)
 
 
 def test_a_calibration_result_is_plotted(tmp_path):

@@ -4,7 +4,8 @@ The sphere–sphere law exists twice (:mod:`jaxdem.engine.fused` and
 :func:`jaxdem.engine.forces.pair_contacts`); every feature switch selects other code in
 both. The full product of the switches below is 2^12 feature sets, each a compiled loop,
 so the cases are a pairwise covering array: every value of every switch meets every value
-of every other switch in at least one case (built greedily here, and checked). Rotation
+of every other switch in at least one case (built here by a randomised greedy search, and
+checked), and the case with every feature on. Rotation
 without tangential springs is not a case (``make_scene`` never builds it: there is no
 moment to turn a sphere), nor rolling resistance without rotation, so the pairs that need
 them are not required.
@@ -66,39 +67,54 @@ def pairs_of(case: dict):
     return {((a, case[a]), (b, case[b])) for a, b in itertools.combinations(case, 2)}
 
 
-def pairwise_cases(switches=SWITCHES):
-    """A greedy pairwise covering array. Each new case is grown from a pair not yet covered by
-    giving every other switch, in turn, the allowed value that covers the most new pairs; of the
-    cases grown from each uncovered pair, the one covering the most is kept."""
-    def grow(seed, uncovered):
-        (a, va), (b, vb) = seed
-        case = {a: va, b: vb}
-        for name in switches:
-            if name not in case:
-                def gain(v):
-                    if not allowed({**case, name: v}):
-                        return -1
-                    return sum(((name, v), (m, case[m])) in uncovered or ((m, case[m]), (name, v)) in uncovered
-                               for m in case)
-                case[name] = max(switches[name], key=gain)
-        return {name: case[name] for name in switches}
+def pairwise_cases(switches=SWITCHES, restarts: int = 10, tries: int = 30):
+    """A pairwise covering array, by randomised greedy construction with restarts. Each new case
+    is grown from a pair not yet covered by giving the other switches, in a random order, the
+    allowed value that covers the most new pairs (ties broken at random); of ``tries`` cases
+    grown from random uncovered pairs the one covering the most is kept. Of the arrays built from
+    the seeds 0 … ``restarts`` − 1, the smallest (8 cases here, where the deterministic greedy
+    array had 11: each case is a compiled loop of each pass)."""
+    import random
 
-    cases, uncovered = [], required_pairs(switches)
-    while uncovered:
-        pending = set(uncovered)
-        case = max((grow(p, pending) for p in uncovered), key=lambda c: len(pairs_of(c) & pending))
-        covered = pairs_of(case)
-        uncovered = [p for p in uncovered if p not in covered]
-        cases.append(case)
-    return cases
+    names, required = list(switches), required_pairs(switches)
+
+    def build(rng):
+        cases, uncovered = [], set(required)
+        while uncovered:
+            best = None
+            for _ in range(tries):
+                (a, va), (b, vb) = rng.choice(sorted(uncovered))
+                case = {a: va, b: vb}
+                order = [n for n in names if n not in case]
+                rng.shuffle(order)
+                for name in order:
+                    def gain(v):
+                        if not allowed({**case, name: v}):
+                            return -1.0
+                        return sum(((name, v), (m, case[m])) in uncovered or ((m, case[m]), (name, v)) in uncovered
+                                   for m in case) + 0.5 * rng.random()
+                    case[name] = max(switches[name], key=gain)
+                case = {n: case[n] for n in names}
+                new = len(pairs_of(case) & uncovered)
+                if best is None or new > best[0]:
+                    best = (new, case)
+            cases.append(best[1])
+            uncovered -= pairs_of(best[1])
+        return cases
+
+    return min((build(random.Random(seed)) for seed in range(restarts)), key=len)
 
 
-CASES = pairwise_cases()
+#: The pairwise cases, and every feature on in 3D float64, where interactions of three or more
+#: switches (rolling in a deforming periodic cell with several species) are likeliest to show.
+ALL_ON = dict(law="hertz_mindlin", dashpot=True, tangential=True, rotation=True, rolling=True, deforming=True,
+              periodic=True, species=3, dim=3, precision="float64", contact_set=True, virial=True)
+CASES = pairwise_cases() + [ALL_ON]
 #: Worst relative difference |fused − reference|_max / |reference|_max over the cases and the
-#: compared quantities, measured: 1.1e-13 in float64 (the new rolling moments of the 3D case
-#: with every feature on), 2.6e-5 in float32 (net forces; the jax.numpy pass takes the overlaps,
-#: 1e-6 to 1e-5 m, as differences of float32 centre distances of ~2.5e-3 m, as do the fused
-#: loops, each in its own order of operations). Tolerances a few times above.
+#: compared quantities, measured: 7.7e-14 in float64 (the case with every feature on), 2.4e-5 in
+#: float32 (the jax.numpy pass takes the overlaps, 1e-6 to 1e-5 m, as differences of float32
+#: centre distances of ~2.5e-3 m, as do the fused loops, each in its own order of operations).
+#: Tolerances a few times above.
 TOLERANCE = {"float64": 3e-13, "float32": 1e-4}
 N_SPHERES = 40   # one size for every case: the neighbor list's eager build compiles once per shape
 MATERIALS = [Material(young_modulus=4.8e10, poisson_ratio=0.2, density=2800.0, friction=0.4, restitution=0.6,
@@ -125,7 +141,7 @@ def test_the_cases_cover_every_pair_of_switch_values():
     assert all(allowed(c) and set(c) == set(SWITCHES) for c in CASES)
     assert all(c[a] in SWITCHES[a] for c in CASES for a in c)
     print(f"{len(CASES)} cases cover the {len(required_pairs())} pairs of {len(SWITCHES)} switches")
-    assert len(CASES) <= 12
+    assert len(CASES) <= 9
 
 
 def _cluster(n, dim, rng, rows=None):

@@ -28,13 +28,17 @@ import numpy as np
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene
 from jaxdem.calibrate.estimators import estimator
-from jaxdem.calibrate.loop import calibrate as calibrate_loop, secant
+from jaxdem.calibrate.loop import calibrate as calibrate_loop, nelder_mead, secant
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
 from jaxdem.io.config import dump_toml
 from jaxdem.io.config.ensemble import members
 from jaxdem.io.config.schema import shearing_stages
 from jaxdem.io.output import write_result
+
+
+#: Optimisers that need no gradient estimator (the baselines): one forward run per point.
+DERIVATIVE_FREE = ("secant", "nelder_mead")
 
 
 def _base(cfg: dict) -> dict:
@@ -131,11 +135,15 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
             if show:
                 print(_progress_line(entry, c["parameters"], targets, sel), file=sys.stderr, flush=True)
 
-        if c["optimizer"] == "secant":
-            def mean_of(theta):
-                v = model.evaluate(np.asarray(theta)[None])[0]
-                return v.mean(axis=0), v.std(axis=0, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.full(v.shape[1], np.nan)
+        def mean_of(theta):
+            v = model.evaluate(np.asarray(theta)[None])[0]
+            return v.mean(axis=0), v.std(axis=0, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.full(v.shape[1], np.nan)
 
+        if c["optimizer"] == "nelder_mead":
+            result = nelder_mead(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),
+                                 edge=c["secant_step"], max_iterations=c["max_iterations"],
+                                 se_factor=c["se_factor"], on_iterate=on_iterate)
+        elif c["optimizer"] == "secant":
             result = secant(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),
                             second=c["initial"][0] + c["secant_step"], max_iterations=c["max_iterations"],
                             se_factor=c["se_factor"], on_iterate=on_iterate)
@@ -154,7 +162,7 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
     final = result.final
     summary = {
         "experiment": cfg["experiment"], "dim": cfg["dim"], "calibration": "calibrate",
-        "parameters": c["parameters"], "estimator": None if c["optimizer"] == "secant" else c["estimator"],
+        "parameters": c["parameters"], "estimator": None if c["optimizer"] in DERIVATIVE_FREE else c["estimator"],
         "optimizer": c["optimizer"],
         "seeds": c["seeds"], "targets": targets,
         "calibrated": dict(zip(c["parameters"], map(float, result.theta))),

@@ -15,8 +15,8 @@ the M packings.
 * :func:`crn_differences` — central differences θ ± h eᵢ on the same packings (common random
   numbers): 2d evaluations of the ensemble. Their value is the mean of the ± responses, which
   is J(θ) + O(h²).
-* :func:`antithetic_smoothing` — the gradient of the Gaussian-smoothed response
-  E_ε[J(θ + σε)], from K antithetic pairs θ ± σεₖ shared by the packings: 2K evaluations
+* :func:`antithetic_smoothing` — the gradient of the smoothed response E_ε[J(θ + σε)], from K
+  antithetic pairs θ ± σεₖ along orthogonal directions shared by the packings: 2K evaluations
   whatever d (several parameters at the run count of one).
 * :func:`pathwise` — forward-mode derivative of each packing's response (``model.jvp``),
   with whatever the model does to tame it (truncated propagation,
@@ -67,15 +67,31 @@ def crn_differences(model, theta, step) -> Estimate:
                     {"step": h.tolist()})
 
 
+def orthogonal_directions(pairs: int, d: int, rng: np.random.Generator) -> np.ndarray:
+    """``pairs`` directions in d dimensions, each of length √d, orthogonal within every block of
+    d (the rows of a random orthogonal matrix, from the QR factorisation of a Gaussian one, scaled
+    by √d): the mean of εεᵀ over a block is the identity exactly, where Gaussian directions reach
+    it only on average (Choromanski et al. 2018, orthogonal evolution strategies). With one
+    parameter every direction is ±1."""
+    blocks = []
+    for _ in range(-(-pairs // d)):
+        q, r = np.linalg.qr(rng.standard_normal((d, d)))
+        blocks.append((q * np.sign(np.diag(r))).T * np.sqrt(d))
+    return np.concatenate(blocks)[:pairs]
+
+
 def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generator) -> Estimate:
-    """Gaussian smoothing with antithetic pairs: ε₁ … ε_K ~ N(0, I), per packing
-    (1/K) Σₖ (J_m(θ + σ εₖ) − J_m(θ − σ εₖ)) εₖ / 2σ, the gradient of E_ε J(θ + σ ε) (which
-    differs from J's by O(σ²)); the mean and standard error over the packings (the directions
-    are shared, so the error is the packings' spread at these directions)."""
+    """Smoothing with antithetic pairs: directions ε₁ … ε_K (:func:`orthogonal_directions`),
+    per packing (1/K) Σₖ (J_m(θ + σ εₖ) − J_m(θ − σ εₖ)) εₖ / 2σ, the gradient of the response
+    averaged over the sphere of radius σ√d (which differs from J's by O(σ²)); the mean and
+    standard error over the packings. Gaussian directions would add the spread of εεᵀ about the
+    identity, which the packings' standard error does not see (with one parameter and two pairs
+    they had measured the slope times a mean ε² of 0.03); orthogonal blocks of d directions have
+    none, so the standard error over the packings is the estimate's error, to first order."""
     theta = np.asarray(theta, float)
     d = theta.size
     s = np.broadcast_to(np.asarray(sigma, float), (d,))
-    eps = rng.standard_normal((pairs, d))
+    eps = orthogonal_directions(pairs, d, rng)
     points = np.concatenate([theta + s * eps, theta - s * eps])               # (2K, d)
     out = np.asarray(model.evaluate(points), float)                           # (2K, M, n)
     diff = (out[:pairs] - out[pairs:]) / 2.0                                  # (K, M, n)

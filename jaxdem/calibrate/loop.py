@@ -98,10 +98,11 @@ class CalibrationResult:
     iterations: list
     forward_equivalents: float
     wall_time_s: float
+    best: int = -1   #: the iterate that is the result (the last, but for Nelder–Mead the best seen)
 
     @property
     def final(self) -> Iterate:
-        return self.iterations[-1]
+        return self.iterations[self.best]
 
 
 def scale_by_gauss_newton(damping: float = 1e-3) -> optax.GradientTransformationExtraArgs:
@@ -225,3 +226,53 @@ def secant(evaluate_fn, parameters: list[str], initial, targets: dict, tolerance
     return CalibrationResult(list(parameters), np.array([xs[-1]]), done, iterates, float(len(iterates)),
                              time.perf_counter() - started)
 
+
+
+class _Met(Exception):
+    """Raised inside scipy's Nelder–Mead when a point meets the targets."""
+
+
+def nelder_mead(evaluate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
+                edge, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+    """The derivative-free baseline for several parameters and targets: scipy's Nelder–Mead on
+    the loss ½ Σₖ ((Jₖ − Tₖ)/tolₖ)² of the ensemble-mean response, over the parameters
+    themselves (bounded below by 0). The first simplex is ``initial`` and ``initial + edge eᵢ``;
+    every point costs one forward run (``evaluate_fn(theta) -> (value (n,), value_se (n,))``), and
+    ``max_iterations`` counts points. It stops at the first point that meets the stopping rule of
+    :func:`calibrate`, or when the budget is spent; the result is the best point seen."""
+    from scipy.optimize import minimize
+
+    started = time.perf_counter()
+    names = [m for m in measures if m in targets]
+    sel = np.array([measures.index(m) for m in names])
+    target = np.array([targets[m] for m in names])
+    scale = np.array([tolerances[m] for m in names])
+    x0 = np.asarray(initial, float).ravel()
+    d = x0.size
+    simplex = np.vstack([x0, x0 + np.diag(np.broadcast_to(np.asarray(edge, float), (d,)))])
+    iterates: list[Iterate] = []
+
+    def loss(theta):
+        theta = np.maximum(np.asarray(theta, float), 1e-6)
+        value, se = (np.asarray(a, float) for a in evaluate_fn(theta))
+        r = (value[sel] - target) / scale
+        done = converged(value[sel], se[sel], target, scale, se_factor)
+        nan = [[float("nan")] * d] * len(value)
+        entry = Iterate(len(iterates), theta.tolist(), value.tolist(), se.tolist(), nan, nan,
+                        float(0.5 * np.sum(r * r)), float(len(iterates) + 1), time.perf_counter() - started,
+                        {"converged": done})
+        iterates.append(entry)
+        if on_iterate is not None:
+            on_iterate(entry)
+        if done or len(iterates) >= max_iterations:
+            raise _Met
+        return entry.loss if np.isfinite(entry.loss) else 1e300
+
+    try:
+        minimize(loss, x0, method="Nelder-Mead", bounds=[(1e-6, None)] * d,
+                 options={"initial_simplex": simplex, "maxfev": max_iterations, "xatol": 1e-4, "fatol": 1e-6})
+    except _Met:
+        pass
+    best = len(iterates) - 1 if iterates[-1].extra["converged"] else int(np.argmin([e.loss for e in iterates]))
+    return CalibrationResult(list(parameters), np.asarray(iterates[best].theta), bool(iterates[best].extra["converged"]),
+                             iterates, float(len(iterates)), time.perf_counter() - started, best)

@@ -922,13 +922,15 @@ class Calibration(Table):
     step: Annotated[float, Real("> 0")] = key("Finite-difference step h of crn_differences (parameter units).", 0.03)
     sigma: Annotated[float, Real("> 0")] = key("Smoothing width of antithetic_smoothing (parameter units).", 0.03)
     pairs: Annotated[int, Int(">= 1")] = key("Antithetic direction pairs per iteration (antithetic_smoothing).", 2)
-    optimizer: Annotated[str, Text(choices=("gauss_newton", "polyak_sgd", "adam", "secant"))] = key(
+    optimizer: Annotated[str, Text(choices=("gauss_newton", "polyak_sgd", "adam", "secant", "nelder_mead"))] = key(
         "optax optimiser over u = softplus^-1(parameter): gauss_newton (Levenberg-Marquardt step on the "
         "residuals, from the estimated Jacobian), polyak_sgd (Polyak step size along the gradient) or adam; or "
-        "secant, the derivative-free baseline (one parameter, one target; no gradient estimator).",
+        "a derivative-free baseline, one forward run per point and no gradient estimator: secant (one "
+        "parameter, one target) or nelder_mead (scipy's simplex on the loss; max_iterations counts points).",
         "gauss_newton")
     secant_step: Annotated[float, Real("> 0")] = key(
-        "optimizer = secant: the second point is the first plus this (parameter units).", 0.1)
+        "optimizer = secant: the second point is the first plus this; nelder_mead: the first simplex's edge "
+        "along each parameter (parameter units).", 0.1)
     learning_rate: Annotated[float, Real("> 0")] = key(
         "Scaling of the Gauss-Newton step (1 = the full step), of the Polyak step (2 = Newton's step on one "
         "residual) or Adam's learning rate.", 1.0)
