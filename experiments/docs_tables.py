@@ -977,8 +977,10 @@ def cal_gradients() -> str:
     d = load_json("calibration/validate_gradients.json")
     v = d["versions"]
     table_md = (RESULTS / "calibration" / "validate_gradients.md").read_text().strip()
-    return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {d['pairs']} antithetic "
-            f"pairs, α = {d['alpha']}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
+    alphas = ", ".join(f"{a:g}" for a in (d["alpha"] if isinstance(d["alpha"], list) else [d["alpha"]]))
+    pairs = f"{d['pairs']} antithetic pairs, " if d["pairs"] else ""
+    return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {pairs}"
+            f"α = {alphas}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
             f"its value). Command: `{d['command']}`. Source: `{RES}/calibration/validate_gradients.json` "
             f"({d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
             f"{versions_line(v)}).")

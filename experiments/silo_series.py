@@ -6,8 +6,10 @@ law) and jamming against the opening over seeds (To, Lai & Pak 2001; Zuriguel et
 
 Every member is the dry silo of ``configs/silo_2d_b8.33_dry.toml`` (same grains, walls, contact
 law, time step) with a smaller grain count, run by the same protocol as ``jaxdem run``, one after
-the other in one process. Each member is a scene of its own and compiles its own step (the silo's
-host-side protocol is not batched: see ``docs/silo.md``).
+the other, each in a fresh process. Each member is a scene of its own and compiles its own step
+(the silo's host-side protocol is not batched: see ``docs/silo.md``); in one process their
+compiled programs piled up (about 2,000 memory maps per member even with ``jax.clear_caches()``,
+against the kernel's ``vm.max_map_count`` of 65,530: a 30-member series died in LLVM at the 27th).
 
 * **beverloo**: openings b/D0 = 8 ... 16 in a silo of width 40 D0, one seed each. W is the slope of
   the discharged mass over the steady part (``jaxdem.silo.measure``). The fit is
@@ -25,8 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -59,9 +63,6 @@ def run_member(opening: float, seed: int, overrides: list[str]) -> dict:
     s = res.summary
     radius = np.asarray(scene.params.radius)
     phi = bed_solid_fraction(res.frames, geom, radius, s["fill_time_s"])
-    # every member compiles programs of its own: without this, a series of ~30 members in one process
-    # ran out of memory maps in LLVM ("Cannot allocate memory", vm.max_map_count 65530) at the 27th
-    jax.clear_caches()
     return {"opening_ratio": opening, "seed": seed, "outcome": s["outcome"], "jammed": s["jammed"],
             "discharged": s["discharged"], "grains_left": s["grains_left"], "mass_flow_rate": s["mass_flow_rate"],
             "solid_fraction": phi, "n_particles": scene.n, "wall_time_s": s["wall_time_s"],
@@ -177,9 +178,12 @@ def main(argv=None):
     t0 = time.perf_counter()
     members = []
     total = len(openings) * len(seeds)
-    for b in openings:
-        for seed in seeds:
-            m = run_member(b, seed, spec["overrides"] + args.extra)
+    # one fresh process per member (spawned: no JAX state is inherited), one at a time
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"), max_tasks_per_child=1)
+    with pool:
+        jobs = [pool.submit(run_member, b, seed, spec["overrides"] + args.extra) for b in openings for seed in seeds]
+        for (b, seed), job in zip([(b, seed) for b in openings for seed in seeds], jobs):
+            m = job.result()
             members.append(m)
             print(f"[{len(members)}/{total}] b/D0 {b:g} seed {seed}: {m['outcome']}, {m['discharged']} out, "
                   f"W {m['mass_flow_rate']:.3g} kg/(s m), phi {m['solid_fraction']:.3f}, "

@@ -48,24 +48,34 @@ def agrees(est: dict, ref: dict) -> bool | None:
                 and abs(est["mean"] - ref["mean"]) <= 0.15 * scale + 2 * np.hypot(est["se"], ref["se"]))
 
 
-ESTIMATES = ("fd_h", "fd_h2", "smoothing", "pathwise")
+def columns(result: dict) -> list[tuple[str, str]]:
+    """The estimates of a result, (row key, label), in table order: the two differences, the
+    smoothing if it was run, and one pathwise column per α (results from before several α were
+    allowed hold one, under ``pathwise``)."""
+    alphas = result["alpha"] if isinstance(result["alpha"], list) else [result["alpha"]]
+    keys = [("fd_h", "FD h (°/μ)"), ("fd_h2", "FD h/2 (reference)")]
+    if "smoothing" in result["rows"][0]:
+        keys.append(("smoothing", "smoothing"))
+    if "pathwise" in result["rows"][0]:
+        return keys + [("pathwise", f"pathwise α = {alphas[0]:g}")]
+    return keys + [(f"pathwise_{a:g}", f"pathwise α = {a:g}") for a in alphas]
 
 
 def write(result: dict, out: Path) -> None:
     """The JSON, the Markdown table and the figure of a validation ``result``, scored by :func:`agrees`."""
+    cols = columns(result)
     for row in result["rows"]:
-        for name in ESTIMATES:
+        for name, _ in cols:
             row[name]["agrees"] = agrees(row[name], row["fd_h2"])
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1))
-    rows, alpha = result["rows"], result["alpha"]
-    lines = ["| μ | peak φ (°) | FD h (°/μ) | FD h/2 (reference) | smoothing | pathwise α = %g |" % alpha,
-             "|---|---|---|---|---|---|"]
+    rows = result["rows"]
+    lines = ["| μ | peak φ (°) | " + " | ".join(label for _, label in cols) + " |",
+             "|---|---|" + "---|" * len(cols)]
     mark = {True: "", False: " ✗", None: " ?"}
     cell = lambda r, k: f"{r[k]['mean']:.3g} ± {r[k]['se']:.2g}" + mark[r[k]["agrees"]]
     for r in rows:
-        lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | {cell(r, 'fd_h')} | {cell(r, 'fd_h2')} | "
-                     f"{cell(r, 'smoothing')} | {cell(r, 'pathwise')} |")
+        lines.append(f"| {r['mu']:.2f} | {r['peak_deg']:.2f} | " + " | ".join(cell(r, k) for k, _ in cols) + " |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     import matplotlib
@@ -74,14 +84,18 @@ def write(result: dict, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4))
     mus = [r["mu"] for r in rows]
     ref = np.array([r["fd_h2"]["mean"] for r in rows])
-    for k, (name, label) in enumerate((("fd_h2", "FD h/2 (reference)"), ("fd_h", "FD h"),
-                                       ("smoothing", "antithetic smoothing"), ("pathwise", f"pathwise α={alpha}"))):
+    order = [cols[1], cols[0], *cols[2:]]
+    for k, (name, label) in enumerate(order):
         m = np.array([r[name]["mean"] for r in rows])
         ci = np.array([r[name]["ci95"] for r in rows])
         shown = np.abs(m) < 10 * np.max(np.abs(ref))     # a diverged estimate is listed, not drawn
-        x = np.array(mus) + 0.008 * (k - 1.5)
-        ax.errorbar(x[shown], m[shown], yerr=[(m - ci[:, 0])[shown], (ci[:, 1] - m)[shown]], fmt="o", capsize=3,
-                    label=label + ("" if shown.all() else " (diverged points not drawn)"))
+        x = np.array(mus) + 0.008 * (k - 0.5 * (len(order) - 1))
+        if shown.any():
+            ax.errorbar(x[shown], m[shown], yerr=[(m - ci[:, 0])[shown], (ci[:, 1] - m)[shown]], fmt="o",
+                        capsize=3, label=label + ("" if shown.all() else " (diverged points not drawn)"))
+        else:
+            ax.plot([], [], "o", label=label + " (diverged: not drawn)")
+    ax.axhline(0.0, color="0.7", lw=0.8)
     ax.set_xlabel("friction μ")
     ax.set_ylabel("d φ_peak / d μ (° per unit μ)")
     ax.set_title(f"{result['packings']} packings, bootstrap 95 % intervals", fontsize=9)
@@ -96,8 +110,11 @@ def main(argv=None):
     ap.add_argument("--mu", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9])
     ap.add_argument("--packings", type=int, default=32)
     ap.add_argument("--h", type=float, default=0.04)
-    ap.add_argument("--pairs", type=int, default=2)
-    ap.add_argument("--alpha", type=float, default=0.8)
+    ap.add_argument("--pairs", type=int, default=0,
+                    help="antithetic smoothing pairs (0: none; with one parameter its directions are ±1 and it "
+                         "is the FD h column)")
+    ap.add_argument("--alpha", type=float, nargs="+", default=[0.5, 0.2, 0.0],
+                    help="truncations of the pathwise derivative, one column each")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/calibration/validate_gradients")
     ap.add_argument("--rescore", action="store_true", help="rewrite the outputs from the stored JSON's rows")
@@ -123,7 +140,7 @@ def main(argv=None):
         prep = time.perf_counter() - t0
         for mu in args.mu:
             h = args.h
-            eps = orthogonal_directions(args.pairs, 1, rng)[:, 0]   # the estimator's directions: ±1 in 1D
+            eps = orthogonal_directions(args.pairs, 1, rng)[:, 0] if args.pairs else np.zeros(0)   # ±1 in 1D
             points = [mu + h, mu - h, mu + h / 2, mu - h / 2, *(mu + h * eps), *(mu - h * eps)]
             t0 = time.perf_counter()
             resp = model.evaluate(np.array(points)[:, None])[:, :, 0]           # (K, M): the peak
@@ -131,13 +148,16 @@ def main(argv=None):
             fd_h = (resp[0] - resp[1]) / (2 * h)
             fd_h2 = (resp[2] - resp[3]) / h
             k = args.pairs
-            smooth = np.einsum("km,k->m", (resp[4:4 + k] - resp[4 + k:]) / 2.0, eps / h) / k
-            t0 = time.perf_counter()
-            _, tangent = model.jvp(np.array([mu]), np.array([1.0]), alpha=args.alpha)
-            t_jvp = time.perf_counter() - t0
-            path = tangent[:, 0]
-            row = {"mu": mu, "peak_deg": float(np.mean(resp[:4])), "eval_s": t_eval, "jvp_s": t_jvp}
-            for name, g in (("fd_h", fd_h), ("fd_h2", fd_h2), ("smoothing", smooth), ("pathwise", path)):
+            estimates = {"fd_h": fd_h, "fd_h2": fd_h2}
+            if k:
+                estimates["smoothing"] = np.einsum("km,k->m", (resp[4:4 + k] - resp[4 + k:]) / 2.0, eps / h) / k
+            row = {"mu": mu, "peak_deg": float(np.mean(resp[:4])), "eval_s": t_eval, "jvp_s": {}}
+            for alpha in args.alpha:
+                t0 = time.perf_counter()
+                _, tangent = model.jvp(np.array([mu]), np.array([1.0]), alpha=alpha)
+                row["jvp_s"][f"{alpha:g}"] = time.perf_counter() - t0
+                estimates[f"pathwise_{alpha:g}"] = tangent[:, 0]
+            for name, g in estimates.items():
                 lo, hi = bootstrap(g)
                 row[name] = {"mean": float(np.mean(g)), "se": float(np.std(g, ddof=1) / np.sqrt(len(g))),
                              "ci95": [lo, hi]}

@@ -415,3 +415,20 @@ def test_lab_pathwise_primal_is_the_forward_run_and_truncation_tames_it():
     print(f"peak: FD {fd:.1f}/unit mu; pathwise alpha=1 {exact[1][:, 0]}, alpha=0.8 {truncated[1][:, 0]}")
     assert np.max(np.abs(exact[1][:, 0])) > 100 * abs(fd)
     assert 0.1 * abs(fd) < abs(np.mean(truncated[1][:, 0])) < 10 * abs(fd)
+
+
+def test_the_gradient_validation_scores_an_estimate_against_its_reference():
+    """experiments/validate_gradients.py's rule: within 15 % of |reference| + 2 combined SE, with the
+    estimate's own SE at most half of |reference|; a reference that noisy leaves it undecided. A
+    diverged estimate with a huge SE disagrees (it once 'agreed' through its own spread)."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from validate_gradients import agrees, columns
+    ref = {"mean": 30.0, "se": 4.0}
+    assert agrees({"mean": 25.0, "se": 3.0}, ref)                         # 5 <= 4.5 + 2·5
+    assert not agrees({"mean": 5.0, "se": 1.0}, ref)                      # 25 > 4.5 + 2·4.1
+    assert not agrees({"mean": -2e30, "se": 6e30}, ref)                   # its SE swamps the slope
+    assert agrees({"mean": 0.0, "se": 1.0}, {"mean": 10.0, "se": 6.0}) is None
+    old = {"alpha": 0.8, "rows": [{"fd_h": {}, "fd_h2": {}, "smoothing": {}, "pathwise": {}}]}
+    assert [k for k, _ in columns(old)] == ["fd_h", "fd_h2", "smoothing", "pathwise"]
+    new = {"alpha": [0.5, 0.0], "rows": [{"fd_h": {}, "fd_h2": {}, "pathwise_0.5": {}, "pathwise_0": {}}]}
+    assert [k for k, _ in columns(new)] == ["fd_h", "fd_h2", "pathwise_0.5", "pathwise_0"]
