@@ -932,6 +932,14 @@ def lab_true_triaxial() -> str:
 
 def cal_measured() -> str:
     """The calibration runs committed under experiments/results/calibration/: what each did and gave."""
+    def angles(prefix, s, targets):   # the peak, and the residual where it was a target
+        out = f"peak {s[prefix + 'peak_friction_angle_deg']:.2f} ± {s[prefix + 'peak_friction_angle_deg_se']:.2f}°"
+        if "residual_friction_angle_deg" in targets:
+            out += (f", residual {s[prefix + 'residual_friction_angle_deg']:.2f} ± "
+                    f"{s[prefix + 'residual_friction_angle_deg_se']:.2f}°")
+        return out
+
+    memory = lambda s: f"{s['peak_memory_mb'] / 1024:.1f}" if s.get("peak_memory_mb") else "–"
     rows = []
     for path in sorted((RESULTS / "calibration").glob("*.h5")):
         name = f"calibration/{path.stem}"
@@ -943,7 +951,7 @@ def cal_measured() -> str:
             rows.append([f"`{path.name}`", f"evaluate at {what}", str(len(s["seeds"])),
                          f"peak {s['peak_friction_angle_deg']:.2f} ± {s['peak_friction_angle_deg_se']:.2f}°, residual "
                          f"{s['residual_friction_angle_deg']:.2f} ± {s['residual_friction_angle_deg_se']:.2f}°",
-                         "1", f"{s['wall_time_s'] / 60:.1f}", commit])
+                         "1", f"{s['wall_time_s'] / 60:.1f}", memory(s), commit])
         else:
             tg = ", ".join(f"{k.split('_friction')[0]} {v:.2f}°" for k, v in s["targets"].items())
             got = ", ".join(f"{k} = {v:.4f}" for k, v in s["calibrated"].items())
@@ -951,12 +959,12 @@ def cal_measured() -> str:
             rows.append([f"`{path.name}`", f"{s['optimizer']}" + (f" + {s['estimator']}" if s.get("estimator") else "")
                          + f" to {tg}", str(len(s["seeds"])),
                          f"{got} after {s['iterations']} iterations ({'converged' if s['converged'] else 'not converged'}); "
-                         f"peak {s['final_peak_friction_angle_deg']:.2f} ± {s['final_peak_friction_angle_deg_se']:.2f}°"
-                         + (f"; fresh seeds: peak {ver['peak_friction_angle_deg']:.2f} ± "
-                            f"{ver['peak_friction_angle_deg_se']:.2f}°" if ver else ""),
-                         f"{s['forward_equivalents']:g}", f"{s['wall_time_s'] / 60:.1f}", commit])
-    return table(["result", "run", "packings", "result", "forward runs", "wall (min)", "commit"], rows) + (
-        f"\n\nSource: `{RES}/calibration/*.h5` (wall times on the 2-core machine).")
+                         + angles("final_", s, s["targets"])
+                         + (f"; fresh seeds: {angles('', ver, s['targets'])}" if ver else ""),
+                         f"{s['forward_equivalents']:g}", f"{s['wall_time_s'] / 60:.1f}", memory(s), commit])
+    return table(["result", "run", "packings", "result", "forward runs", "wall (min)", "peak memory (GB)", "commit"],
+                 rows) + (f"\n\nSource: `{RES}/calibration/*.h5` (wall times on the 2-core machine; peak resident "
+                          "memory of the process, where the run recorded it).")
 
 
 # ---------------------------------------------------------------------------------------------

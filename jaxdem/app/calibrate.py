@@ -71,6 +71,12 @@ def packings(cfg: dict, seeds=None, *, progress: bool | None = None) -> Prepared
                             progress=cfg["run"]["progress"] if progress is None else progress)
 
 
+def peak_memory_mb() -> float:
+    """This process's peak resident memory so far (MB), as the kernel counts it (``ru_maxrss``)."""
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _stats(values: np.ndarray) -> dict:
     """Ensemble mean and standard error of each measure, from (M, n) per-packing values."""
     out = {}
@@ -98,7 +104,7 @@ def evaluate(cfg: dict, theta, out: str | Path | None = None) -> dict:
                "peak_bias_deg_mean": model.evaluations[-1]["peak_bias_deg_mean"],
                "stages_reached": model.evaluations[-1]["stages_reached"],
                "preparation_s": model.preparation_s, "wall_time_s": time.perf_counter() - started,
-               "versions": stack}
+               "peak_memory_mb": peak_memory_mb(), "versions": stack}
     if out is not None:
         write_result(out, history={}, final={}, config_toml=dump_toml(cfg), summary=summary,
                      extra={"evaluation": {"values": values, "theta": np.asarray(theta)}})
@@ -175,7 +181,7 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations
                                              if "peak_bias_deg_mean" in e] or [np.nan])),
         "stages_reached": all(e.get("stages_reached", True) for e in model.evaluations),
-        "wall_time_s": time.perf_counter() - started, "versions": stack,
+        "wall_time_s": time.perf_counter() - started, "peak_memory_mb": peak_memory_mb(), "versions": stack,
     }
     if out is not None:
         its = result.iterations
