@@ -74,7 +74,8 @@ CASES = [
      {"fused_pairs": False}),
     ("+ segment walls", "4 segments along the cell (candidate list of the spheres near them)",
      {"n_segments": "all"}),
-    ("+ capillarity", "liquid bridges (Willett), in the jax.numpy pair pass",
+    ("+ capillarity", "liquid bridges (Willett) in the fused pair pass", {"capillary": "willett"}),
+    ("+ capillarity, jax.numpy pass", "liquid bridges (Willett), in the jax.numpy pair pass",
      {"capillary": "willett", "fused_pairs": False}),
     ("+ rolling resistance", "elastic-plastic rolling spring, mu_r = 0.1 (its own history and moment sum)",
      {"rolling": True}),
@@ -132,7 +133,7 @@ def build(dim: int, n: int, precision: str, rolling: bool = False):
         kw["pair_kernel"] = "auto"
     scene = make_scene(position=position, radius=radius, species=species, box_rows=box_rows, deforming=True,
                        thickness=cfg["sample"].get("thickness"), **kw, **extra)
-    if dim == 2:   # the capillary scene runs the jax.numpy pass; the baseline is the fused one where it exists
+    if dim == 2:   # the baseline: the fused pass where it exists, dry
         from jaxdem.engine.scene import use_fused_pairs
         scene = replace(scene, features=replace(scene.features, fused_pairs=use_fused_pairs(kw["pair_kernel"]),
                                                 capillary=""))

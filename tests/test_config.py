@@ -942,20 +942,23 @@ def test_rolling_and_rotation_blocked_keys():
     assert str(err(bad)) == "config error: contact.rolling = 1: must be true or false"
 
 
-def test_fused_pass_refuses_liquid_bridges():
+def test_the_fused_pass_takes_rolling_resistance_and_liquid_bridges():
+    """Neither is a reason to leave the fused pass: "auto" picks it on the CPU, and a wet silo
+    config asking for it is valid."""
     import jax
 
     from jaxdem.engine import Material, fused, make_scene
-    from jaxdem.engine.scene import use_fused_pairs
+    from jaxdem.engine.scene import Capillary
+    from jaxdem.io.config import load_config
 
-    assert use_fused_pairs("auto", capillary=True) is False and use_fused_pairs("xla", capillary=True) is False
-    with pytest.raises(ValueError, match="run.pair_kernel = 'fused' does not implement capillary"):
-        use_fused_pairs("fused", capillary=True)
-    if fused.available():   # rolling resistance is in the fused pass
-        scene = make_scene(dim=2, position=[[0.0, 0.0], [1.9e-3, 0.0]], radius=[1e-3, 1e-3], species=[0, 0],
-                           materials={"g": Material(1e9, 0.2, 2500.0, friction=0.5, rolling_friction=0.1)},
-                           species_names=["g"], rolling=True)
-        assert scene.features.rolling and scene.features.fused_pairs is (jax.default_backend() == "cpu")
+    if fused.available():
+        for kw in (dict(rolling=True), dict(capillary=Capillary(water_content=0.003))):
+            scene = make_scene(dim=2, position=[[0.0, 0.0], [1.9e-3, 0.0]], radius=[1e-3, 1e-3], species=[0, 0],
+                               materials={"g": Material(1e9, 0.2, 2500.0, friction=0.5, rolling_friction=0.1)},
+                               species_names=["g"], **kw)
+            assert scene.features.fused_pairs is (jax.default_backend() == "cpu"), kw
+    cfg = load_config("configs/silo_2d_b4_wet.toml", ["run.pair_kernel=fused"])
+    assert cfg["capillary"]["water_content"] > 0 and cfg["run"]["pair_kernel"] == "fused"
 
 
 # --------------------------------------------------------------------------- reference page and `jaxdem config`

@@ -337,7 +337,7 @@ def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
 
 
 def _one_pair_operands(real):
-    """Loop 1's arguments for one 3D pair (frictional, spinning, rolling, damped Hertz) and a padded block."""
+    """Loop 1's arguments for one 3D pair (frictional, spinning, rolling, damped Hertz, wet) and a padded block."""
     n, cap = 2, fused.BLOCK
     idx = np.full((2, cap), n, np.int32)
     idx[:, 0] = (0, 1)
@@ -348,8 +348,9 @@ def _one_pair_operands(real):
     rolling[0] = (1e-6, 2e-6, -1e-6)
     return (idx, arr([0.0, 0.0, 0.0], [0.95, 0.1, 0.05]), arr([0.1, 0.0, 0.02], [-0.1, 0.03, 0.0]),
             arr([0.0, 0.0, 1.0], [0.5, 0.0, 0.0]), np.eye(3, dtype=real), np.zeros((3, 3), real), arr(0.5, 0.5),
-            arr(1.0, 1.2), np.zeros(2, np.int32), arr(1e3), arr(0.3), arr(0.5), arr(0.8), arr(0.1), real(0.0),
-            real(1e-3), history, rolling, np.zeros((cap, 3), real), np.zeros((cap, 3), real),
+            arr(1.0, 1.2), np.zeros(2, np.int32), arr(1e3), arr(0.3), arr(0.5), arr(0.8), arr(0.1),
+            arr(1e-3, 1e-3), real(0.0), real(1e-3), real(0.07), real(0.2), history, rolling, np.zeros((cap, 1), real),
+            np.zeros((cap, 3), real), np.zeros((cap, 3), real), np.zeros((cap, 1), real),
             np.zeros((cap, 8), real), np.zeros((1, 9), real), np.zeros((cap, 3), real), np.zeros((cap, 3), real),
             np.zeros(cap, real), np.zeros(cap, real))
 
@@ -359,7 +360,8 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     """Loop 1 compiled for float32 arrays types its arithmetic float32 (no float64 constant promotes
     it), and its outputs are the float64 loop's to float32 round-off."""
     flags = (fused.FLAG_HERTZ | fused.FLAG_DAMPED | fused.FLAG_TANGENTIAL | fused.FLAG_ROTATION | fused.FLAG_3D
-             | fused.FLAG_ONE_SPECIES | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL | fused.FLAG_ROLLING)
+             | fused.FLAG_ONE_SPECIES | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL | fused.FLAG_ROLLING
+             | fused.FLAG_CAPILLARY)
     from numba import njit
     options = {k: v for k, v in fused.slot_pass.targetoptions.items() if k != "nopython"}
     loop = njit(**{**options, "cache": False})(fused.slot_pass.py_func)   # compiled (and typed) here
@@ -371,10 +373,10 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     sig = next(s for s in loop.signatures if s[4].dtype == fused.types.float32)
     typemap = loop.overloads[sig].type_annotation.typemap
     names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit",
-             "krdt", "turn", "ux", "cap", "cut")
+             "krdt", "turn", "ux", "cap", "cut", "vol", "s_c", "sep", "attraction", "s_plus", "t", "net")
     kinds = {name: {str(t) for v, t in typemap.items() if v.split(".")[0] == name} for name in names}
     assert all(kinds[name] == {"float32"} for name in names), kinds
     f32, f64 = outs[np.float32], outs[np.float64]
-    for k in (18, 19, 20, 22, 23, 24):                      # ft_out, mr_out, packed, branch, normal, fn_out
+    for k in (22, 23, 24, 25, 27, 28, 29):   # ft_out, mr_out, bridge_out, packed, branch, normal, fn_out
         assert np.any(f64[k][0] != 0)
         np.testing.assert_allclose(f32[k][0], f64[k][0], rtol=2e-6, atol=1e-6 * np.max(np.abs(f64[k][0])))

@@ -13,11 +13,12 @@ them are not required.
 Each case is a small random scene: 40 spheres of random radii and species placed one
 by one in contact with an earlier one, overlaps random in 0.1–1 % of the smaller radius
 (in a sheared periodic cell, contacts cross its faces), with random velocities, spins,
-a random tangential history on every pair (and a rolling moment of 0 to 1.6 times its cap)
-and, in a deforming cell, a random velocity gradient; at these speeds some dashpots pull a
-contact's force to zero, and some contacts slide (or roll) while others stick. Compared: net
-forces and moments, the new tangential history and rolling moments, the contact virial and
-the per-slot contact set when the case asks for them.
+a random tangential history on every pair (and a rolling moment of 0 to 1.6 times its cap, and
+a liquid bridge on about 60 % of the slots) and, in a deforming cell, a random velocity gradient; at these speeds some dashpots pull a
+contact's force to zero, some contacts slide (or roll) while others stick, and some bridges
+hold across a gap while others break. Compared: net forces and moments, the new tangential
+history, rolling moments and bridges, the contact virial and the per-slot contact set when the
+case asks for them.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ import pytest
 
 from jaxdem.engine import Material, fused, make_scene
 from jaxdem.engine.forces import evaluate
+from jaxdem.engine.scene import Capillary
 
 pytestmark = pytest.mark.skipif(not fused.available(), reason="numba not installed")
 
@@ -47,6 +49,7 @@ SWITCHES = {
     "precision": ("float32", "float64"),
     "contact_set": (False, True),   # what the call asks for: the per-slot contact set (records)
     "virial": (False, True),        # and the contact virial (the servo)
+    "capillary": (False, True),     # liquid bridges (Willett's law; Rabinovich's in the all-on case)
 }
 
 
@@ -106,16 +109,22 @@ def pairwise_cases(switches=SWITCHES, restarts: int = 10, tries: int = 30):
 
 
 #: The pairwise cases, and every feature on in 3D float64, where interactions of three or more
-#: switches (rolling in a deforming periodic cell with several species) are likeliest to show.
+#: switches (rolling in a deforming periodic cell with several species) are likeliest to show;
+#: its liquid bridges follow Rabinovich's law, the other cases' Willett's.
 ALL_ON = dict(law="hertz_mindlin", dashpot=True, tangential=True, rotation=True, rolling=True, deforming=True,
-              periodic=True, species=3, dim=3, precision="float64", contact_set=True, virial=True)
-CASES = pairwise_cases() + [ALL_ON]
+              periodic=True, species=3, dim=3, precision="float64", contact_set=True, virial=True, capillary=True,
+              capillary_law="rabinovich")
+PAIRWISE = pairwise_cases()
+CASES = PAIRWISE + [ALL_ON]
 #: Worst relative difference |fused − reference|_max / |reference|_max over the cases and the
-#: compared quantities, measured: 7.7e-14 in float64 (the case with every feature on), 2.4e-5 in
+#: compared quantities, measured: 5.8e-14 in float64 (the case with every feature on), 1.9e-5 in
 #: float32 (the jax.numpy pass takes the overlaps, 1e-6 to 1e-5 m, as differences of float32
 #: centre distances of ~2.5e-3 m, as do the fused loops, each in its own order of operations).
 #: Tolerances a few times above.
 TOLERANCE = {"float64": 3e-13, "float32": 1e-4}
+#: Surface tension (N/m) that makes the bridges' pull (2πRγ cos θ ≈ 6 N) of the order of the contact
+#: forces, so that an error in it shows in the compared forces (water's 0.07 N/m would be 10⁻⁵ of them).
+SURFACE_TENSION = 1.0e3
 N_SPHERES = 40   # one size for every case: the neighbor list's eager build compiles once per shape
 MATERIALS = [Material(young_modulus=4.8e10, poisson_ratio=0.2, density=2800.0, friction=0.4, restitution=0.6,
                       rolling_friction=0.1),
@@ -129,19 +138,19 @@ def _case_id(case):
     short = dict(law=lambda v: v[:5], species=lambda v: f"{v}sp", dim=lambda v: f"{v}d",
                  precision=lambda v: "f32" if v == "float32" else "f64")
     return "-".join(short[k](v) if k in short else (k if v else f"no_{k}") for k, v in case.items()
-                    if k in short or isinstance(v, bool))
+                    if k in short or isinstance(v, bool)) + (f"-{case['capillary_law']}" if "capillary_law" in case else "")
 
 
 def test_the_cases_cover_every_pair_of_switch_values():
     """Every allowed pair of values of two switches occurs in a case, and no case is one that
     cannot be built; far fewer cases than the product."""
-    covered = set().union(*(pairs_of(c) for c in CASES))
+    covered = set().union(*(pairs_of(c) for c in PAIRWISE))
     missing = [p for p in required_pairs() if p not in covered]
     assert not missing, missing
-    assert all(allowed(c) and set(c) == set(SWITCHES) for c in CASES)
-    assert all(c[a] in SWITCHES[a] for c in CASES for a in c)
+    assert all(allowed(c) and set(c) == set(SWITCHES) for c in PAIRWISE)
+    assert all(c[a] in SWITCHES[a] for c in PAIRWISE for a in c)
     print(f"{len(CASES)} cases cover the {len(required_pairs())} pairs of {len(SWITCHES)} switches")
-    assert len(CASES) <= 9
+    assert len(CASES) <= 10
 
 
 def _cluster(n, dim, rng, rows=None):
@@ -196,12 +205,16 @@ def _random_scene(case, seed):
     sc = make_scene(dim=dim, position=x, radius=r, species=species, materials=mats, species_names=list(mats),
                     box_rows=rows, model=case["law"], rotation=case["rotation"], tangential=case["tangential"],
                     dashpot=case["dashpot"], deforming=case["deforming"], precision=case["precision"],
-                    pair_kernel="xla", rolling=case["rolling"])
+                    pair_kernel="xla", rolling=case["rolling"],
+                    capillary=Capillary(water_content=0.003, surface_tension=SURFACE_TENSION,
+                                        contact_angle=0.2, law=case.get("capillary_law", "willett"))
+                    if case["capillary"] else None)
     f = sc.features
     assert (f.law.value, f.normal_damping, f.tangential, f.rotation, f.rolling, f.deforming, f.periodic, f.dim) == (
         case["law"], case["dashpot"], case["tangential"], case["rotation"], case["rolling"], case["deforming"],
         case["periodic"], dim)
     assert not f.fused_pairs and (sc.params.pairs.effective_young.size == 1) == (case["species"] == 1)
+    assert bool(f.capillary) == case["capillary"]
     st = sc.state
     valid = np.asarray(st.neighbors.idx[0]) < n
     reference = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=True, virial=True))
@@ -226,6 +239,8 @@ def _random_scene(case, seed):
         rolling = (rng.uniform(0.0, 1.6, len(cap)) * cap / np.linalg.norm(u, axis=1))[:, None] * u
         rolling[~valid] = 0.0
         st = st.set(pair_rolling=jnp.asarray(rolling, sc.dtype))
+    if case["capillary"]:   # a bridge on about 60 % of the slots: kept, stretched or broken by the pass
+        st = st.set(pair_bridge=jnp.asarray(((rng.random(st.pair_bridge.shape) < 0.6) & valid[:, None]), sc.dtype))
     if case["deforming"]:   # |L x| ~ 1 m/s over a contact's branch
         st = st.set(strain_rate=jnp.asarray(rng.normal(0.0, 500.0, (dim, dim)), sc.dtype))
     return sc, st, reference
@@ -245,6 +260,8 @@ def compare(sc, st, reference, contact_set=True, virial=True):
     rel = {name: _relative(getattr(ref, name), getattr(got, name)) for name in ("force", "pair_history")}
     if sc.features.rolling:
         rel["pair_rolling"] = _relative(ref.pair_rolling, got.pair_rolling)
+    if sc.features.capillary:   # whether each bridge holds: the same in both, exactly
+        np.testing.assert_array_equal(np.asarray(ref.pair_bridge), np.asarray(got.pair_bridge))
     if sc.features.rotation:
         rel["torque"] = _relative(ref.torque, got.torque)
     else:
@@ -269,6 +286,19 @@ def test_fused_pass_matches_the_jax_numpy_pass(k):
     rel, ref, _ = compare(sc, st, reference, case["contact_set"], case["virial"])
     p = ref.pairs
     active = np.asarray(p.active)
+    bridges = ""
+    if case["capillary"]:
+        # stretched bridges (apart, still pulling), broken ones, and contacts that pull less than
+        # they push; the contact checks below read the forces without the bridges
+        gap = -(np.asarray(sc.params.radius)[np.minimum(np.asarray(p.i), sc.n - 1)]
+                + np.asarray(sc.params.radius)[np.minimum(np.asarray(p.j), sc.n - 1)]
+                - np.linalg.norm(np.asarray(p.branch, np.float64), axis=1))
+        had, now = np.asarray(st.pair_bridge)[:, 0] > 0, np.asarray(ref.pair_bridge)[:, 0] > 0
+        stretched, broken = int(np.sum(now & (gap > 0))), int(np.sum(had & ~now))
+        assert stretched > 0 and broken > 0 and np.all(np.asarray(p.normal_force)[now & (gap > 0)] < 0)
+        bridges = f", {stretched} stretched and {broken} broken bridges"
+        dry = sc.with_features(capillary="")
+        p = jax.jit(functools.partial(evaluate, dry.features, dry.space))(dry.params, st).pairs
     fn, ft = np.asarray(p.normal_force), np.linalg.norm(np.asarray(p.tangential_force), axis=1)
     # the scene exercises what its switches compile in
     assert active.sum() >= sc.n - 1, "a connected cluster has at least n − 1 contacts"
@@ -297,7 +327,7 @@ def test_fused_pass_matches_the_jax_numpy_pass(k):
         assert np.any(np.abs(s[j] - s[i]) > 0.5)
     worst = max(rel.values())
     print(f"case {k} {_case_id(case)}: {active.sum()} contacts ({clipped} at F_n = 0, {sliding} sliding, "
-          f"{rolling_caps} rolling moments at the cap), "
+          f"{rolling_caps} rolling moments at the cap{bridges}), "
           f"worst {worst:.1e}: "
           + " ".join(f"{name} {v:.1e}" for name, v in rel.items()))
     assert worst <= TOLERANCE[case["precision"]], rel
@@ -308,7 +338,7 @@ def test_zero_friction_with_tangential_springs_gives_the_frictionless_forces():
     rotation compiled in is a frictional law at μ = 0, whose forces are those of the scene
     without them, in both passes (bit for bit: the tangential force is the trial force times 0)."""
     case = dict(law="hertz_mindlin", dashpot=True, tangential=True, rotation=True, rolling=False, deforming=True,
-                periodic=True, species=3, dim=3, precision="float64")
+                periodic=True, species=3, dim=3, precision="float64", capillary=False)
     sc, st, _ = _random_scene(case, seed=7)
     pt = sc.params.pairs
     params = sc.params.set(pairs=pt.set(friction=jnp.zeros_like(pt.friction)))

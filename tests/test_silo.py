@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdem.engine import Material, Wall, make_scene, run
+from jaxdem.engine import Material, Wall, fused, make_scene, run
 from jaxdem.engine.forces import evaluate
 from jaxdem.engine.scene import Capillary, Segment
 from jaxdem.physics import capillary
@@ -34,12 +34,12 @@ def e_star_pair():
 
 
 def scene(position, radius=R, segments=(), walls=(), friction=0.0, restitution=1.0, gravity=None,
-          rolling_friction=None, **kw):
+          rolling_friction=None, pair_kernel="xla", **kw):
     position = np.atleast_2d(np.asarray(position, float))
     n = len(position)
     return make_scene(dim=2, position=position, radius=np.full(n, radius), species=np.zeros(n, int),
                       materials=mats(friction, restitution, rolling_friction or 0.0), species_names=["g"],
-                      segments=segments, walls=walls, gravity=gravity, pair_kernel="xla",
+                      segments=segments, walls=walls, gravity=gravity, pair_kernel=pair_kernel,
                       rolling=rolling_friction is not None, **kw)
 
 
@@ -87,12 +87,16 @@ def test_bridge_force_gradient_matches_finite_differences():
         assert float(jax.grad(f)(s)) == pytest.approx(float(fd), rel=1e-6)
 
 
-def test_a_wet_pair_rests_where_hertz_balances_the_bridge():
+@pytest.mark.parametrize("pair_kernel", ["xla", pytest.param("fused", marks=pytest.mark.skipif(
+    not fused.available(), reason="numba not installed"))])
+def test_a_wet_pair_rests_where_hertz_balances_the_bridge(pair_kernel):
     """Two touching wet spheres, no gravity, damped: at rest the Hertz force equals the bridge's
-    pull at contact, 4/3 E* √R* δ^{3/2} = 2π R γ cos θ (R the Derjaguin radius, R* = R/2)."""
+    pull at contact, 4/3 E* √R* δ^{3/2} = 2π R γ cos θ (R the Derjaguin radius, R* = R/2), on
+    both pair passes."""
     cap = Capillary(0.003, surface_tension=0.0727, contact_angle=0.2)
     sc = scene([[0.01, 0.01], [0.01 + 2 * R - 1e-9, 0.01]], restitution=0.3, capillary=cap, damping=200.0,
-               domain=[0.02, 0.02])
+               domain=[0.02, 0.02], pair_kernel=pair_kernel)
+    assert sc.features.fused_pairs is (pair_kernel == "fused")
     out = run(sc, 40000, 1000, progress=False)
     st = out.scene.state
     delta = 2 * R - float(jnp.linalg.norm(st.position[1] - st.position[0]))
@@ -288,7 +292,7 @@ def test_jam_detection_on_silos_that_must_jam_and_must_flow(opening, jams, tmp_p
 
 
 @pytest.mark.parametrize("override, message", [
-    (["dim=3", "run.gravity=[0.0, 0.0, -9.81]"], "dim"), (["capillary.water_content=0.003", "run.pair_kernel=fused"], "run.pair_kernel"),
+    (["dim=3", "run.gravity=[0.0, 0.0, -9.81]"], "dim"),
     (["silo.opening_ratio=50"], "silo.opening_ratio"), (["silo.diameters=[0.003, 0.002]"], "silo.diameters"),
     (["run.gravity=[9.81, 0.0]"], "run.gravity")])
 def test_bad_silo_configs_name_the_key(override, message):

@@ -250,7 +250,10 @@ def _reference_sums(features: Features, space, contact_set: bool, virial: bool, 
     None, virial or None, force, torque, new history)``."""
     size = state.neighbors.idx.shape[1] if size is None else size
     pairs, force, torque, ft = _pair_sums(features, space, params, state, size)
-    return (pairs if contact_set else None), (contact_virial(pairs) if virial else None), force, torque, ft
+    w = None
+    if virial:   # the contacts, and with liquid bridges every slot a bridge holds (stretched ones pull)
+        w = contact_virial(pairs, (pairs.active | (ft[2][:, 0] > 0)) if features.capillary else None)
+    return (pairs if contact_set else None), w, force, torque, ft
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))

@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdem.geometry.contact_set import ContactSet
+from jaxdem.physics.capillary import TAPER
 from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
@@ -98,12 +99,17 @@ FLAG_VIRIAL = 512
 #: Rolling resistance: the elastic–plastic rolling spring of :func:`jaxdem.physics.contact.rolling_moment`,
 #: with its own history (``roll_hist``, overwritten by ``mr_out``) and its own moment sum.
 FLAG_ROLLING = 1024
+#: Pendular liquid bridges (:mod:`jaxdem.physics.capillary`): the bridge of each slot (its own
+#: history, ``bridge_hist``, overwritten by ``bridge_out``) and its attraction in the normal force;
+#: with :data:`FLAG_RABINOVICH` Rabinovich et al.'s closed form, else Willett et al.'s.
+FLAG_CAPILLARY = 2048
+FLAG_RABINOVICH = 4096
 
 #: Slots per vector block of loop 1, and the rows of its stack block (one per output column).
 BLOCK = 64
 (_BX, _BY, _BZ, _NX, _NY, _NZ, _OVERLAP, _FN, _TX, _TY, _TZ,
- _FX, _FY, _FZ, _MX, _MY, _MZ, _HALF, _RX, _RY, _RZ) = range(21)
-_SCRATCH = 21 * BLOCK
+ _FX, _FY, _FZ, _MX, _MY, _MZ, _HALF, _RX, _RY, _RZ, _BRIDGE) = range(22)
+_SCRATCH = 22 * BLOCK
 
 
 #: Columns of a slot's row of the packed sums buffer by dimension (index 2 or 3), which loop 1
@@ -152,9 +158,11 @@ INPUTS = (
     Operand("friction", "real", ("species2",)),
     Operand("kratio", "real", ("species2",)),
     Operand("rolling_mu", "real", ("species2",)),     # μ_r (read with FLAG_ROLLING only)
-    Operand("scalars", "real", (2,)),                 # linear stiffness, dt
+    Operand("share", "real", ("wet",)),               # each grain's liquid per bridge (FLAG_CAPILLARY)
+    Operand("scalars", "real", (4,)),                 # linear stiffness, dt, γ cos θ, θ
     Operand("history", "real", ("capacity", "dim")),  # overwritten by ft_out (an alias)
     Operand("roll_hist", "real", ("rolling", "angular")),  # rolling moments, overwritten by mr_out
+    Operand("bridge_hist", "real", ("bridges", 1)),   # 1 where a liquid bridge holds, overwritten by bridge_out
     Operand("slots", "int32", ("n", "width")),        # the slot map
 )
 #: Results of every call.
@@ -165,6 +173,7 @@ OUTPUTS = (
     Operand("packed", "real", ("capacity", "packed")),   # loop 1 → loop 2 (scratch)
     Operand("virial", "real", ("dim2",)),
     Operand("mr_out", "real", ("rolling", "angular")),   # the new rolling moments (one row without rolling)
+    Operand("bridge_out", "real", ("bridges", 1)),       # the new liquid bridges (one row when dry)
 )
 #: Results of a call with :data:`FLAG_CONTACTS` (the per-slot contact set), after
 #: :data:`OUTPUTS`; without it the kernel gets empty arrays in their place.
@@ -177,15 +186,17 @@ CONTACT_OUTPUTS = (
 #: Inputs and outputs that share one buffer: the new tangential forces overwrite the history,
 #: the new rolling moments theirs.
 ALIASES = {[op.name for op in INPUTS].index(a): [op.name for op in OUTPUTS].index(b)
-           for a, b in (("history", "ft_out"), ("roll_hist", "mr_out"))}
+           for a, b in (("history", "ft_out"), ("roll_hist", "mr_out"), ("bridge_hist", "bridge_out"))}
 
 
-def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int, rolling: bool = False) -> dict:
+def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int, rolling: bool = False,
+           capillary: bool = False) -> dict:
     """The sizes operand shapes are written in (``rolling``: rows of the rolling history, the
-    capacity with rolling resistance, else 1, a placeholder the loops never read)."""
+    capacity with rolling resistance, else 1, a placeholder the loops never read; ``bridges`` and
+    ``wet`` alike: the capacity and n with liquid bridges, else 1)."""
     return dict(n=n, dim=dim, angular=1 if dim == 2 else 3, capacity=capacity, width=width,
                 species2=n_species * n_species, packed=packed_width(dim), dim2=dim * dim,
-                rolling=capacity if rolling else 1)
+                rolling=capacity if rolling else 1, bridges=capacity if capillary else 1, wet=n if capillary else 1)
 
 
 def _shape(op: Operand, sizes: dict) -> tuple:
@@ -243,8 +254,8 @@ if HAVE_NUMBA:
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
-                  kratio, rolling_mu, lin_k, dt, history, roll_hist, ft_out, mr_out, packed, virial, branch, normal,
-                  fn_out, over_out):
+                  kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist, bridge_hist,
+                  ft_out, mr_out, bridge_out, packed, virial, branch, normal, fn_out, over_out):
         """Loop 1 over the slots ``lo ≤ s < hi`` (``lo`` a multiple of :data:`BLOCK`); the
         outputs ``ft_out``, ``packed`` and the contact set are indexed by s − lo, ``virial``
         by the global block number (a block's Σ f ⊗ l, row-major). Arrays are C-ordered;
@@ -264,11 +275,15 @@ if HAVE_NUMBA:
         contacts = (flags & FLAG_CONTACTS) != 0
         want_virial = (flags & FLAG_VIRIAL) != 0
         rolling = (flags & FLAG_ROLLING) != 0     # implies tangential and rotation (Features checks it)
+        capillary = (flags & FLAG_CAPILLARY) != 0
+        rabinovich = (flags & FLAG_RABINOVICH) != 0
         moments = tangential and rotation
         _wide_vectors()
         # the constants in the scene's floating type (math.sqrt would return float64: np.sqrt)
         zero, one, half, two = _real(0.0, pos), _real(1.0, pos), _real(0.5, pos), _real(2.0, pos)
         four_thirds, three_halves, nine_quarters = _real(4.0 / 3.0, pos), _real(1.5, pos), _real(2.25, pos)
+        two_pi, three_r, pi = _real(2.0 * math.pi, pos), _real(3.0, pos), _real(math.pi, pos)
+        willett_1, willett_2, taper = _real(2.1, pos), _real(10.0, pos), _real(TAPER, pos)
         n = pos.shape[0]
         d = 3 if three else 2
         mcol = d                      # columns of packed: f, then n × F_t, then δ/2
@@ -394,6 +409,26 @@ if HAVE_NUMBA:
                     out[_RX * BLOCK + b] = ux * cut if on else zero
                     out[_RY * BLOCK + b] = uy * cut if on else zero
                     out[_RZ * BLOCK + b] = uz * cut if on else zero
+                net = fn
+                if capillary:   # a liquid bridge (jaxdem.physics.capillary.bridge), written out for one slot
+                    gap = -overlap
+                    vol = share[i] + share[j]
+                    s_c = (one + half * contact_angle) * np.cbrt(vol)
+                    exists = valid and (gap <= zero or (bridge_hist[slot, 0] > zero and gap < s_c))
+                    sep = gap if gap > zero else zero
+                    rad = two * r_star                      # the Derjaguin radius 2 R1 R2 / (R1 + R2)
+                    attraction = two_pi * rad * gamma_cos   # at contact
+                    if rabinovich:
+                        sep_safe = sep if sep > zero else one
+                        d_sp = half * sep_safe * (-one + np.sqrt(one + two * vol / (pi * rad * sep_safe * sep_safe)))
+                        attraction = attraction / (one + sep_safe / (two * d_sp)) if sep > zero else attraction
+                    else:
+                        s_plus = half * sep * np.sqrt(rad / vol)
+                        attraction = attraction / (one + willett_1 * s_plus + willett_2 * s_plus * s_plus)
+                    t = (s_c - gap) / (taper * s_c)
+                    t = zero if t < zero else (one if t > one else t)
+                    net = fn - attraction * (t * t * (three_r - two * t)) if exists else fn
+                    out[_BRIDGE * BLOCK + b] = one if exists else zero
                 if contacts or want_virial:
                     out[_BX * BLOCK + b] = bx if valid else zero
                     out[_BY * BLOCK + b] = by if valid else zero
@@ -403,15 +438,15 @@ if HAVE_NUMBA:
                     out[_NY * BLOCK + b] = ny if valid else zero
                     out[_NZ * BLOCK + b] = nz if valid else zero
                     out[_OVERLAP * BLOCK + b] = overlap if valid else zero
-                    out[_FN * BLOCK + b] = fn
+                    out[_FN * BLOCK + b] = net
                 out[_TX * BLOCK + b] = tx
                 out[_TY * BLOCK + b] = ty
                 out[_TZ * BLOCK + b] = tz
                 # what loop 2 sums: the force on i, and for the moments n × F_t and δ/2
                 # (the moment on either end is (R_p − δ/2) n × F_t)
-                out[_FX * BLOCK + b] = tx - fn * nx
-                out[_FY * BLOCK + b] = ty - fn * ny
-                out[_FZ * BLOCK + b] = tz - fn * nz
+                out[_FX * BLOCK + b] = tx - net * nx
+                out[_FY * BLOCK + b] = ty - net * ny
+                out[_FZ * BLOCK + b] = tz - net * nz
                 if moments:
                     out[_MX * BLOCK + b] = ny * tz - nz * ty
                     out[_MY * BLOCK + b] = nz * tx - nx * tz
@@ -432,6 +467,8 @@ if HAVE_NUMBA:
                         mr_out[s, 2] = out[_RZ * BLOCK + b]
                     else:
                         mr_out[s, 0] = out[_RZ * BLOCK + b]
+                if capillary:
+                    bridge_out[s, 0] = out[_BRIDGE * BLOCK + b]
                 if moments:
                     if three:
                         packed[s, mcol], packed[s, mcol + 1] = out[_MX * BLOCK + b], out[_MY * BLOCK + b]
@@ -543,9 +580,9 @@ if HAVE_NUMBA:
         unpacked into are checked against the tables when this module loads."""
         literally(flags)
         (chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
-         rolling_mu, scalars, history, roll_hist, slots, ft_out, force, torque, packed, virial, mr_out, branch, normal,
-         fn_out, over_out) = operands
-        lin_k, dt = scalars[0], scalars[1]
+         rolling_mu, share, scalars, history, roll_hist, bridge_hist, slots, ft_out, force, torque, packed, virial,
+         mr_out, bridge_out, branch, normal, fn_out, over_out) = operands
+        lin_k, dt, gamma_cos, contact_angle = scalars[0], scalars[1], scalars[2], scalars[3]
         pieces = chunks[0]
         want_virial = (flags & FLAG_VIRIAL) != 0
         n = pos.shape[0]
@@ -559,8 +596,9 @@ if HAVE_NUMBA:
             lo = ((k * n_blocks) // pieces) * BLOCK
             hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
             slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                      friction, kratio, rolling_mu, lin_k, dt, history, roll_hist, ft_out[lo:hi], mr_out[lo:hi],
-                      packed[lo:hi], blocks, branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+                      friction, kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist,
+                      bridge_hist, ft_out[lo:hi], mr_out[lo:hi], bridge_out[lo:hi], packed[lo:hi], blocks,
+                      branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
             if (flags & FLAG_CONTACTS) != 0:
                 lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
                 zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
@@ -771,7 +809,8 @@ def flags_of(features) -> int:
     bits = ((features.law is NormalLaw.HERTZ, FLAG_HERTZ), (features.normal_damping, FLAG_DAMPED),
             (features.tangential, FLAG_TANGENTIAL), (features.rotation, FLAG_ROTATION),
             (features.deforming, FLAG_DEFORMING), (features.periodic, FLAG_PERIODIC), (features.dim == 3, FLAG_3D),
-            (features.rolling, FLAG_ROLLING))
+            (features.rolling, FLAG_ROLLING), (bool(features.capillary), FLAG_CAPILLARY),
+            (features.capillary == "rabinovich", FLAG_RABINOVICH))
     return sum(bit for on, bit in bits if on)
 
 
@@ -798,17 +837,21 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
     flags = (flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
              | (FLAG_CONTACTS if contact_set else 0) | (FLAG_VIRIAL if virial else 0))
-    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling)
+    wet = bool(features.capillary)
+    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling, wet)
     flat = lambda t: jnp.asarray(t).reshape(-1)
     values = dict(
         chunks=np.array([chunks], np.int32), idx=idx, pos=state.position, vel=state.velocity,
         omega=state.angular_velocity.reshape(n, sizes["angular"]), box=state.box, lgrad=state.strain_rate,
         radius=params.radius, mass=params.mass, species=params.species, e_star=flat(pt.effective_young),
         damping=flat(pt.damping), friction=flat(pt.friction), kratio=flat(pt.stiffness_ratio),
-        rolling_mu=flat(pt.rolling_friction),
-        scalars=jnp.stack([jnp.asarray(params.linear_stiffness, dtype), jnp.asarray(params.dt, dtype)]),
+        rolling_mu=flat(pt.rolling_friction), share=params.bridge_share if wet else jnp.zeros((1,), dtype),
+        scalars=jnp.stack([jnp.asarray(x, dtype) for x in (params.linear_stiffness, params.dt,
+                                                            params.gamma_cos if wet else 0.0,
+                                                            params.contact_angle if wet else 0.0)]),
         history=state.pair_history, slots=slots,
-        roll_hist=state.pair_rolling if features.rolling else jnp.zeros((1, sizes["angular"]), dtype))
+        roll_hist=state.pair_rolling if features.rolling else jnp.zeros((1, sizes["angular"]), dtype),
+        bridge_hist=state.pair_bridge if wet else jnp.zeros((1, 1), dtype))
     if set(values) != {op.name for op in INPUTS}:
         raise RuntimeError(f"operands {sorted(values)} are not those of fused.INPUTS")
     operands = []
@@ -835,6 +878,9 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
         mu = pt.friction[params.species[jnp.minimum(i, n - 1)], params.species[jnp.minimum(j, n - 1)]]
         pairs = ContactSet(i=i, j=j, active=valid & (overlap > 0), branch=branch, normal=normal,
                            normal_force=fn, tangential_force=ft, friction=mu)
-    new_history = (ft, out["mr_out"], None) if features.rolling else ft   # as _reference_sums returns it
+    if features.rolling or wet:   # as _reference_sums returns it
+        new_history = (ft, out["mr_out"] if features.rolling else None, out["bridge_out"] if wet else None)
+    else:
+        new_history = ft
     return (pairs, (w.reshape(dim, dim) if virial else None), force, torque.reshape(state.angular_velocity.shape),
             new_history)

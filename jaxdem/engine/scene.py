@@ -172,19 +172,11 @@ def critical_time_step(law: NormalLaw, materials, species, radius, mass, walls_e
     return timestep.linear_critical_time_step(np.min(mass) / 2.0, k)
 
 
-def use_fused_pairs(pair_kernel: str, capillary: bool = False) -> bool:
-    """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused.
-
-    The fused loops do not implement liquid bridges: with ``capillary``, ``"auto"`` is the
-    ``jax.numpy`` pass and ``"fused"`` an error."""
+def use_fused_pairs(pair_kernel: str) -> bool:
+    """Resolve ``run.pair_kernel``: whether the sphere–sphere pass runs fused."""
     if pair_kernel not in ("auto", "fused", "xla"):
         raise ValueError(f"run.pair_kernel must be 'auto', 'fused' or 'xla', got {pair_kernel!r}")
     on_cpu = jax.default_backend() == "cpu"
-    if capillary:
-        if pair_kernel == "fused":
-            raise ValueError("run.pair_kernel = 'fused' does not implement capillary forces "
-                             "(capillary.water_content > 0): use 'auto' or 'xla'")
-        return False
     if pair_kernel == "fused":
         if not fused.available():
             raise ValueError("run.pair_kernel = 'fused' needs numba (pip install numba); use 'xla' or 'auto'")
@@ -320,7 +312,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         dim=dim, law=law, rotation=rotates, tangential=bool(tangential),
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
-        fused_pairs=use_fused_pairs(pair_kernel, capillary is not None), rolling=bool(rolling),
+        fused_pairs=use_fused_pairs(pair_kernel), rolling=bool(rolling),
         n_segments=len(segments), capillary="" if capillary is None else capillary.law,
         discharge=exit_level is not None)
 

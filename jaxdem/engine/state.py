@@ -66,8 +66,6 @@ class Features:
     def __post_init__(self):
         if self.rolling and not (self.rotation and self.tangential):
             raise ValueError("rolling resistance needs rotation (and the tangential spring that rotation needs)")
-        if self.capillary and self.fused_pairs:
-            raise ValueError("the fused pair pass does not implement capillary forces: use the jax.numpy pass")
         if self.capillary not in ("", "willett", "rabinovich"):
             raise ValueError(f"capillary law must be 'willett' or 'rabinovich', got {self.capillary!r}")
 

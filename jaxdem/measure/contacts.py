@@ -140,12 +140,14 @@ def love_stress(c: ContactSet, volume):
     return contact_virial(c) / volume
 
 
-def contact_virial(c: ContactSet):
+def contact_virial(c: ContactSet, carries=None):
     r"""The contact sum of Love's formula, :math:`\sum_c f^c \otimes l^c` (N m), ``(d, d)``:
-    :func:`love_stress` times the volume (the same signs)."""
+    :func:`love_stress` times the volume (the same signs), over the active contacts, or over the
+    slots ``carries`` (bool, ``(S,)``) says carry a force: the step's virial passes the contacts and
+    the liquid bridges stretched across a gap, whose pull is part of the stress the grains carry."""
     force_on_i = -c.normal_force[:, None] * c.normal + c.tangential_force
-    force_on_i = force_on_i * _mask(c)[:, None]
-    return outer_sum(force_on_i, c.branch)
+    mask = _mask(c) if carries is None else carries.astype(c.normal.dtype)
+    return outer_sum(force_on_i * mask[:, None], c.branch)
 
 
 # --------------------------------------------------------------------------

@@ -744,8 +744,8 @@ class Run(Table):
     chunk_steps: Annotated[int, Int(">= 1")] = key("Steps per compiled chunk between host interactions.", 2000)
     pair_kernel: Annotated[str, Text(choices=("auto", "fused", "xla"))] = key(
         "Sphere-sphere pass: 'fused' (one compiled CPU loop, numba), 'xla' (jax.numpy, any device), or 'auto' "
-        "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients. The fused pass does "
-        "not implement liquid bridges: with capillary forces, 'auto' is 'xla' and 'fused' an error.",
+        "(fused on the CPU, xla elsewhere). Same forces to round-off and the same gradients, liquid bridges "
+        "included.",
         "auto")
     progress: BOOL = key("Show a progress bar.", True)
     checkpoint_every: Annotated[int, Int(">= 0")] = key("Steps between checkpoints (0 = off).", 0)
@@ -1340,9 +1340,6 @@ class Config(Table):
         else:
             raise Invalid("silo.material", "required key is missing (there is more than one material)")
         _check_material_name("silo.wall_material", self.silo.wall_material, mats, allow_rigid=True)
-        if (self.capillary is not None and self.capillary.water_content > 0 and self.run.pair_kernel == "fused"):
-            raise Invalid("run.pair_kernel", "the fused pair pass does not implement capillary forces "
-                          "(capillary.water_content > 0): use 'auto' or 'xla'", self.run.pair_kernel)
 
     def _calibration_rules(self):
         c = self.calibration
