@@ -216,6 +216,8 @@ def readme_results() -> str:
         rows.append(true_triaxial_overview_row("true_triaxial_3d"))
     if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
         rows.append(silo_overview_row())
+    if recoveries():
+        rows.append(calibration_overview_row())
     rows.append(["analytic impacts", "Hertz normal impact, restitution, Mindlin/Coulomb oblique impact against "
                  "their closed forms",
                  f"worst relative error {100 * worst[0.1]:.2f} % at `dt_factor` 0.1, {100 * worst[0.2]:.1f} % at "
@@ -928,6 +930,38 @@ def lab_true_triaxial() -> str:
     return limit_table(s) + (f"\n\nSource: `{RES}/true_triaxial_3d.h5` ({s['n_members']} members of "
                              f"{s['n_particles']} spheres, one batched program, wall {s['wall_time_s'] / 60:.1f} min "
                              f"on 2 cores; commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'}).")
+
+
+def recoveries() -> list[dict]:
+    """The gradient calibrations under experiments/results/calibration/ whose targets were measured
+    by ``--evaluate`` (a stored evaluation whose angles are the targets, exactly): what each was
+    not told (the evaluation's parameters) beside what it found."""
+    evals = [summary(f"calibration/{p.stem}") for p in sorted((RESULTS / "calibration").glob("evaluate_*.h5"))]
+    out = []
+    for path in sorted((RESULTS / "calibration").glob("calibrate_*.h5")):
+        s = summary(f"calibration/{path.stem}")
+        truth = next((e["parameters"] for e in evals if e["dim"] == s["dim"] and s["targets"]
+                      and all(e[m] == v for m, v in s["targets"].items())), None)
+        if truth is not None:
+            out.append({"name": path.stem, "summary": s, "truth": truth})
+    return out
+
+
+def calibration_overview_row() -> list[str]:
+    """The README results row of the calibrations: the parameters recovered from --evaluate targets."""
+    parts, files = [], []
+    for r in recoveries():
+        s, truth = r["summary"], r["truth"]
+        got = ", ".join(f"{k.replace('rolling_friction', 'μ_r').replace('friction', 'μ')} {s['calibrated'][k]:.3f} "
+                        f"(not told: {v:g})" for k, v in truth.items())
+        parts.append(f"{got}: {s['iterations']} iterations, {s['forward_equivalents']:g} forward runs, "
+                     f"{s['wall_time_s'] / 60:.0f} min{'' if s['converged'] else ', not converged'}")
+        files.append(r["name"])
+    return ["calibration, 2D", "recovers contact frictions from target angles measured by `--evaluate` at "
+            "values it is not told (8 packings of 400 discs, Gauss–Newton on CRN differences)", "; ".join(parts),
+            "target: μ within ±0.02 (one parameter), μ within ±0.03 and μ_r within ±30 % (two)",
+            f"`jaxdem calibrate configs/calibrate_friction_2d.toml`",
+            f"[iterates]({RES}/calibration/{files[-1]}_iterates.png)"]
 
 
 def cal_measured() -> str:
