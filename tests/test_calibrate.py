@@ -432,3 +432,31 @@ def test_the_gradient_validation_scores_an_estimate_against_its_reference():
     assert [k for k, _ in columns(old)] == ["fd_h", "fd_h2", "smoothing", "pathwise"]
     new = {"alpha": [0.5, 0.0], "rows": [{"fd_h": {}, "fd_h2": {}, "pathwise_0.5": {}, "pathwise_0": {}}]}
     assert [k for k, _ in columns(new)] == ["fd_h", "fd_h2", "pathwise_0.5", "pathwise_0"]
+
+
+# slow (about 4 min: small packings prepared twice, a few ensemble runs); the CI siblings are the
+# surrogate calibrations above, which run the same loop functions
+@pytest.mark.slow
+def test_calibrate_end_to_end_writes_its_iterates_and_both_baselines_share_the_packings(tmp_path):
+    """jaxdem.calibrate on a tiny 2D config, Gauss–Newton and the Nelder–Mead baseline: the result
+    file holds one /calibration row per iteration, the summary's forward runs add up (2 per
+    iteration for one parameter's central differences, 1 per point for the baseline), the
+    verification runs on fresh seeds, and a target met at the start stops at iteration 0."""
+    import h5py
+
+    from jaxdem.api import calibrate, evaluate
+    sets = ["sample.n_particles=40", "calibration.seeds=[1, 2]", "stages[3].axial_strain=0.005",
+            "run.progress=false", "calibration.max_iterations=2", "calibration.se_factor=0.0"]
+    at = evaluate(ROOT / "configs" / "calibrate_friction_2d.toml", {"friction": 0.3}, overrides=sets)
+    target = f"target.peak_friction_angle_deg={at['peak_friction_angle_deg']}"
+    gn = calibrate(ROOT / "configs" / "calibrate_friction_2d.toml", tmp_path / "gn.h5", sets + [target])
+    assert gn["forward_equivalents"] == 2 * gn["iterations"] and gn["verification"]["seeds"] == [3, 4]
+    with h5py.File(tmp_path / "gn.h5") as f:
+        assert f["calibration/theta"].shape == (gn["iterations"], 1)
+    nm = calibrate(ROOT / "configs" / "calibrate_friction_2d.toml", tmp_path / "nm.h5",
+                   sets + [target, 'calibration.optimizer="nelder_mead"', "calibration.max_iterations=3"],
+                   verify=False)
+    assert nm["estimator"] is None and nm["forward_equivalents"] == nm["iterations"] <= 3
+    done = calibrate(ROOT / "configs" / "calibrate_friction_2d.toml", None,
+                     sets + [target, "calibration.initial=[0.3]"], verify=False)
+    assert done["iterations"] == 1 and done["converged"] and done["calibrated"]["friction"] == pytest.approx(0.3, abs=1e-12)
