@@ -121,7 +121,7 @@ def pathwise(model, theta, **options) -> Estimate:
 ESTIMATORS = ("crn_differences", "antithetic_smoothing", "pathwise")
 
 
-def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0, alpha: float = 0.8):
+def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0, alpha: float = 0.5):
     """``estimate(model, theta) -> Estimate`` of the estimator ``name`` with its settings (the
     smoothing's directions drawn from one generator seeded by ``seed``)."""
     if name == "crn_differences":

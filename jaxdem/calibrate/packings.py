@@ -113,7 +113,7 @@ class PreparedPackings:
         last = next(e for e in reversed(self.evaluations) if e.get("pathwise"))
         return d * (1.0 + last["jvp_s"] / last["forward_shear_s"])
 
-    def jvp(self, theta, direction, *, alpha: float = 0.8):
+    def jvp(self, theta, direction, *, alpha: float = 0.5):
         """Each packing's measures at ``theta`` and their truncated forward-mode derivative along
         ``direction``: arrays (M, n) and (M, n).
 

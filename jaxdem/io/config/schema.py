@@ -918,7 +918,7 @@ class Calibration(Table):
         "forward-mode derivative of the shear (pathwise, about 3 runs per parameter).", "crn_differences")
     alpha: Annotated[float, Real("[0, 1]")] = key(
         "pathwise: the state's tangent is scaled by alpha at every record of the shear (1 = the exact, "
-        "chaotic derivative).", 0.8)
+        "chaotic derivative; 0.8 diverged in every lab test measured, 0.5 at mu = 0.6: docs/calibration.md).", 0.5)
     step: Annotated[float, Real("> 0")] = key("Finite-difference step h of crn_differences (parameter units).", 0.03)
     sigma: Annotated[float, Real("> 0")] = key("Smoothing width of antithetic_smoothing (parameter units).", 0.03)
     pairs: Annotated[int, Int(">= 1")] = key("Antithetic direction pairs per iteration (antithetic_smoothing).", 2)
