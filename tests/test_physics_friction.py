@@ -81,7 +81,8 @@ def oblique(request):
     dt = t_c / 800
     base = make_scene(dim=dim, position=[(R + 5 * v_n * dt) * w_hat], radius=[R], species=[0],
                       materials=glass(friction=MU, restitution=0.5), species_names=["glass"],
-                      velocity=[-v_n * w_hat], dt=dt, walls=[Wall(point=(0.0,) * dim, normal=tuple(w_hat))])
+                      velocity=[-v_n * w_hat], dt=dt, walls=[Wall(point=(0.0,) * dim, normal=tuple(w_hat))],
+                      pair_kernel="xla")   # one sphere, no pairs: the fused pair loop would only be compiled
     assert base.features.rotation and base.features.tangential
     params_list, state_list = [], []
     for _, ratio, e, stiff in CASES:
@@ -196,7 +197,7 @@ def sliding(request):
     base = make_scene(dim=dim, position=[(R - d_eq) * w_hat], radius=[R], species=[0],
                       materials=glass(friction=0.5), species_names=["glass"], velocity=[v0 * t_hat],
                       dt=dt, rotation=False, gravity=tuple(-G * w_hat),
-                      walls=[Wall(point=(0.0,) * dim, normal=tuple(w_hat))])
+                      walls=[Wall(point=(0.0,) * dim, normal=tuple(w_hat))], pair_kernel="xla")   # no pairs
     assert not base.features.rotation and base.features.tangential and base.features.gravity
     params_list = [base.params.set(walls=base.params.walls.set(
         friction=jnp.full_like(base.params.walls.friction, mu))) for mu in mus]
