@@ -86,6 +86,7 @@ def write(result: dict, out: Path) -> None:
     ref = np.array([r["fd_h2"]["mean"] for r in rows])
     order = [cols[1], cols[0], *cols[2:]]
     for k, (name, label) in enumerate(order):
+        label = label.replace(" (°/μ)", "")   # the axis says the unit
         m = np.array([r[name]["mean"] for r in rows])
         ci = np.array([r[name]["ci95"] for r in rows])
         shown = np.abs(m) < 10 * np.max(np.abs(ref))     # a diverged estimate is listed, not drawn
