@@ -16,7 +16,9 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block
    out: the new tangential force, and a packed row per slot of what loop 2 sums (the
    force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`), and
-   with rolling resistance (:data:`FLAG_ROLLING`) the new rolling moment of the slot.
+   with rolling resistance (:data:`FLAG_ROLLING`) the new rolling moment of the slot, with
+   liquid bridges (:data:`FLAG_CAPILLARY`) whether its bridge holds (its pull is in the
+   slot's normal force, across a gap too).
    The per-slot contact set (branch, normal, normal force, overlap), which records and
    fabric measures read, is written only when asked for (:data:`FLAG_CONTACTS`); a time
    step asks for the sums, and for the contact virial Σ f ⊗ l when a servo needs the
