@@ -27,7 +27,7 @@ import numpy as np
 
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene
-from jaxdem.calibrate.estimators import estimator
+from jaxdem.calibrate.estimators import estimator, mean_se
 from jaxdem.calibrate.loop import calibrate as calibrate_loop, nelder_mead, secant
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
@@ -141,9 +141,8 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
             if show:
                 print(_progress_line(entry, c["parameters"], targets, sel), file=sys.stderr, flush=True)
 
-        def mean_of(theta):
-            v = model.evaluate(np.asarray(theta)[None])[0]
-            return v.mean(axis=0), v.std(axis=0, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.full(v.shape[1], np.nan)
+        def mean_of(theta):   # one forward run of the ensemble: the mean measures and their SE over the packings
+            return mean_se(model.evaluate(np.asarray(theta)[None])[0])
 
         if c["optimizer"] == "nelder_mead":
             result = nelder_mead(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),

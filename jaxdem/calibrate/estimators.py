@@ -43,7 +43,7 @@ class Estimate:
     extra: dict = field(default_factory=dict)
 
 
-def _mean_se(x, axis=0):
+def mean_se(x, axis=0):
     x = np.asarray(x, float)
     m = x.shape[axis]
     se = np.std(x, axis=axis, ddof=1) / np.sqrt(m) if m > 1 else np.full(np.mean(x, axis=axis).shape, np.nan)
@@ -61,8 +61,8 @@ def crn_differences(model, theta, step) -> Estimate:
     out = np.asarray(model.evaluate(points), float)                           # (2d, M, n)
     plus, minus = out[:d], out[d:]
     per_packing = np.moveaxis((plus - minus) / (2 * h[:, None, None]), 0, -1)  # (M, n, d)
-    jac, jac_se = _mean_se(per_packing)
-    value, value_se = _mean_se(out.mean(axis=0))
+    jac, jac_se = mean_se(per_packing)
+    value, value_se = mean_se(out.mean(axis=0))
     return Estimate(theta, value, value_se, jac, jac_se, model.forward_equivalents(2 * d), "crn_differences",
                     {"step": h.tolist()})
 
@@ -96,8 +96,8 @@ def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generat
     out = np.asarray(model.evaluate(points), float)                           # (2K, M, n)
     diff = (out[:pairs] - out[pairs:]) / 2.0                                  # (K, M, n)
     per_packing = np.einsum("kmn,kd->mnd", diff, eps / s) / pairs             # (M, n, d)
-    jac, jac_se = _mean_se(per_packing)
-    value, value_se = _mean_se(out.mean(axis=0))
+    jac, jac_se = mean_se(per_packing)
+    value, value_se = mean_se(out.mean(axis=0))
     return Estimate(theta, value, value_se, jac, jac_se, model.forward_equivalents(2 * pairs),
                     "antithetic_smoothing", {"sigma": s.tolist(), "directions": eps.tolist()})
 
@@ -113,8 +113,8 @@ def pathwise(model, theta, **options) -> Estimate:
         value = np.asarray(v, float) if value is None else value
         cols.append(np.asarray(t, float))
     per_packing = np.stack(cols, axis=-1)                                     # (M, n, d)
-    jac, jac_se = _mean_se(per_packing)
-    val, val_se = _mean_se(value)
+    jac, jac_se = mean_se(per_packing)
+    val, val_se = mean_se(value)
     return Estimate(theta, val, val_se, jac, jac_se, model.jvp_equivalents(d), "pathwise", dict(options))
 
 
