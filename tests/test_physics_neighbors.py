@@ -97,6 +97,38 @@ def test_allocation_prunes_as_the_traced_update_does():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def _pair_set(pairs, n):
+    idx = np.asarray(pairs.idx)
+    return {(int(i), int(j)) for i, j in idx.T if i < n}
+
+
+def test_reallocations_keep_every_pair_on_the_ladder_of_sizes_and_one_structure():
+    """A reallocation's list holds exactly the pairs of the list it replaces, with every size on
+    the ladder (``ladder_size``): from two capacities too small for the pairs (grown in place,
+    no allocation), and twice after cells too small (a new allocation each time), where the two
+    results must have one static structure (jax-md's cell-list closures, kept in the list's
+    static fields, are shared): a compiled step serves both."""
+    from jaxdem.engine.reallocation import reallocate
+    from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW, error_bits, ladder_size, resize, sizes
+    _, r, sc = sheared_cell_scene(2)
+    st, n = sc.state, len(r)
+    want = _pair_set(st.neighbors, n)
+    assert len(want) > 50
+    for cap in (len(want) * 2 // 3, len(want) * 3 // 4):
+        short = resize(sc.neighbor_fns, st.neighbors, st.position, st.box, capacity=cap)
+        assert error_bits(short) & PAIR_LIST_OVERFLOW
+        _, new = reallocate(sc, st.set(neighbors=short, pair_history=st.pair_history[:cap]), PAIR_LIST_OVERFLOW)
+        assert error_bits(new.neighbors) == 0 and _pair_set(new.neighbors, n) == want
+        assert all(v == ladder_size(v) for v in sizes(new.neighbors).values() if v is not None), sizes(new.neighbors)
+        assert new.pair_history.shape[0] == new.neighbors.idx.shape[1]
+    (_, a), (_, b) = reallocate(sc, st, 4), reallocate(sc, st, 4)
+    for new in (a, b):
+        assert error_bits(new.neighbors) == 0 and _pair_set(new.neighbors, n) == want
+        assert all(v == ladder_size(v) for v in sizes(new.neighbors).values() if v is not None)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    assert jax.tree.map(jnp.shape, a) == jax.tree.map(jnp.shape, b)
+
+
 @pytest.mark.parametrize("dim", [2, pytest.param(3, marks=SHEARED_3D)])
 def test_contacts_match_brute_force_in_sheared_cell(dim):
     """Random (unrelaxed) centres at solid fraction 0.5: many overlaps, all images."""

@@ -41,14 +41,16 @@ import numpy as np
 from jax import lax
 
 from jaxdem.engine import reallocation
-from jaxdem.engine.guards import SimulationError, first_failure, guard_fields
+from jaxdem.engine.guards import SimulationError, check_memory_maps, first_failure, guard_fields
 from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.runner import RunOutput
 from jaxdem.engine.scene import Scene
 from jaxdem.engine.signals import RunInterrupted, interrupt_requested
 from jaxdem.engine.step import make_batched_step
-from jaxdem.space.neighbors import LOSSY_BITS, PairList, describe_error, quiet_scatter_warning, remap_pair_history
+from jaxdem.space.neighbors import (LOSSY_BITS, PairList, describe_error, ladder_size, quiet_scatter_warning,
+                                    remap_pair_history)
+from jaxdem.space.neighbors import sizes as list_sizes
 
 MEMBER_AXIS = "members"
 
@@ -66,7 +68,8 @@ def _take(tree, k: int):
 def unify_lists(scenes: list[Scene]) -> list[Scene]:
     """The members' scenes with neighbor lists of one structure: every list rebuilt (at its
     member's positions, with its own radii) with the largest pair capacity, slot-map width,
-    grid capacity and cell-list capacity of the members, on the coarsest cell grid among them
+    grid capacity and cell-list capacity of the members (each rounded up to
+    :func:`~jaxdem.space.neighbors.ladder_size`), on the coarsest cell grid among them
     (cells at least as large as every member's own), tangential and rolling history remapped.
 
     A member's contacts are those of its own list (a list holds every pair closer than
@@ -78,8 +81,8 @@ def unify_lists(scenes: list[Scene]) -> list[Scene]:
            and jax.tree.map(jnp.shape, a.grid) == jax.tree.map(jnp.shape, lists[0].grid) for a in lists):
         return list(scenes)
     grids = [nb.grid for nb in lists]
-    sizes = [None if g.cell_size is None else float(np.prod(np.asarray(g.cell_size))) for g in grids]
-    coarse = 0 if sizes[0] is None else int(np.argmax(sizes))
+    volumes = [None if g.cell_size is None else float(np.prod(np.asarray(g.cell_size))) for g in grids]
+    coarse = 0 if volumes[0] is None else int(np.argmax(volumes))
     allocs = [s.info.get("neighbor_alloc", {}) for s in scenes]
     cell_box = allocs[coarse].get("box", scenes[coarse].info.get("cell_box"))
     extra = max(int(a.get("extra_capacity", 0)) for a in allocs)
@@ -95,12 +98,14 @@ def unify_lists(scenes: list[Scene]) -> list[Scene]:
                                          min_width=st.neighbors.slots.shape[1], **kw)
         allocated.append(nb)
     grid0 = allocated[coarse].grid
-    fields = {"max_occupancy": max(a.grid.max_occupancy for a in allocated)}
+    # the maxima on the ladder of sizes: batches whose members reached slightly different pair counts
+    # (a calibration's trial points) share their compiled programs
+    fields = {"max_occupancy": ladder_size(max(a.grid.max_occupancy for a in allocated))}
     if grid0.cell_list_capacity is not None:
-        fields["cell_list_capacity"] = max(a.grid.cell_list_capacity for a in allocated)
+        fields["cell_list_capacity"] = ladder_size(max(a.grid.cell_list_capacity for a in allocated))
     grid = std_dataclasses.replace(grid0, **fields)
-    capacity = max(a.idx.shape[1] for a in allocated)
-    width = max(a.slots.shape[1] for a in allocated)
+    capacity = ladder_size(max(a.idx.shape[1] for a in allocated))
+    width = ladder_size(max(a.slots.shape[1] for a in allocated))
     n = scenes[0].n
     out = []
     # 2. every member's list rebuilt on that structure
@@ -120,7 +125,7 @@ def unify_lists(scenes: list[Scene]) -> list[Scene]:
         info["neighbor_alloc"] = {"position": np.asarray(st.position),
                                   "box": np.asarray(st.box if cell_box is None else cell_box),
                                   "extra_capacity": extra, "count_box": np.asarray(st.box),
-                                  "min_capacity": capacity, "min_width": width}
+                                  "min_capacity": capacity, "min_width": width, "sizes": list_sizes(new)}
         out.append(replace(s, state=state, info=info))
     return out
 
@@ -238,6 +243,7 @@ def _compiled_chunk(batch: Batch, capacity, record_every, stop_fn, args, devices
            stop_fn, tree, shapes, tuple(d.id for d in devices))
     if key in _CACHE:
         return _CACHE[key], 0.0
+    check_memory_maps("an ensemble's chunk")
     t0 = _time.perf_counter()
     chunk = _chunk_fn(batch.scene, capacity, record_every, stop_fn)
     if len(devices) > 1:

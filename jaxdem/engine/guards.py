@@ -42,6 +42,36 @@ class SimulationError(RuntimeError):
         self.checkpoint = None
 
 
+#: Memory maps a new compiled program may take (measured: 1,000-3,000 per chunk program on the CPU).
+MAPS_PER_PROGRAM = 4000
+
+
+def memory_maps() -> tuple[int, int] | None:
+    """The memory regions this process maps and the kernel's limit (``vm.max_map_count``), on
+    Linux; None elsewhere."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            used = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            return used, int(f.read())
+    except OSError:
+        return None
+
+
+def check_memory_maps(what: str) -> None:
+    """Refuse to compile ``what`` when the process is within :data:`MAPS_PER_PROGRAM` of the
+    kernel's limit of memory maps: LLVM would fail inside XLA with "Cannot allocate memory"
+    and end the process's run with no hint of the cause. Every distinct shape of a chunk
+    compiles a program, and a program's maps are not returned while the process lives."""
+    maps = memory_maps()
+    if maps is not None and maps[0] + MAPS_PER_PROGRAM > maps[1]:
+        raise SimulationError(
+            f"compiling {what} would exceed the kernel's limit of memory maps per process: this process holds "
+            f"{maps[0]:,} of vm.max_map_count = {maps[1]:,} (each compiled program takes 1,000-3,000). Raise the "
+            f"limit (as root: sysctl -w vm.max_map_count=262144) or run the work in several processes",
+            quantity="memory_maps", value=maps[0])
+
+
 QUANTITIES = ("position", "velocity", "angular_velocity")
 #: A guard fires when a sphere travels more than this fraction of its radius in one step.
 MAX_TRAVEL = 0.5

@@ -10,37 +10,69 @@ import numpy as np
 from jaxdem.engine import segments
 from jaxdem.engine.scene import Scene
 from jaxdem.engine.state import State
-from jaxdem.space.neighbors import PAIR_LIST_OVERFLOW, allocate, remap_pair_history
+from jaxdem.jaxmd import partition
+from jaxdem.space.neighbors import (PAIR_LIST_OVERFLOW, allocate, error_bits, ladder_size, remap_pair_history,
+                                    resize, sizes)
+
+_PEC = partition.PartitionErrorCode
+
+
+def _grown(nb, code: int) -> dict:
+    """The sizes (:func:`~jaxdem.space.neighbors.sizes`) that overflowed, half as large again, on
+    the ladder of :func:`~jaxdem.space.neighbors.ladder_size`."""
+    old, out = sizes(nb), {}
+    more = lambda v: ladder_size(int(1.5 * v) + 1)
+    if code & int(_PEC.NEIGHBOR_LIST_OVERFLOW):
+        out["max_occupancy"] = more(old["max_occupancy"])
+    if code & int(_PEC.CELL_LIST_OVERFLOW):   # the binned build has no cell list: its run capacity
+        key = "max_occupancy" if old["cell_list_capacity"] is None else "cell_list_capacity"
+        out[key] = max(out.get(key, 0), more(old[key]))
+    if code & PAIR_LIST_OVERFLOW:
+        out["capacity"], out["width"] = more(old["capacity"]), more(old["width"])
+    return out
+
+
+def _on_ladder(sizes_: dict) -> dict:
+    return {k: None if v is None else ladder_size(v) for k, v in sizes_.items()}
 
 
 def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     """New neighbor list after an error: more capacity and/or coarser cells.
 
-    Cells too small: cells sized for the current box compressed by 15 %; otherwise the
-    cells stay as they were (sized for the box of the last allocation). jax-md's grid
-    or cell list overflowed: the grid gets ``extra`` places per particle and per cell
-    (16, then twice as many each time). Our pruned pair list overflowed: its capacity
-    and slot-map width grow by half at least. Growth is never undone by a later
-    reallocation. Either way the pair capacity is counted in the current box (not in the
-    compressed one, whose extra pairs would only be padding that every step computes).
-    The allocation inputs are kept in ``scene.info["neighbor_alloc"]`` so that a
-    checkpoint can rebuild exactly this list (same static fields) on resume."""
+    Cells too small: a new allocation, cells sized for the current box compressed by 15 %,
+    the pair capacity counted in the current box (not in the compressed one, whose extra pairs
+    would only be padding that every step computes), every size kept at least as large as it
+    was and rounded up to the ladder of :func:`~jaxdem.space.neighbors.ladder_size`.
+    Otherwise the list keeps its cells and the sizes that overflowed (jax-md's candidates, its
+    cell list, our pruned pair list or its slot map) grow by half, the others are rounded up to
+    the ladder; only the
+    list's update runs, so runs that reached different pair counts share their compiled
+    programs. Growth is never undone by a later reallocation (without that the grid and the
+    pair list took turns overflowing). The allocation inputs and the sizes are kept in
+    ``scene.info["neighbor_alloc"]`` so that a checkpoint rebuilds exactly this list (same
+    static fields) on resume."""
     prev = scene.info.get("neighbor_alloc", {})
     last_cells = prev.get("box", scene.info.get("cell_box"))
+    nb = state.neighbors
+    extra = prev.get("extra_capacity", 0)
+    old = sizes(nb)
+    periodic = scene.space.periodic
+    fns, now = scene.neighbor_fns, (state.box if periodic else None)
     if code & 4 or last_cells is None:
         alloc_box = state.box * (0.85 if code & 4 else scene.alloc_box_factor)
+        new = allocate(fns, state.position, alloc_box, periodic, extra_capacity=extra, count_box=state.box)
+        grown = _grown(nb, code)
+        new = resize(fns, new, state.position, now, **{
+            k: None if v is None else ladder_size(max(v, old[k] or 0, grown.get(k, 0)))
+            for k, v in sizes(new).items()})
     else:
         alloc_box = jnp.asarray(last_cells, state.box.dtype)
-    nb = state.neighbors
-    # growth is kept: without it the grid and the pair list took turns overflowing
-    extra, min_capacity, min_width = (prev.get(k, 0) for k in ("extra_capacity", "min_capacity", "min_width"))
-    if code & 3:
-        extra = max(16, 2 * extra)
-    if code & PAIR_LIST_OVERFLOW:
-        min_capacity = max(min_capacity, int(1.5 * nb.idx.shape[1]) + 1)
-        min_width = max(min_width, int(1.5 * nb.slots.shape[1]) + 1)
-    new = allocate(scene.neighbor_fns, state.position, alloc_box, scene.space.periodic, extra_capacity=extra,
-                   count_box=state.box, min_capacity=min_capacity, min_width=min_width)
+        new = resize(fns, nb, state.position, now, **{**_on_ladder(old), **_grown(nb, code)})
+    for _ in range(8):   # grown by half and still too small: grow again here, not after another chunk
+        more = error_bits(new) & ~4
+        if not more:
+            break
+        new = resize(fns, new, state.position, now, **_grown(new, more))
     remap = lambda h: None if h is None else remap_pair_history(nb.idx, h, new.idx, scene.n)
     state = replace(state, neighbors=new, pair_history=remap(state.pair_history),
                     pair_rolling=remap(state.pair_rolling), pair_bridge=remap(state.pair_bridge),
@@ -50,5 +82,6 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     info = dict(scene.info)
     info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
                               "extra_capacity": int(extra), "count_box": np.asarray(state.box),
-                              "min_capacity": min_capacity, "min_width": min_width}
+                              "min_capacity": sizes(new)["capacity"], "min_width": sizes(new)["width"],
+                              "sizes": sizes(new)}
     return replace(scene, state=state, info=info), state

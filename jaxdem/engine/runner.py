@@ -47,7 +47,7 @@ import numpy as np
 from jax import lax
 
 from jaxdem.engine import reallocation
-from jaxdem.engine.guards import SimulationError, first_failure, guard_fields
+from jaxdem.engine.guards import SimulationError, check_memory_maps, first_failure, guard_fields
 from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.scene import Scene
@@ -147,6 +147,7 @@ def _compiled_chunk(scene: Scene, capacity, record_every, trajectory, stop_fn, a
     if key in _CACHE:
         return _CACHE[key], 0.0
     t0 = _time.perf_counter()
+    check_memory_maps("a run's chunk")
     fn = _chunk_fn(scene, capacity, record_every, trajectory, stop_fn)
     with quiet_scatter_warning():
         _CACHE[key] = fn.lower(*args).compile()

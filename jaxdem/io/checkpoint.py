@@ -138,6 +138,8 @@ def _write_scene(g, scene) -> None:
         sub.attrs["extra_capacity"] = int(alloc["extra_capacity"])
         sub.create_dataset("count_box", data=np.asarray(alloc["count_box"]))
         sub.attrs["min_capacity"] = int(alloc["min_capacity"])
+        for k, v in (alloc.get("sizes") or {}).items():   # the exact sizes the list had (None: no cell list)
+            sub.attrs[f"size_{k}"] = -1 if v is None else int(v)
         sub.attrs["min_width"] = int(alloc["min_width"])
 
 
@@ -213,6 +215,9 @@ def _read_scene(g) -> dict:
                                  "count_box": np.asarray(sub["count_box"][()]),
                                  "min_capacity": int(sub.attrs["min_capacity"]),
                                  "min_width": int(sub.attrs["min_width"])}
+        got = {k[5:]: int(v) for k, v in sub.attrs.items() if k.startswith("size_")}
+        if got:
+            out["neighbor_alloc"]["sizes"] = {k: None if v < 0 else v for k, v in got.items()}
     else:
         out["neighbor_alloc"] = None
     return out
@@ -291,7 +296,7 @@ def load_checkpoint(path: str | Path, scene, data: dict | None = None) -> RunSna
         nbrs = allocate(scene.neighbor_fns, jnp.asarray(alloc["position"]), jnp.asarray(alloc["box"]),
                         scene.space.periodic, extra_capacity=alloc["extra_capacity"],
                         count_box=jnp.asarray(alloc["count_box"]), min_capacity=alloc["min_capacity"],
-                        min_width=alloc["min_width"])
+                        min_width=alloc["min_width"], exact=alloc.get("sizes"))
     else:
         nbrs = scene.state.neighbors
     if _static_neighbor_fields(nbrs) != meta["neighbors"]:

@@ -98,7 +98,7 @@ class NeighborSetup:
             return BinnedPairListFns(space.displacement, np.asarray(radius, float), self.skin, self.r_list,
                                      self.capacity_multiplier, self.periodic, extent)
         return PairListFns(self.make(space.jax_md_displacement, box), space.displacement,
-                           np.asarray(radius, float), self.skin, self.capacity_multiplier)
+                           np.asarray(radius, float), self.skin, self.capacity_multiplier, self.periodic)
 
 
 @dataclasses.dataclass
@@ -191,22 +191,40 @@ def _max_degree(idx, n: int):
     return jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])
 
 
+#: (space, cell size, multiplier) → (the functions that made it, jax-md's cell-list functions); see
+#: :meth:`PairListFns._shared_cell_list_fn`
+_CELL_LIST_FNS: dict = {}
+
+
 class PairListFns:
     """``allocate``/``update`` of a :class:`PairList`, with jax-md's calling convention.
 
     The radii are fixed when the scene is built (they never change during a run).
     """
 
-    def __init__(self, grid_fns, displacement, radius, skin: float, capacity_multiplier: float):
+    def __init__(self, grid_fns, displacement, radius, skin: float, capacity_multiplier: float,
+                 periodic: bool = False):
         self.grid_fns = grid_fns
         self.displacement = displacement
         self.radius = radius
         self.skin = skin
         self.capacity_multiplier = capacity_multiplier
+        self.periodic = periodic
 
     def _prune(self, grid_idx, position, box, capacity: int, radius=None):
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
         return prune_candidates(self.displacement, grid_idx, position, box, radius, self.skin, capacity)
+
+    def _shared_cell_list_fn(self, grid):
+        """One cell-list function per cell size. jax-md makes new closures at every allocation
+        and keeps them in the list's static fields, which compiled programs are keyed on: a
+        reallocated list, even with the same shapes and cells, compiled every program anew. The
+        closures depend only on the cell size and the box the cells divide, which is the unit
+        cell in a periodic space (fractional coordinates) and the box these functions were made
+        with in free space, so one per cell size (per these functions in free space) serves."""
+        cells = tuple(float(c) for c in np.ravel(np.asarray(grid.cell_size)))
+        key = (self.periodic or id(self.grid_fns), cells, self.capacity_multiplier)
+        return _CELL_LIST_FNS.setdefault(key, (self.grid_fns, grid.cell_list_fn))[1]
 
     def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
                  min_width: int = 0) -> PairList:
@@ -221,6 +239,8 @@ class PairListFns:
             # cannot compare the tree structures of two scenes with equal shapes in one process
             # (a parameter sweep): "exception raised while checking equality of metadata fields".
             grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
+        if grid.cell_list_fn is not None:
+            grid = std_dataclasses.replace(grid, cell_list_fn=self._shared_cell_list_fn(grid))
         box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
@@ -428,15 +448,75 @@ def quiet_scatter_warning():
 
 
 def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
-             min_width: int = 0):
+             min_width: int = 0, ladder: bool = False, exact: dict | None = None):
     """Allocate a list (host side, not jittable). ``box`` sizes the cells: pass the
     most compressed box expected before the next reallocation; ``count_box`` (default
-    ``box``) is the box whose pairs size the capacity (see :meth:`PairListFns.allocate`)."""
+    ``box``) is the box whose pairs size the capacity (see :meth:`PairListFns.allocate`).
+    ``ladder``: every size rounded up to :func:`ladder_size` (:func:`on_ladder`);
+    ``exact``: the list built with these :func:`sizes` instead (a checkpoint's list)."""
     kw = dict(extra_capacity=extra_capacity, count_box=count_box, min_capacity=min_capacity, min_width=min_width)
     with quiet_scatter_warning():
         if periodic:
-            return fns.allocate(position, box=jnp.asarray(box), **kw)
-        return fns.allocate(position, **kw)
+            pairs = fns.allocate(position, box=jnp.asarray(box), **kw)
+        else:
+            pairs = fns.allocate(position, **kw)
+    now = (box if count_box is None else count_box) if periodic else None
+    if exact is not None:
+        return resize(fns, pairs, position, now, **exact)
+    return on_ladder(fns, pairs, position, now) if ladder else pairs
+
+
+def ladder_size(n: int) -> int:
+    """The smallest size m·2^e (8 ≤ m ≤ 16, e ≥ 0) at or above ``n``: sizes at most 1/8 apart.
+
+    Capacities chosen while a run goes (reallocations, the lists an ensemble's members share)
+    are rounded up to these sizes, so that runs which differ only in how many pairs they
+    reached compile the same programs. A calibration evaluates the same packings at many
+    trial points: with exact capacities nearly every evaluation compiled new programs, and
+    each program maps about 10³ memory regions of the 65,530 a Linux process may hold
+    (``vm.max_map_count``), which ended long calibrations in LLVM's "Cannot allocate memory".
+    """
+    n = int(n)
+    if n <= 16:
+        return max(n, 0)
+    e = n.bit_length() - 4          # n / 2^e in [8, 16)
+    return -(-n // (1 << e)) << e
+
+
+def sizes(pairs: PairList) -> dict:
+    """The static sizes of a list: pair capacity, slot-map width, candidate capacity
+    (``max_occupancy``) and cell-list capacity (None without a cell list)."""
+    return {"capacity": int(pairs.idx.shape[1]), "width": int(pairs.slots.shape[1]),
+            "max_occupancy": int(pairs.grid.max_occupancy),
+            "cell_list_capacity": None if pairs.grid.cell_list_capacity is None else int(pairs.grid.cell_list_capacity)}
+
+
+def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
+    """``pairs`` rebuilt (at ``position``, in ``box`` when periodic) on its cells with the
+    sizes of :func:`sizes` given in ``new`` (the others as they are); the same list when
+    nothing changes. Only the update runs, compiled once per set of sizes: no allocation."""
+    old = sizes(pairs)
+    want = {**old, **{k: v for k, v in new.items() if v is not None}}
+    if want == old:
+        return pairs
+    fields = {"max_occupancy": want["max_occupancy"]}
+    if old["cell_list_capacity"] is not None:
+        fields["cell_list_capacity"] = want["cell_list_capacity"]
+    n = position.shape[0]
+    shell = PairList(jnp.full((2, want["capacity"]), n, jnp.int32), jnp.zeros((n, want["width"]), jnp.int32),
+                     std_dataclasses.replace(pairs.grid, **fields), jnp.asarray(False))
+    with quiet_scatter_warning():
+        return fns.update(position, shell, **({} if box is None else {"box": jnp.asarray(box)}))
+
+
+def on_ladder(fns, pairs: PairList, position, box=None) -> PairList:
+    """``pairs`` rebuilt with every size of :func:`sizes` rounded up to :func:`ladder_size`."""
+    out = resize(fns, pairs, position, box, **{k: None if v is None else ladder_size(v)
+                                                for k, v in sizes(pairs).items()})
+    code = int(out.error.code) & LOSSY_BITS
+    if code:  # pragma: no cover - every size only grew
+        raise RuntimeError(f"on_ladder: the list overflowed at larger sizes ({describe_error(code)})")
+    return out
 
 
 def error_bits(nbrs) -> int:
