@@ -53,6 +53,7 @@ Used on the CPU when ``run.pair_kernel`` is ``"auto"`` (the default) or ``"fused
 from __future__ import annotations
 
 import ast
+import contextlib
 import ctypes
 import hashlib
 import importlib.util
@@ -760,8 +761,28 @@ if HAVE_NUMBA:
         spec = importlib.util.spec_from_file_location(f"jaxdem_{name}", path)
         module = importlib.util.module_from_spec(spec)
         sys.modules[spec.name] = module      # Numba's cache finds the handler's globals by module name
-        spec.loader.exec_module(module)
+        with _one_process_at_a_time(path.with_suffix(".lock")):
+            spec.loader.exec_module(module)  # compiles the handler, or loads it from Numba's cache
         return module.handler
+
+    @contextlib.contextmanager
+    def _one_process_at_a_time(lock: Path):
+        """An exclusive lock on ``lock`` (POSIX ``flock``; none elsewhere) while a handler is
+        compiled or loaded: processes that need the same handler at once (parallel test workers,
+        an ensemble's members in processes of their own) wait for the first one's compilation
+        and load it from Numba's cache, instead of each compiling it (about 10 s each). The lock
+        goes with its holder if that process dies."""
+        try:
+            import fcntl
+        except ImportError:                  # pragma: no cover - not POSIX
+            yield
+            return
+        with open(lock, "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def kernel_operand_names() -> tuple:
