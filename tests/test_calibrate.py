@@ -241,6 +241,28 @@ def test_nelder_mead_baseline_recovers_two_parameters():
     np.testing.assert_allclose(short.theta, short.final.theta)
 
 
+def test_conditioning_is_the_scatter_of_the_parameters_that_match_noisy_means():
+    """The parameters' SE and correlation that ``conditioning`` states are those of the exact
+    solutions θ̂ = J⁻¹(y − c) for means y drawn with the stated SE (a linear response, 20,000
+    draws); an ill-conditioned J (nearly parallel rows, as the peak and residual angles against
+    μ and μ_r) gives large, strongly correlated SEs and the weak direction along which the rows
+    nearly agree; a derivative-free iterate (NaN Jacobian) gives None."""
+    from jaxdem.calibrate.loop import conditioning
+    rng = np.random.default_rng(3)
+    se = np.array([0.6, 0.3])
+    for jac in (np.array([[20.0, 60.0], [2.0, 25.0]]), np.array([[20.0, 60.0], [19.0, 58.0]])):
+        draws = np.linalg.solve(jac, (rng.standard_normal((20_000, 2)) * se).T).T
+        got = conditioning(jac, se)
+        np.testing.assert_allclose(got["parameter_se"], draws.std(axis=0), rtol=0.03)
+        np.testing.assert_allclose(got["correlation"][0][1], np.corrcoef(draws.T)[0, 1], atol=0.02)
+        w = jac / se[:, None]
+        assert np.isclose(got["condition_number"], np.linalg.cond(w))
+        step = np.asarray(got["weakest_direction"])
+        assert np.isclose(np.linalg.norm(w @ step), np.linalg.svd(w)[1][-1])
+    assert got["condition_number"] > 100 and abs(got["correlation"][0][1]) > 0.99
+    assert conditioning(np.full((2, 2), np.nan), se) is None
+
+
 def test_a_calibration_result_is_plotted(tmp_path):
     """The iterates' figure from a result file laid out as jaxdem calibrate writes it."""
     from jaxdem.io.output import write_result

@@ -28,7 +28,7 @@ import numpy as np
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
 from jaxdem.app.scenes import build_lab_scene
 from jaxdem.calibrate.estimators import estimator, mean_se
-from jaxdem.calibrate.loop import calibrate as calibrate_loop, nelder_mead, secant
+from jaxdem.calibrate.loop import calibrate as calibrate_loop, conditioning, nelder_mead, secant
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
 from jaxdem.io.config import dump_toml
@@ -121,6 +121,16 @@ def _progress_line(entry, names, targets, measures_sel) -> str:
             + ("; converged" if entry.extra.get("converged") else ""))
 
 
+def _conditioning(final, sel, names) -> dict | None:
+    """:func:`~jaxdem.calibrate.loop.conditioning` at the result, for the matched measures,
+    each parameter's SE by name."""
+    rows = [i for i, _ in sel]
+    got = conditioning(np.asarray(final.jacobian, float)[rows], np.asarray(final.value_se, float)[rows])
+    if got is None:
+        return None
+    return {**got, "parameter_se": dict(zip(names, got["parameter_se"])), "measures": [m for _, m in sel]}
+
+
 def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) -> dict:
     """Calibrate the config's parameters to its targets; write the result file; the summary."""
     import jax
@@ -176,6 +186,7 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         "final_peak_friction_angle_deg": final.value[0], "final_peak_friction_angle_deg_se": final.value_se[0],
         "final_residual_friction_angle_deg": final.value[1],
         "final_residual_friction_angle_deg_se": final.value_se[1],
+        "conditioning": _conditioning(final, sel, c["parameters"]),
         "preparation_s": model.preparation_s, "verification": verification,
         "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations
                                              if "peak_bias_deg_mean" in e] or [np.nan])),

@@ -105,6 +105,25 @@ class CalibrationResult:
         return self.iterations[self.best]
 
 
+def conditioning(jacobian, value_se) -> dict | None:
+    """How well the targets fix the parameters, near the result: from the Jacobian J of the
+    matched measures (rows) against the parameters (columns) and the measures' standard errors,
+    the Gauss–Newton covariance C = (Jᵀ W J)⁻¹, W = diag(1/SE²), of the parameters that match
+    the ensemble means: each parameter's SE (√C_ii), their correlation, the condition number of
+    W^½ J and its weakest direction (the unit parameter step that moves the measures least, in
+    SEs). It takes J as exact: the Jacobian's own scatter (``jacobian_se``) widens the truth.
+    None without a finite Jacobian (the derivative-free baselines)."""
+    a = np.asarray(jacobian, float) / np.asarray(value_se, float)[:, None]
+    if not np.all(np.isfinite(a)):
+        return None
+    cov = np.linalg.pinv(a.T @ a)
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    _, sv, vt = np.linalg.svd(a)
+    return {"parameter_se": sd.tolist(), "correlation": (cov / np.outer(sd, sd)).tolist(),
+            "condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf"),
+            "weakest_direction": (vt[-1] * np.sign(vt[-1][np.argmax(np.abs(vt[-1]))])).tolist()}
+
+
 def scale_by_gauss_newton(damping: float = 1e-3) -> optax.GradientTransformationExtraArgs:
     """The Levenberg–Marquardt step −(AᵀA + λ diag(AᵀA))⁻¹ Aᵀ r from the residuals ``r`` and their
     Jacobian ``A`` (extra arguments of ``update``), in place of the gradient Aᵀ r it is given.
