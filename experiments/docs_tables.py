@@ -934,14 +934,15 @@ def lab_true_triaxial() -> str:
 
 def recoveries() -> list[dict]:
     """The gradient calibrations under experiments/results/calibration/ whose targets were measured
-    by ``--evaluate`` (a stored evaluation whose angles are the targets, exactly): what each was
-    not told (the evaluation's parameters) beside what it found."""
+    by ``--evaluate`` (a stored evaluation whose angles are the targets, to the 0.01° of a target
+    typed with two decimals): what each was not told (the evaluation's parameters) beside what it
+    found."""
     evals = [summary(f"calibration/{p.stem}") for p in sorted((RESULTS / "calibration").glob("evaluate_*.h5"))]
     out = []
     for path in sorted((RESULTS / "calibration").glob("calibrate_*.h5")):
         s = summary(f"calibration/{path.stem}")
         truth = next((e["parameters"] for e in evals if e["dim"] == s["dim"] and s["targets"]
-                      and all(e[m] == v for m, v in s["targets"].items())), None)
+                      and all(abs(e[m] - v) < 0.01 for m, v in s["targets"].items())), None)
         if truth is not None:
             out.append({"name": path.stem, "summary": s, "truth": truth})
     return out
@@ -950,18 +951,22 @@ def recoveries() -> list[dict]:
 def calibration_overview_row() -> list[str]:
     """The README results row of the calibrations: the parameters recovered from --evaluate targets."""
     parts, files = [], []
+    short = lambda k: k.replace("rolling_friction", "μ_r").replace("friction", "μ")
     for r in recoveries():
         s, truth = r["summary"], r["truth"]
-        got = ", ".join(f"{k.replace('rolling_friction', 'μ_r').replace('friction', 'μ')} {s['calibrated'][k]:.3f} "
-                        f"(not told: {v:g})" for k, v in truth.items())
-        parts.append(f"{got}: {s['iterations']} iterations, {s['forward_equivalents']:g} forward runs, "
-                     f"{s['wall_time_s'] / 60:.0f} min{'' if s['converged'] else ', not converged'}")
+        off = lambda k, v: (f"off by {abs(s['calibrated'][k] - v):.3f}" if k == "friction"
+                            else f"off by {abs(s['calibrated'][k] - v) / v:.0%}")
+        got = ", ".join(f"{short(k)} {s['calibrated'][k]:.3f} (not told: {v:g}; {off(k, v)})" for k, v in truth.items())
+        parts.append(f"{got}: {len(s['seeds'])} packings, {s['iterations']} iterations, {s['forward_equivalents']:g} "
+                     f"forward runs, {s['wall_time_s'] / 60:.0f} min{'' if s['converged'] else ', not converged'}")
         files.append(r["name"])
     return ["calibration, 2D", "recovers contact frictions from target angles measured by `--evaluate` at "
-            "values it is not told (8 packings of 400 discs, Gauss–Newton on CRN differences)", "; ".join(parts),
+            "values it is not told (packings of 400 discs, Gauss–Newton on CRN differences)", "; ".join(parts),
             "target: μ within ±0.02 (one parameter), μ within ±0.03 and μ_r within ±30 % (two)",
-            f"`jaxdem calibrate configs/calibrate_friction_2d.toml`",
-            f"[iterates]({RES}/calibration/{files[-1]}_iterates.png)"]
+            "`jaxdem calibrate configs/calibrate_friction_2d.toml`; two parameters: "
+            "`jaxdem calibrate configs/calibrate_friction_rolling_2d.toml`",
+            ", ".join(f"[iterates{'' if k == 0 else ' (two)'}]({RES}/calibration/{f}_iterates.png)"
+                      for k, f in enumerate(files))]
 
 
 def cal_measured() -> str:
