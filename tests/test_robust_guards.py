@@ -148,3 +148,21 @@ def test_default_limit_quiet_on_the_spec_scene(tmp_path, capsys):
     h = read_result(tmp_path / "spec.h5")["history"]
     assert h["kinetic_energy"].max() < s["ke_limit_j"] / 100
     assert not (tmp_path / "spec.ckpt.h5").exists()
+
+
+def test_a_run_near_the_kernels_limit_of_memory_maps_stops_before_compiling(pair, monkeypatch):
+    """The count of this process's memory maps is real (Linux), and a run whose compile would take
+    the process past ``vm.max_map_count`` stops with an error naming the limit and its remedy,
+    before any compilation (LLVM would otherwise fail with "Cannot allocate memory")."""
+    from jaxdem.engine import guards
+    maps = guards.memory_maps()
+    if maps is None:
+        pytest.skip("no /proc: not Linux")
+    used, limit = maps
+    assert 100 < used < limit
+    _, scene, _, _ = pair
+    R._CACHE.clear()
+    monkeypatch.setattr(guards, "memory_maps", lambda: (limit - guards.MAPS_PER_PROGRAM // 2, limit))
+    with pytest.raises(R.SimulationError, match="vm.max_map_count") as err:
+        R.run(scene, 200, 100, progress=False)
+    assert err.value.quantity == "memory_maps" and not R._CACHE
