@@ -11,8 +11,8 @@ from jaxdem.engine import segments
 from jaxdem.engine.scene import Scene
 from jaxdem.engine.state import State
 from jaxdem.jaxmd import partition
-from jaxdem.space.neighbors import (PAIR_LIST_OVERFLOW, allocate, error_bits, ladder_size, remap_pair_history,
-                                    resize, sizes)
+from jaxdem.space.neighbors import (PAIR_LIST_OVERFLOW, allocate, error_bits, ladder_size, on_ladder_sizes,
+                                    remap_pair_history, resize, sizes)
 
 _PEC = partition.PartitionErrorCode
 
@@ -32,10 +32,6 @@ def _grown(nb, code: int) -> dict:
     return out
 
 
-def _on_ladder(sizes_: dict) -> dict:
-    return {k: None if v is None else ladder_size(v) for k, v in sizes_.items()}
-
-
 def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     """New neighbor list after an error: more capacity and/or coarser cells.
 
@@ -43,11 +39,10 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     the pair capacity counted in the current box (not in the compressed one, whose extra pairs
     would only be padding that every step computes), every size kept at least as large as it
     was and rounded up to the ladder of :func:`~jaxdem.space.neighbors.ladder_size`.
-    Otherwise the list keeps its cells and the sizes that overflowed (jax-md's candidates, its
-    cell list, our pruned pair list or its slot map) grow by half, the others are rounded up to
-    the ladder; only the
-    list's update runs, so runs that reached different pair counts share their compiled
-    programs. Growth is never undone by a later reallocation (without that the grid and the
+    Otherwise the list keeps its cells, the sizes that overflowed (jax-md's candidates, its
+    cell list, our pruned pair list or its slot map) grow by half and the others are rounded up
+    to the ladder; only the list's update runs, so runs that reached different pair counts
+    share their compiled programs. Growth is never undone by a later reallocation (without that the grid and the
     pair list took turns overflowing). The allocation inputs and the sizes are kept in
     ``scene.info["neighbor_alloc"]`` so that a checkpoint rebuilds exactly this list (same
     static fields) on resume."""
@@ -67,7 +62,7 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
             for k, v in sizes(new).items()})
     else:
         alloc_box = jnp.asarray(last_cells, state.box.dtype)
-        new = resize(fns, nb, state.position, now, **{**_on_ladder(old), **_grown(nb, code)})
+        new = resize(fns, nb, state.position, now, **{**on_ladder_sizes(old), **_grown(nb, code)})
     for _ in range(8):   # grown by half and still too small: grow again here, not after another chunk
         more = error_bits(new) & ~4
         if not more:

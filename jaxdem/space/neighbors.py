@@ -509,10 +509,14 @@ def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
         return fns.update(position, shell, **({} if box is None else {"box": jnp.asarray(box)}))
 
 
+def on_ladder_sizes(sizes_: dict) -> dict:
+    """Every size of a :func:`sizes` dict rounded up to :func:`ladder_size`."""
+    return {k: None if v is None else ladder_size(v) for k, v in sizes_.items()}
+
+
 def on_ladder(fns, pairs: PairList, position, box=None) -> PairList:
     """``pairs`` rebuilt with every size of :func:`sizes` rounded up to :func:`ladder_size`."""
-    out = resize(fns, pairs, position, box, **{k: None if v is None else ladder_size(v)
-                                                for k, v in sizes(pairs).items()})
+    out = resize(fns, pairs, position, box, **on_ladder_sizes(sizes(pairs)))
     code = int(out.error.code) & LOSSY_BITS
     if code:  # pragma: no cover - every size only grew
         raise RuntimeError(f"on_ladder: the list overflowed at larger sizes ({describe_error(code)})")
