@@ -223,7 +223,8 @@ class PairListFns:
         cell in a periodic space (fractional coordinates) and the box these functions were made
         with in free space, so one per cell size (per these functions in free space) serves."""
         cells = tuple(float(c) for c in np.ravel(np.asarray(grid.cell_size)))
-        key = (self.periodic or id(self.grid_fns), cells, self.capacity_multiplier)
+        space = "periodic" if self.periodic else ("free", id(self.grid_fns))
+        key = (space, cells, self.capacity_multiplier)
         return _CELL_LIST_FNS.setdefault(key, (self.grid_fns, grid.cell_list_fn))[1]
 
     def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
@@ -448,11 +449,10 @@ def quiet_scatter_warning():
 
 
 def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
-             min_width: int = 0, ladder: bool = False, exact: dict | None = None):
+             min_width: int = 0, exact: dict | None = None):
     """Allocate a list (host side, not jittable). ``box`` sizes the cells: pass the
     most compressed box expected before the next reallocation; ``count_box`` (default
     ``box``) is the box whose pairs size the capacity (see :meth:`PairListFns.allocate`).
-    ``ladder``: every size rounded up to :func:`ladder_size` (:func:`on_ladder`);
     ``exact``: the list built with these :func:`sizes` instead (a checkpoint's list)."""
     kw = dict(extra_capacity=extra_capacity, count_box=count_box, min_capacity=min_capacity, min_width=min_width)
     with quiet_scatter_warning():
@@ -460,10 +460,9 @@ def allocate(fns, position, box, periodic: bool, extra_capacity: int = 0, count_
             pairs = fns.allocate(position, box=jnp.asarray(box), **kw)
         else:
             pairs = fns.allocate(position, **kw)
-    now = (box if count_box is None else count_box) if periodic else None
-    if exact is not None:
-        return resize(fns, pairs, position, now, **exact)
-    return on_ladder(fns, pairs, position, now) if ladder else pairs
+    if exact is None:
+        return pairs
+    return resize(fns, pairs, position, (box if count_box is None else count_box) if periodic else None, **exact)
 
 
 def ladder_size(n: int) -> int:
@@ -494,7 +493,7 @@ def sizes(pairs: PairList) -> dict:
 def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
     """``pairs`` rebuilt (at ``position``, in ``box`` when periodic) on its cells with the
     sizes of :func:`sizes` given in ``new`` (the others as they are); the same list when
-    nothing changes. Only the update runs, compiled once per set of sizes: no allocation."""
+    nothing changes. Only the list's update runs, not an allocation."""
     old = sizes(pairs)
     want = {**old, **{k: v for k, v in new.items() if v is not None}}
     if want == old:
@@ -512,15 +511,6 @@ def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
 def on_ladder_sizes(sizes_: dict) -> dict:
     """Every size of a :func:`sizes` dict rounded up to :func:`ladder_size`."""
     return {k: None if v is None else ladder_size(v) for k, v in sizes_.items()}
-
-
-def on_ladder(fns, pairs: PairList, position, box=None) -> PairList:
-    """``pairs`` rebuilt with every size of :func:`sizes` rounded up to :func:`ladder_size`."""
-    out = resize(fns, pairs, position, box, **on_ladder_sizes(sizes(pairs)))
-    code = int(out.error.code) & LOSSY_BITS
-    if code:  # pragma: no cover - every size only grew
-        raise RuntimeError(f"on_ladder: the list overflowed at larger sizes ({describe_error(code)})")
-    return out
 
 
 def error_bits(nbrs) -> int:
