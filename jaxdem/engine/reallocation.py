@@ -42,8 +42,8 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
     Otherwise the list keeps its cells, the sizes that overflowed (jax-md's candidates, its
     cell list, our pruned pair list or its slot map) grow by half and the others are rounded up
     to the ladder; only the list's update runs, so runs that reached different pair counts
-    share their compiled programs. Growth is never undone by a later reallocation (without that the grid and the
-    pair list took turns overflowing). The allocation inputs and the sizes are kept in
+    share their compiled programs. Growth is never undone by a later reallocation (without
+    that the grid and the pair list took turns overflowing). The allocation inputs and the sizes are kept in
     ``scene.info["neighbor_alloc"]`` so that a checkpoint rebuilds exactly this list (same
     static fields) on resume."""
     prev = scene.info.get("neighbor_alloc", {})
@@ -74,9 +74,8 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
                     reference_position=state.position, reference_box=state.box)
     if scene.features.n_segments:   # the candidate list too is valid only around the reference positions
         state = segments.refresh(scene.features, scene.space, scene.params, state)
-    info = dict(scene.info)
+    info, got = dict(scene.info), sizes(new)
     info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
                               "extra_capacity": int(extra), "count_box": np.asarray(state.box),
-                              "min_capacity": sizes(new)["capacity"], "min_width": sizes(new)["width"],
-                              "sizes": sizes(new)}
+                              "min_capacity": got["capacity"], "min_width": got["width"], "sizes": got}
     return replace(scene, state=state, info=info), state
