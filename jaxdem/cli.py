@@ -141,12 +141,13 @@ def _load(args, check=None):
 def _calibrate(args) -> int:
     from pathlib import Path
     from jaxdem.io.config import ConfigError
-    from jaxdem.io.config.calibration import parse_values
+    from jaxdem.io.config.calibration import check_tests, parse_values
     point = []
 
     def check(cfg):
         if cfg.get("calibration") is None:
             raise ConfigError("calibration", "required by jaxdem calibrate: add a [calibration] table (and [target])")
+        check_tests(cfg)
         point.append(parse_values(cfg, args.evaluate) if args.evaluate is not None else None)
 
     cfg = _load(args, check)

@@ -324,7 +324,7 @@ def plot_calibration(r: dict, stem) -> list[str]:
     summary, log = r["summary"], r["calibration"]
     cost = np.asarray(log["forward_equivalents"])
     theta, value, se = (np.asarray(log[k]) for k in ("theta", "value", "value_se"))
-    measures = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    measures = summary.get("measures") or ["peak_friction_angle_deg", "residual_friction_angle_deg"]
     targeted = [(j, m) for j, m in enumerate(measures) if m in summary["targets"]]
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     for i, name in enumerate(summary["parameters"]):

@@ -367,10 +367,13 @@ def _cal(*sets):
 
 
 def test_shipped_calibration_configs_validate():
-    for name in ("calibrate_friction_2d", "calibrate_friction_3d", "calibrate_friction_rolling_2d"):
-        from jaxdem.io.config import load_config
+    from jaxdem.io.config import load_config
+    from jaxdem.io.config.calibration import check_tests
+    for name in ("calibrate_friction_2d", "calibrate_friction_3d", "calibrate_friction_rolling_2d",
+                 "calibrate_dense_loose_2d"):
         cfg = load_config(ROOT / "configs" / f"{name}.toml")
         assert len(cfg["calibration"]["initial"]) == len(cfg["calibration"]["parameters"])
+        check_tests(cfg)
 
 
 @pytest.mark.parametrize("sets, key", [
@@ -482,3 +485,63 @@ def test_calibrate_end_to_end_writes_its_iterates_and_both_baselines_share_the_p
     done = calibrate(ROOT / "configs" / "calibrate_friction_2d.toml", None,
                      sets + [target, "calibration.initial=[0.3]"], verify=False)
     assert done["iterations"] == 1 and done["converged"] and done["calibrated"]["friction"] == pytest.approx(0.3, abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- several tests at once
+def _dense_loose(*sets):
+    from jaxdem.io.config import load_config
+    return load_config(ROOT / "configs" / "calibrate_dense_loose_2d.toml", list(sets))
+
+
+@pytest.mark.parametrize("sets, key", [
+    (['target.tests[0].set={"stages[7].friction" = 0.5}'], "target.tests[0].set: stages[7]"),
+    (['target.tests[0].set={"stages[1].friction" = -0.5}'], "target.tests[0].set: stages[1].friction"),
+    (['target.tests[0].set={"sample.n_particles" = 100}'], "target.tests[0].set"),
+    (['target.tests[0].set={"calibration.seeds" = [1]}'], 'target.tests[0].set."calibration.seeds"'),
+    (['target.tests[0].name="two words"'], "target.tests[0].name"),
+    (['calibration.estimator="pathwise"'], "calibration.estimator"),
+])
+def test_a_bad_further_test_names_its_key(sets, key):
+    from jaxdem.io.config import ConfigError
+    from jaxdem.io.config.calibration import check_tests
+    with pytest.raises(ConfigError) as err:
+        check_tests(_dense_loose(*sets))
+    assert err.value.key == key, str(err.value)
+
+
+def test_further_tests_are_the_config_with_their_keys_set_and_their_targets_are_prefixed():
+    from jaxdem.io.config.calibration import check_tests, config_at, targets_of
+    cfg = _dense_loose()
+    check_tests(cfg)
+    assert targets_of(cfg) == {"peak_friction_angle_deg": 26.0, "residual_friction_angle_deg": 20.0,
+                               "loose.peak_friction_angle_deg": 22.0}
+    at = config_at(cfg)
+    dense, loose = at(0, 3, {"friction": 0.4, "rolling_friction": 0.1}), at(1, 3, {"friction": 0.4, "rolling_friction": 0.1})
+    assert [st.get("friction") for st in dense["stages"]] == [0.035, 0.035, 0.4, None]
+    assert [st.get("friction") for st in loose["stages"]] == [0.05, 0.5, 0.4, None]
+    assert loose["stages"][1]["target_stress"] == 535e3 and loose["stages"][2]["rolling_friction"] == 0.1
+    assert {k: v for k, v in loose.items() if k != "stages"} == {k: v for k, v in dense.items() if k != "stages"}
+
+
+# slow (about 70 s of CPU: 40 discs prepared three times and sheared by 0.4 %, two batch shapes compiled);
+# its CI siblings are the two tests above (the tests' configs) and the surrogate loops (any measures)
+@pytest.mark.slow
+def test_a_further_test_batched_with_the_first_measures_what_it_measures_alone():
+    """The loose test's columns of a dense + loose evaluation equal an evaluation of the loose
+    config alone (its stages written into the config): the batch changes nothing a test measures."""
+    from jaxdem.app.calibrate import packings
+    small = ["sample.n_particles=40", "calibration.seeds=[1]", "stages[3].axial_strain=0.004", "run.progress=false",
+             "stages[2].max_steps=3000"]
+    both = _dense_loose(*small)
+    alone = _dense_loose(*small, "stages[0].friction=0.05", "stages[1].friction=0.5", "stages[1].target_stress=535e3",
+                         "target.tests=[]")
+    theta = np.array([[0.3, 0.05]])
+    with jax.enable_x64(True):
+        model = packings(both)
+        v = model.evaluate(theta)
+        ref = packings(alone).evaluate(theta)
+    assert model.measure_names == ["peak_friction_angle_deg", "residual_friction_angle_deg",
+                                   "loose.peak_friction_angle_deg", "loose.residual_friction_angle_deg"]
+    assert v.shape == (1, 1, 4)
+    np.testing.assert_allclose(v[0, 0, 2:], ref[0, 0], rtol=0, atol=1e-6)
+    assert abs(v[0, 0, 0] - v[0, 0, 2]) > 1e-3        # two different packings, not one run twice

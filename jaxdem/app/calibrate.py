@@ -2,7 +2,8 @@
 
 A calibration config is a lab config (``experiment = "biaxial"|"triaxial"`` with its stages)
 plus ``[calibration]`` (the parameters, the packings' seeds, the estimator, the optimiser) and
-``[target]`` (the peak and/or residual friction angle). The packings are prepared once
+``[target]`` (the peak and/or residual friction angle, and further tests matched at once:
+``[[target.tests]]``, e.g. a loose sample beside the dense one). The packings are prepared once
 (:class:`~jaxdem.calibrate.packings.PreparedPackings`); every iteration evaluates the
 estimator's trial points on all of them as one batched ensemble; the loop is
 :func:`~jaxdem.calibrate.loop.calibrate`. At the result a verification run on as many fresh
@@ -14,8 +15,9 @@ The result file: ``/calibration/*`` (one row per iteration: ``theta`` (I, d), ``
 ``wall_time_s``), ``/evaluations/*`` (per evaluation of the ensemble: trial points, wall time,
 the softmax peak's bias), and the summary (``calibrated``, ``iterations``, ``converged``,
 ``forward_equivalents``, ``final_peak_friction_angle_deg``,
-``final_residual_friction_angle_deg`` with their standard errors, ``verification``,
-``wall_time_s``).
+``final_residual_friction_angle_deg`` with their standard errors (the config's own test),
+``measures`` (the names of a row of ``value``), ``tests`` (every further test's final
+measures), ``verification``, ``wall_time_s``).
 """
 from __future__ import annotations
 
@@ -32,29 +34,13 @@ from jaxdem.calibrate.loop import calibrate as calibrate_loop, conditioning, nel
 from jaxdem.calibrate.objective import MEASURES
 from jaxdem.calibrate.packings import PreparedPackings
 from jaxdem.io.config import dump_toml
-from jaxdem.io.config.ensemble import members
+from jaxdem.io.config.calibration import check_tests, config_at, targets_of, tests
 from jaxdem.io.config.schema import shearing_stages
 from jaxdem.io.output import write_result
 
 
 #: Optimisers that need no gradient estimator (the baselines): one forward run per point.
 DERIVATIVE_FREE = ("secant", "nelder_mead")
-
-
-def _base(cfg: dict) -> dict:
-    return {k: v for k, v in cfg.items() if k not in ("calibration", "target")}
-
-
-def config_at(cfg: dict):
-    """``cfg_at(seed, values)``: the lab config of one packing at parameter values (set as the
-    ensemble's keys of the same names are)."""
-    base = _base(cfg)
-
-    def cfg_at(seed: int, values: dict) -> dict:
-        ens = {"seed": [int(seed)], **{k: [float(v)] for k, v in values.items()}}
-        return members({**base, "ensemble": ens})[0].cfg
-
-    return cfg_at
 
 
 def scene_of(cfg: dict):
@@ -68,7 +54,8 @@ def packings(cfg: dict, seeds=None, *, progress: bool | None = None) -> Prepared
     return PreparedPackings(config_at(cfg), scene_of, c["seeds"] if seeds is None else seeds, c["parameters"],
                             c["initial"], shearing_stages(cfg["stages"])[0], temperature=c["temperature_deg"],
                             residual_fraction=cfg["output"]["residual_fraction"],
-                            progress=cfg["run"]["progress"] if progress is None else progress)
+                            progress=cfg["run"]["progress"] if progress is None else progress,
+                            tests=[name for name, _ in tests(cfg)])
 
 
 def peak_memory_mb() -> float:
@@ -77,10 +64,10 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _stats(values: np.ndarray) -> dict:
-    """Ensemble mean and standard error of each measure, from (M, n) per-packing values."""
+def _stats(values: np.ndarray, names) -> dict:
+    """Ensemble mean and standard error of each measure ``names``, from (M, n) per-packing values."""
     out = {}
-    for j, name in enumerate(MEASURES):
+    for j, name in enumerate(names):
         x = values[:, j]
         out[name] = float(np.mean(x))
         out[f"{name}_se"] = float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else None
@@ -89,8 +76,10 @@ def _stats(values: np.ndarray) -> dict:
 
 
 def evaluate(cfg: dict, theta, out: str | Path | None = None) -> dict:
-    """The forward objective once at ``theta``: the ensemble-mean measures and each packing's."""
+    """The forward objective once at ``theta``: the ensemble-mean measures and each packing's
+    (every test's, :attr:`~jaxdem.calibrate.packings.PreparedPackings.measure_names`)."""
     import jax
+    check_tests(cfg)
     started = time.perf_counter()
     from jaxdem.app.run import versions
     stack = versions()
@@ -100,7 +89,7 @@ def evaluate(cfg: dict, theta, out: str | Path | None = None) -> dict:
     c = cfg["calibration"]
     summary = {"experiment": cfg["experiment"], "dim": cfg["dim"], "calibration": "evaluate",
                "parameters": dict(zip(c["parameters"], map(float, theta))), "seeds": c["seeds"],
-               **_stats(values), "temperature_deg": c["temperature_deg"],
+               **_stats(values, model.measure_names), "temperature_deg": c["temperature_deg"],
                "peak_bias_deg_mean": model.evaluations[-1]["peak_bias_deg_mean"],
                "stages_reached": model.evaluations[-1]["stages_reached"],
                "preparation_s": model.preparation_s, "wall_time_s": time.perf_counter() - started,
@@ -131,19 +120,32 @@ def _conditioning(final, sel, names) -> dict | None:
     return {**got, "parameter_se": dict(zip(names, got["parameter_se"])), "measures": [m for _, m in sel]}
 
 
+def _per_test(final, names, cfg) -> dict:
+    """The result's measures of every ``[[target.tests]]`` test, by name."""
+    out = {}
+    for name, _ in tests(cfg)[1:]:
+        row = {}
+        for m in MEASURES:
+            j = names.index(f"{name}.{m}")
+            row[f"final_{m}"], row[f"final_{m}_se"] = final.value[j], final.value_se[j]
+        out[name] = row
+    return out
+
+
 def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) -> dict:
     """Calibrate the config's parameters to its targets; write the result file; the summary."""
     import jax
     from jaxdem.app.run import versions
+    check_tests(cfg)
     started = time.perf_counter()
     stack = versions()
-    c, targets_cfg = cfg["calibration"], cfg["target"]
-    targets = {m: targets_cfg[m] for m in MEASURES if targets_cfg.get(m) is not None}
-    tolerances = {m: c["tolerance_deg"] for m in MEASURES}
-    sel = [(MEASURES.index(m), m) for m in MEASURES if m in targets]
+    c, targets = cfg["calibration"], targets_of(cfg)
     show = cfg["run"]["progress"]
     with jax.enable_x64(cfg["precision"] == "float64"):
         model = packings(cfg)
+        names = model.measure_names
+        tolerances = {m: c["tolerance_deg"] for m in names}
+        sel = [(names.index(m), m) for m in names if m in targets]
         est = estimator(c["estimator"], step=c["step"], sigma=c["sigma"], pairs=c["pairs"], seed=cfg["seed"],
                         alpha=c["alpha"])
 
@@ -155,16 +157,16 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
             return mean_se(model.evaluate(np.asarray(theta)[None])[0])
 
         if c["optimizer"] == "nelder_mead":
-            result = nelder_mead(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),
+            result = nelder_mead(mean_of, c["parameters"], c["initial"], targets, tolerances, names,
                                  edge=c["secant_step"], max_iterations=c["max_iterations"],
                                  se_factor=c["se_factor"], on_iterate=on_iterate)
         elif c["optimizer"] == "secant":
-            result = secant(mean_of, c["parameters"], c["initial"], targets, tolerances, list(MEASURES),
+            result = secant(mean_of, c["parameters"], c["initial"], targets, tolerances, names,
                             second=c["initial"][0] + c["secant_step"], max_iterations=c["max_iterations"],
                             se_factor=c["se_factor"], on_iterate=on_iterate)
         else:
             result = calibrate_loop(lambda th: est(model, th), c["parameters"], c["initial"], targets, tolerances,
-                                    list(MEASURES), optimizer=c["optimizer"], learning_rate=c["learning_rate"],
+                                    names, optimizer=c["optimizer"], learning_rate=c["learning_rate"],
                                     max_step=c["max_step"], max_iterations=c["max_iterations"],
                                     se_factor=c["se_factor"], on_iterate=on_iterate)
         verification = None
@@ -172,7 +174,7 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
             fresh = [int(max(c["seeds"])) + 1 + k for k in range(len(c["seeds"]))]
             check = packings(cfg, fresh)
             values = check.evaluate(result.theta[None])[0]
-            verification = {"seeds": fresh, **_stats(values), "preparation_s": check.preparation_s,
+            verification = {"seeds": fresh, **_stats(values, names), "preparation_s": check.preparation_s,
                             "wall_time_s": check.evaluations[-1]["wall_time_s"]}
     final = result.final
     summary = {
@@ -186,6 +188,8 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         "final_peak_friction_angle_deg": final.value[0], "final_peak_friction_angle_deg_se": final.value_se[0],
         "final_residual_friction_angle_deg": final.value[1],
         "final_residual_friction_angle_deg_se": final.value_se[1],
+        "measures": names,
+        "tests": _per_test(final, names, cfg),
         "conditioning": _conditioning(final, sel, c["parameters"]),
         "preparation_s": model.preparation_s, "verification": verification,
         "peak_bias_deg_mean": float(np.mean([e["peak_bias_deg_mean"] for e in model.evaluations

@@ -8,6 +8,11 @@ bookkeeping of the preparation) and runs the rest of the protocol as one batched
 (:class:`~jaxdem.lab.ensemble.EnsembleProtocol`), so that all trial points see the same
 packings (common random numbers) and each member follows its protocol exactly as
 ``jaxdem run`` would on that config.
+
+A calibration may match several lab tests at once (a dense and a loose sample, several
+confining stresses): every test has packings of its own (the same seeds, its own preparation)
+and all of them run in the same batch. The measures of a test other than the first are named
+``NAME.peak_friction_angle_deg`` … (:attr:`PreparedPackings.measure_names`).
 """
 from __future__ import annotations
 
@@ -27,8 +32,9 @@ class PreparedPackings:
     """M packings prepared once, evaluated at trial parameters.
 
     Args:
-        cfg_at: ``cfg_at(seed, values) -> config`` of the test at ``values`` (parameter name →
-            value); configs of one seed agree on every stage before ``split``.
+        cfg_at: ``cfg_at(test, seed, values) -> config`` of test number ``test`` at ``values``
+            (parameter name → value); configs of one test and seed agree on every stage before
+            ``split``.
         scene_of: ``scene_of(cfg) -> (scene, ke_limit)``, the generated sample and its
             kinetic-energy limit.
         seeds: the packings' seeds.
@@ -36,25 +42,29 @@ class PreparedPackings:
         initial: the values the preparation configs are taken at (they do not act before ``split``).
         split: index of the first stage the parameters act on.
         temperature, residual_fraction: of the measures (:mod:`jaxdem.calibrate.objective`).
+        tests: the tests' names, the first None (the config's own test): one packing per test and seed.
     """
 
     def __init__(self, cfg_at, scene_of, seeds, parameters, initial, split: int, *, temperature: float,
-                 residual_fraction: float, progress: bool = True, devices=None):
+                 residual_fraction: float, progress: bool = True, devices=None, tests=(None,)):
         self.cfg_at, self.seeds, self.parameters = cfg_at, list(seeds), list(parameters)
         self.split, self.temperature, self.residual_fraction = split, temperature, residual_fraction
-        self.progress, self.devices = progress, devices
+        self.progress, self.devices, self.tests = progress, devices, list(tests)
+        self.keys = [(t, s) for t in range(len(self.tests)) for s in self.seeds]   # test-major, as the members
+        self.measure_names = [m if name is None else f"{name}.{m}" for name in self.tests for m in MEASURES]
         started = time.perf_counter()
-        cfgs = [cfg_at(s, dict(zip(parameters, initial))) for s in self.seeds]
+        cfgs = [cfg_at(t, s, dict(zip(parameters, initial))) for t, s in self.keys]
         built = [scene_of(c) for c in cfgs]
         self.prepared = EnsembleProtocol(cfgs, [b[0] for b in built], progress=progress,
                                          ke_limit=[b[1] for b in built], devices=devices)
         self.prepared.run_stages(0, split)
         self.preparation_s = time.perf_counter() - started
         self.evaluations: list[dict] = []
-        self.n_measures = len(MEASURES)
+        self.n_measures = len(self.measure_names)
 
     @property
     def n_packings(self) -> int:
+        """Packings per test (the measures of one seed's packings of every test form one row)."""
         return len(self.seeds)
 
     def forward_equivalents(self, points: int) -> float:
@@ -62,12 +72,12 @@ class PreparedPackings:
         return float(points)
 
     def members(self, thetas):
-        """Forked protocols, trial point after trial point, packing after packing."""
+        """Forked protocols, trial point after trial point, test after test, packing after packing."""
         out = []
         for theta in np.atleast_2d(np.asarray(thetas, float)):
             values = dict(zip(self.parameters, map(float, theta)))
-            for seed, proto in zip(self.seeds, self.prepared.members):
-                out.append(proto.fork(self.cfg_at(seed, values)))
+            for (test, seed), proto in zip(self.keys, self.prepared.members):
+                out.append(proto.fork(self.cfg_at(test, seed, values)))
         return out
 
     def run(self, thetas) -> list:
@@ -87,19 +97,22 @@ class PreparedPackings:
         return h["strain"][rows][:, axis, axis], h["mobilised_friction_angle_deg"][rows]
 
     def evaluate(self, thetas) -> np.ndarray:
-        """Measures (:data:`~jaxdem.calibrate.objective.MEASURES`) of every trial point on every
-        packing: an array (K, M, n)."""
+        """Measures (:attr:`measure_names`: :data:`~jaxdem.calibrate.objective.MEASURES` of every
+        test) of every trial point on every packing: an array (K, M, n), row m the m-th seed's
+        packings."""
         thetas = np.atleast_2d(np.asarray(thetas, float))
         started = time.perf_counter()
         done = self.run(thetas)
-        k, m = len(thetas), self.n_packings
+        k, m, per = len(thetas), self.n_packings, len(MEASURES)
         out = np.empty((k, m, self.n_measures))
-        bias, reached = np.empty((k, m)), True
+        bias, reached = np.empty((k, len(self.keys))), True
         for j, proto in enumerate(done):
+            point, r = divmod(j, len(self.keys))
+            test, row = divmod(r, m)                 # the keys are test-major
             strain, phi = self.shear_curve(proto)
             ms = measures(strain, phi, temperature=self.temperature, residual_fraction=self.residual_fraction)
-            out[j // m, j % m] = [float(ms[name]) for name in MEASURES]
-            bias[j // m, j % m] = float(peak_bias(phi, self.temperature))
+            out[point, row, test * per:(test + 1) * per] = [float(ms[name]) for name in MEASURES]
+            bias[point, r] = float(peak_bias(phi, self.temperature))
             reached &= all(i.get("reached", True) for i in proto.stage_info)
         self.evaluations.append({"thetas": thetas.tolist(), "wall_time_s": time.perf_counter() - started,
                                  "members": len(done), "peak_bias_deg_mean": float(bias.mean()),
@@ -133,6 +146,9 @@ class PreparedPackings:
         from jaxdem.engine.step import cell_stress
         from jaxdem.measure.conventions import mobilised_friction_angle_deg
 
+        if len(self.tests) > 1:
+            raise ValueError("the pathwise derivative differentiates one test: use crn_differences or "
+                             "antithetic_smoothing with several tests")
         started = time.perf_counter()
         theta = np.asarray(theta, float)
         protos = self.members(theta[None])

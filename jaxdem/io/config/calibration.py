@@ -28,3 +28,67 @@ def parse_values(cfg: dict, pairs: list[str]) -> list[float]:
             raise ConfigError("--evaluate", f"{name}: must be > 0", v)
         theta[name] = v
     return [theta[k] for k in c["parameters"]]
+
+
+def _base(cfg: dict) -> dict:
+    return {k: v for k, v in cfg.items() if k not in ("calibration", "target")}
+
+
+def tests(cfg: dict) -> list[tuple[str | None, dict]]:
+    """The calibration's lab tests: the config's own (name None) and each ``[[target.tests]]``
+    (name, its ``set``)."""
+    return [(None, {})] + [(t["name"], t.get("set") or {}) for t in (cfg.get("target") or {}).get("tests", [])]
+
+
+def targets_of(cfg: dict) -> dict:
+    """Every target of a resolved config, by measure name: the config's own test's as
+    ``peak_friction_angle_deg`` …, a test's as ``NAME.peak_friction_angle_deg`` …."""
+    measures = ("peak_friction_angle_deg", "residual_friction_angle_deg")
+    t = cfg.get("target") or {}
+    out = {m: t[m] for m in measures if t.get(m) is not None}
+    for test in t.get("tests", []):
+        out.update({f"{test['name']}.{m}": test[m] for m in measures if test.get(m) is not None})
+    return out
+
+
+def config_at(cfg: dict):
+    """``cfg_at(test, seed, values)``: the lab config of one packing of one test (an entry of
+    :func:`tests`, by index) at parameter values, set as the ensemble's keys of the same names
+    are (:mod:`.ensemble`), the test's ``set`` after them."""
+    from .ensemble import members
+    base, sets = _base(cfg), [s for _, s in tests(cfg)]
+
+    def cfg_at(test: int, seed: int, values: dict) -> dict:
+        ens = {"seed": [int(seed)], **{k: [float(v)] for k, v in values.items()}}
+        if sets[test]:
+            ens["set"] = {k: [v] for k, v in sets[test].items()}
+        return members({**base, "ensemble": ens})[0].cfg
+
+    return cfg_at
+
+
+def check_tests(cfg: dict) -> None:
+    """Every ``[[target.tests]]`` makes a valid config that batches with the config's own test.
+
+    Raises:
+        ConfigError: naming ``target.tests[i].set`` (the key of the config it broke, or what differs).
+    """
+    named = tests(cfg)
+    if len(named) == 1:
+        return
+    c = cfg["calibration"]
+    cfg_at, values = config_at(cfg), dict(zip(c["parameters"], c["initial"]))
+    own = cfg_at(0, c["seeds"][0], values)
+    for i in range(1, len(named)):
+        where = f"target.tests[{i - 1}].set"
+        try:
+            got = cfg_at(i, c["seeds"][0], values)
+        except ConfigError as err:
+            key = err.key.split(": ", 1)[-1]
+            raise ConfigError(f"{where}: {key}", err.message, *((err.value,) if err.has_value else ())) from None
+        if [st["kind"] for st in got["stages"]] != [st["kind"] for st in own["stages"]]:
+            raise ConfigError(where, "must keep the config's stage kinds (the tests run as one batch)")
+        size = lambda c: ((c.get("sample") or {}).get("n_particles"), (c.get("particles") or {}).get("file"))
+        if size(got) != size(own):
+            raise ConfigError(where, "must keep the config's particles (sample.n_particles, particles.file): "
+                              "the tests run as one batch")

@@ -50,8 +50,8 @@ def _heading(table: str) -> str:
         return "Top level"
     if table.startswith("stages."):
         return f'`[[stages]]` with `kind = "{table.split(".", 1)[1]}"`'
-    if table == "walls[]":
-        return "`[[walls]]`"
+    if table.endswith("[]"):
+        return f"`[[{table[:-2]}]]`"
     return f"`[{table}]`"
 
 
@@ -84,6 +84,9 @@ def _entries(model: type[Table], table: str) -> list[Entry]:
         extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
         if spec is not None:
             type_text, allowed = spec.type_text, spec.allowed_text()
+        elif typing.get_origin(info.annotation) is list and issubclass(typing.get_args(info.annotation)[0], Table):
+            sub = typing.get_args(info.annotation)[0].table
+            type_text, allowed = f"array of tables (`[[{sub[:-2]}]]`)", ""
         elif typing.get_origin(info.annotation) is typing.Literal:
             type_text, allowed = "string", ", ".join(_toml(a) for a in typing.get_args(info.annotation))
         else:  # pragma: no cover - every key has a leaf type
@@ -193,6 +196,8 @@ def describe(key: str | None = None) -> str:
             parts[1] = "<name>"
     if parts[0] == "walls":
         parts[0] = "walls[]"
+    if parts[:2] == ["target", "tests"]:
+        parts[:2] = ["target.tests[]"]
     k = ".".join(parts)
     if k == "materials":
         k = "materials.<name>"

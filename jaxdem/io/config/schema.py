@@ -842,7 +842,7 @@ class Sweeps(Leaf):
         out = {}
         for k, v in value.items():
             if not isinstance(v, (list, tuple)) or not v:
-                raise Invalid(f".{k}", "must be a non-empty list of values (one per member)", v)
+                raise Invalid(f"\"{k}\"", "must be a non-empty list of values (one per member)", v)
             out[str(k)] = list(v)
         return out
 
@@ -947,8 +947,52 @@ class Calibration(Table):
         "for one measured on the same packings (jaxdem calibrate --evaluate), which share their spread.", 2.0)
 
 
+class Overrides(Leaf):
+    """A table of dotted config keys (as ``--set`` takes them), each with one value."""
+
+    type_text = "table of key = value"
+
+    def check(self, value, dim):
+        if not isinstance(value, Mapping):
+            raise Invalid("", "must be a table of dotted keys, each with its value", value)
+        for k in value:
+            if str(k).split(".")[0].split("[")[0] in ("calibration", "target", "ensemble", "dim", "experiment"):
+                raise Invalid(f"\"{k}\"", "a test may not change the calibration, the targets, the ensemble, dim or "
+                              "experiment: its members are batched with the config's own test", value[k])
+        return {str(k): v for k, v in value.items()}
+
+
+#: The measures a target may name.
+TARGET_MEASURES = ("peak_friction_angle_deg", "residual_friction_angle_deg")
+
+
+class TargetTest(Table):
+    """A further lab test of a calibration, ``[[target.tests]]``: the config with a few keys changed
+    (a loose preparation, another confining stress), prepared and sheared on packings of its own
+    (the same seeds), batched with the config's own test, and its targets."""
+
+    table: ClassVar[str] = "target.tests[]"
+
+    name: Annotated[str, Text()] = key(
+        "The test's name: its measures are reported as NAME.peak_friction_angle_deg and "
+        "NAME.residual_friction_angle_deg.", required=True)
+    set: Annotated[dict, Overrides()] = key(
+        "Keys of the config that differ in this test, dotted as --set takes them: "
+        "set = { \"stages[0].friction\" = 0.5 }. The stages' kinds and the sample's size stay the config's.",
+        {})
+    peak_friction_angle_deg: Annotated[float, Real("(0, 90)")] = key(
+        "This test's target peak friction angle.", unit="deg")
+    residual_friction_angle_deg: Annotated[float, Real("(0, 90)")] = key(
+        "This test's target residual friction angle.", unit="deg")
+
+    def rules(self, ctx):
+        if not self.name or not all(ch.isalnum() or ch in "_-" for ch in self.name):
+            raise Invalid("name", "must be a non-empty word of letters, digits, _ and -", self.name)
+
+
 class Target(Table):
-    """What a calibration matches: the ensemble-mean angles of the config's lab test."""
+    """What a calibration matches: the ensemble-mean angles of the config's lab test, and of any
+    further tests (``[[target.tests]]``)."""
 
     table: ClassVar[str] = "target"
 
@@ -957,6 +1001,14 @@ class Target(Table):
     residual_friction_angle_deg: Annotated[float, Real("(0, 90)")] = key(
         "Target residual friction angle (mean over the last output.residual_fraction of the axial strain).",
         unit="deg")
+    tests: list[TargetTest] = key(
+        "Further tests matched at once, [[target.tests]]: dense and loose samples, or several confining "
+        "stresses. The config's own test always runs; its targets may then be left out.", [])
+
+    def rules(self, ctx):
+        names = [t.name for t in self.tests]
+        if len(set(names)) != len(names):
+            raise Invalid("tests", "two tests have the same name", names)
 
 
 # --------------------------------------------------------------------------- stages
@@ -1363,16 +1415,16 @@ class Config(Table):
                           "(add friction to the stage that switches to the shearing friction)")
         if "rolling_friction" in c.parameters and not self.contact.rolling:
             raise Invalid("calibration.parameters", "rolling_friction needs contact.rolling = true")
-        if self.target is None or not [k for k in ("peak_friction_angle_deg", "residual_friction_angle_deg")
-                                       if getattr(self.target, k) is not None]:
+        n_targets = 0 if self.target is None else sum(
+            getattr(t, m) is not None for t in [self.target, *self.target.tests] for m in TARGET_MEASURES)
+        if n_targets == 0:
             raise Invalid("target", "required: give target.peak_friction_angle_deg and/or "
-                          "target.residual_friction_angle_deg")
-        if c.optimizer == "secant" and (len(c.parameters) != 1 or sum(
-                getattr(self.target, k) is not None for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"))
-                != 1):
+                          "target.residual_friction_angle_deg (or a [[target.tests]] with one)")
+        if c.optimizer == "secant" and (len(c.parameters) != 1 or n_targets != 1):
             raise Invalid("calibration.optimizer", "secant calibrates one parameter against one target", c.optimizer)
-        n_targets = sum(getattr(self.target, k) is not None
-                        for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"))
+        if self.target.tests and c.estimator == "pathwise" and c.optimizer not in ("secant", "nelder_mead"):
+            raise Invalid("calibration.estimator", "pathwise differentiates the config's own test only: with "
+                          "[[target.tests]] use crn_differences or antithetic_smoothing", c.estimator)
         if n_targets < len(c.parameters):
             raise Invalid("target", f"{len(c.parameters)} parameters need at least as many targets "
                           f"(got {n_targets})")
@@ -1483,5 +1535,5 @@ TABLES: dict[str, type[Table]] = {
     "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
     "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
     **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output, "ensemble": Ensemble,
-    "calibration": Calibration, "target": Target, "silo": Silo, "capillary": CapillaryTable,
+    "calibration": Calibration, "target": Target, "target.tests[]": TargetTest, "silo": Silo, "capillary": CapillaryTable,
 }
