@@ -290,25 +290,28 @@ def test_a_cached_handler_is_named_by_everything_it_was_compiled_from(monkeypatc
     """The handler modules Numba caches on disk are named by a digest of their own source, of the
     kernels' source and of Numba's optimisation level, so a changed kernel or level never loads a
     handler compiled before (Numba's own cache checks only the handler's file); the module
-    written for a feature set compiles and is the handler the pass registers."""
-    src = fused.handler_module_source(np.float64, fused.FLAG_CONTACTS)
-    name = fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src)
-    assert name.startswith(f"fused_handler_float64_{fused.FLAG_CONTACTS}_") and name.endswith(".py")
-    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src) == name
+    written for a feature set compiles and is the handler the pass registers. What a call asks for
+    (the contact set, the virial: fused.ASKED) is read at run time, not compiled: it names no handler."""
+    src = fused.handler_module_source(np.float64, fused.FLAG_HERTZ)
+    name = fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src)
+    assert name.startswith(f"fused_handler_float64_{fused.FLAG_HERTZ}_") and name.endswith(".py")
+    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src) == name
+    asked = fused.FLAG_HERTZ | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL
+    assert fused.handler_module_source(np.float64, asked) == src
+    assert fused.handler_module_name(np.float64, asked, fused.handler_module_source(np.float64, asked)) == name
     kernels = fused.Path(fused.__file__).read_text()
-    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src, kernels + "\n# edited") != name
-    assert fused.handler_module_name(np.float32, fused.FLAG_CONTACTS,
-                                     fused.handler_module_source(np.float32, fused.FLAG_CONTACTS)) != name
+    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src, kernels + "\n# edited") != name
+    assert fused.handler_module_name(np.float32, fused.FLAG_HERTZ,
+                                     fused.handler_module_source(np.float32, fused.FLAG_HERTZ)) != name
     assert fused.handler_module_name(np.float64, 0, fused.handler_module_source(np.float64, 0)) != name
     monkeypatch.setattr(fused.numba.config, "OPT", 0)
-    assert fused.handler_module_name(np.float64, fused.FLAG_CONTACTS, src) != name
+    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src) != name
     monkeypatch.undo()
     compile(src, name, "exec")   # the module is valid Python
     sc, st = _scene(dim=2, n=30)
     fused.fused_pair_sums(sc.features, sc.params, st)
     written = {p.name for p in fused._handler_folder().glob("fused_handler_*.py")}
-    flags = (fused.flags_of(sc.features) | fused.FLAG_ONE_SPECIES * (sc.params.pairs.effective_young.size == 1)
-             | fused.FLAG_CONTACTS)
+    flags = fused.flags_of(sc.features) | fused.FLAG_ONE_SPECIES * (sc.params.pairs.effective_young.size == 1)
     dtype = np.asarray(st.position).dtype.type
     assert fused.handler_module_name(dtype, flags, fused.handler_module_source(dtype, flags)) in written
 
@@ -322,7 +325,7 @@ def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
     assert fused.kernel_operand_names() == names
     fused.check_operand_tables()
     source = fused.handler_source(fused.FLAG_CONTACTS)
-    assert [line.rsplit("# ", 1)[1] for line in source.splitlines() if line.startswith("        _")] == list(names)
+    assert [line.rsplit("# ", 1)[1] for line in source.splitlines() if line.startswith(" " * 8) and "# " in line] == list(names)
     swapped = list(fused.INPUTS)
     swapped[2], swapped[3] = swapped[3], swapped[2]   # pos <-> vel: same dtype and shape
     monkeypatch.setattr(fused, "INPUTS", tuple(swapped))
@@ -368,9 +371,9 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     outs = {}
     for real in (np.float32, np.float64):
         ops = _one_pair_operands(real)
-        loop(flags, 0, fused.BLOCK, *ops)
+        loop(flags, True, True, 0, fused.BLOCK, *ops)
         outs[real] = ops
-    sig = next(s for s in loop.signatures if s[4].dtype == fused.types.float32)
+    sig = next(s for s in loop.signatures if s[6].dtype == fused.types.float32)
     typemap = loop.overloads[sig].type_annotation.typemap
     names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit",
              "krdt", "turn", "ux", "cap", "cut", "vol", "s_c", "sep", "attraction", "s_plus", "t", "net")

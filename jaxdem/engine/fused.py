@@ -20,13 +20,15 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    liquid bridges (:data:`FLAG_CAPILLARY`) whether its bridge holds (its pull is in the
    slot's normal force, across a gap too).
    The per-slot contact set (branch, normal, normal force, overlap), which records and
-   fabric measures read, is written only when asked for (:data:`FLAG_CONTACTS`); a time
+   fabric measures read, is copied out only when asked for (:data:`FLAG_CONTACTS`); a time
    step asks for the sums, and for the contact virial Σ f ⊗ l when a servo needs the
    stress (:data:`FLAG_VIRIAL`, summed per block of slots so that the result does not
    depend on the number of threads). The feature switches are a compile-time constant
    (``flags``; one species is a flag too), so every feature set is its own compiled loop
-   (a few seconds of Numba compiling the first time a feature set runs on a machine,
-   cached afterwards);
+   (10–20 s of Numba compiling the first time a feature set runs on a machine, cached
+   afterwards). What is asked for is not a feature: it is read at run time
+   (:data:`ASKED`, the ``control`` operand), and only decides which blocks are copied out, so
+   the step and the records of one scene run one compiled loop;
 2. per particle: the force and moment sums over its slots (the slot map of
    :func:`jaxdem.space.neighbors.slot_map`), so no two threads write one particle,
    reading one packed row per slot (and its rolling moment). (Vectorising this loop as
@@ -99,6 +101,9 @@ FLAG_ONE_SPECIES = 128
 FLAG_CONTACTS = 256
 #: Sum the contact virial Σ f ⊗ l (for the servo's Love stress).
 FLAG_VIRIAL = 512
+#: The bits of a call's ``flags`` that say what is asked for, not which features run: they
+#: travel at run time (the ``control`` operand), and the compiled loops are keyed on the rest.
+ASKED = FLAG_CONTACTS | FLAG_VIRIAL
 #: Rolling resistance: the elastic–plastic rolling spring of :func:`jaxdem.physics.contact.rolling_moment`,
 #: with its own history (``roll_hist``, overwritten by ``mr_out``) and its own moment sum.
 FLAG_ROLLING = 1024
@@ -146,7 +151,7 @@ class Operand(NamedTuple):
 #: :func:`both_passes`, whose unpacking of them is checked against the names when this
 #: module loads (:func:`check_operand_tables`).
 INPUTS = (
-    Operand("chunks", "int32", (1,)),                 # pieces each loop is cut into (threads)
+    Operand("control", "int32", (3,)),                # pieces each loop is cut into (threads), contact set, virial
     Operand("idx", "int32", (2, "capacity")),         # the pair list: i, j per slot (n in padding)
     Operand("pos", "real", ("n", "dim")),             # fractional in a periodic cell
     Operand("vel", "real", ("n", "dim")),
@@ -179,7 +184,8 @@ OUTPUTS = (
     Operand("bridge_out", "real", ("bridges", 1)),       # the new liquid bridges (one row when dry)
 )
 #: Results of a call with :data:`FLAG_CONTACTS` (the per-slot contact set), after
-#: :data:`OUTPUTS`; without it the kernel gets empty arrays in their place.
+#: :data:`OUTPUTS`; without it the kernel gets empty arrays in their place (the handler reads
+#: which from ``control``).
 CONTACT_OUTPUTS = (
     Operand("branch", "real", ("capacity", "dim")),
     Operand("normal", "real", ("capacity", "dim")),
@@ -256,7 +262,7 @@ if HAVE_NUMBA:
         return types.none(), codegen
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
+    def slot_pass(flags, contacts, want_virial, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction,
                   kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist, bridge_hist,
                   ft_out, mr_out, bridge_out, packed, virial, branch, normal, fn_out, over_out):
         """Loop 1 over the slots ``lo ≤ s < hi`` (``lo`` a multiple of :data:`BLOCK`); the
@@ -266,7 +272,10 @@ if HAVE_NUMBA:
         (one specialisation per feature set), so the branches below fold away and each
         block of :data:`BLOCK` slots runs as one vector loop: gathers, the contact law
         written branch-free (inactive and padded slots select zeros), stores into a stack
-        block; a second loop copies the block out."""
+        block; a second loop copies the block out. ``contacts`` and ``want_virial`` (what is
+        asked for) are read at run time, once per block: the vector loop always stores the
+        contact set into the stack block, and the block's contact set and virial are copied
+        out and summed only when asked for."""
         hertz = (flags & FLAG_HERTZ) != 0
         damped = (flags & FLAG_DAMPED) != 0
         tangential = (flags & FLAG_TANGENTIAL) != 0
@@ -275,8 +284,6 @@ if HAVE_NUMBA:
         periodic = (flags & FLAG_PERIODIC) != 0
         three = (flags & FLAG_3D) != 0
         one_species = (flags & FLAG_ONE_SPECIES) != 0
-        contacts = (flags & FLAG_CONTACTS) != 0
-        want_virial = (flags & FLAG_VIRIAL) != 0
         rolling = (flags & FLAG_ROLLING) != 0     # implies tangential and rotation (Features checks it)
         capillary = (flags & FLAG_CAPILLARY) != 0
         rabinovich = (flags & FLAG_RABINOVICH) != 0
@@ -432,16 +439,14 @@ if HAVE_NUMBA:
                     t = zero if t < zero else (one if t > one else t)
                     net = fn - attraction * (t * t * (three_r - two * t)) if exists else fn
                     out[_BRIDGE * BLOCK + b] = one if exists else zero
-                if contacts or want_virial:
-                    out[_BX * BLOCK + b] = bx if valid else zero
-                    out[_BY * BLOCK + b] = by if valid else zero
-                    out[_BZ * BLOCK + b] = bz if valid else zero
-                if contacts:
-                    out[_NX * BLOCK + b] = nx if valid else zero
-                    out[_NY * BLOCK + b] = ny if valid else zero
-                    out[_NZ * BLOCK + b] = nz if valid else zero
-                    out[_OVERLAP * BLOCK + b] = overlap if valid else zero
-                    out[_FN * BLOCK + b] = net
+                out[_BX * BLOCK + b] = bx if valid else zero   # the contact set: copied out if asked for
+                out[_BY * BLOCK + b] = by if valid else zero
+                out[_BZ * BLOCK + b] = bz if valid else zero
+                out[_NX * BLOCK + b] = nx if valid else zero
+                out[_NY * BLOCK + b] = ny if valid else zero
+                out[_NZ * BLOCK + b] = nz if valid else zero
+                out[_OVERLAP * BLOCK + b] = overlap if valid else zero
+                out[_FN * BLOCK + b] = net
                 out[_TX * BLOCK + b] = tx
                 out[_TY * BLOCK + b] = ty
                 out[_TZ * BLOCK + b] = tz
@@ -455,14 +460,13 @@ if HAVE_NUMBA:
                     out[_MY * BLOCK + b] = nz * tx - nx * tz
                     out[_MZ * BLOCK + b] = nx * ty - ny * tx
                     out[_HALF * BLOCK + b] = half * depth
-            w00 = w01 = w02 = w10 = w11 = w12 = w20 = w21 = w22 = zero
             for b in range(m):
                 s = first - lo + b
-                fx, fy, fz = out[_FX * BLOCK + b], out[_FY * BLOCK + b], out[_FZ * BLOCK + b]
+                fx, fy = out[_FX * BLOCK + b], out[_FY * BLOCK + b]
                 packed[s, 0], packed[s, 1] = fx, fy
                 ft_out[s, 0], ft_out[s, 1] = out[_TX * BLOCK + b], out[_TY * BLOCK + b]
                 if three:
-                    packed[s, 2] = fz
+                    packed[s, 2] = out[_FZ * BLOCK + b]
                     ft_out[s, 2] = out[_TZ * BLOCK + b]
                 if rolling:
                     if three:
@@ -479,14 +483,19 @@ if HAVE_NUMBA:
                     else:
                         packed[s, mcol] = out[_MZ * BLOCK + b]
                     packed[s, hcol] = out[_HALF * BLOCK + b]
-                if contacts:
+            if contacts:
+                for b in range(m):
+                    s = first - lo + b
                     branch[s, 0], branch[s, 1] = out[_BX * BLOCK + b], out[_BY * BLOCK + b]
                     normal[s, 0], normal[s, 1] = out[_NX * BLOCK + b], out[_NY * BLOCK + b]
                     if three:
                         branch[s, 2], normal[s, 2] = out[_BZ * BLOCK + b], out[_NZ * BLOCK + b]
                     over_out[s] = out[_OVERLAP * BLOCK + b]
                     fn_out[s] = out[_FN * BLOCK + b]
-                if want_virial:
+            if want_virial:
+                w00 = w01 = w02 = w10 = w11 = w12 = w20 = w21 = w22 = zero
+                for b in range(m):
+                    fx, fy, fz = out[_FX * BLOCK + b], out[_FY * BLOCK + b], out[_FZ * BLOCK + b]
                     bx, by, bz = out[_BX * BLOCK + b], out[_BY * BLOCK + b], out[_BZ * BLOCK + b]
                     w00 += fx * bx
                     w01 += fx * by
@@ -498,7 +507,6 @@ if HAVE_NUMBA:
                         w20 += fz * bx
                         w21 += fz * by
                         w22 += fz * bz
-            if want_virial:
                 v = virial[first // BLOCK]
                 if three:
                     v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8] = w00, w01, w02, w10, w11, w12, w20, w21, w22
@@ -573,21 +581,21 @@ if HAVE_NUMBA:
 
     @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def both_passes(flags, operands):
-        """Both loops over ``chunks[0]`` pieces each, run on Numba's threads. The pieces of loop 1
+        """Both loops over ``control[0]`` pieces each, run on Numba's threads. The pieces of loop 1
         share out the real pairs (the head of the list) in whole blocks, so the virial's
-        block sums, added up in block order at the end, do not depend on ``chunks``; with the
-        contact set, piece k also zeroes a k-th of its padding. ``flags`` must be a
-        compile-time constant: each feature set is its own compiled loop. ``operands`` are the
+        block sums, added up in block order at the end, do not depend on the pieces; with the
+        contact set (``control[1]``), piece k also zeroes a k-th of its padding; the virial is
+        summed with ``control[2]``. ``flags`` must be a compile-time constant: each feature set
+        is its own compiled loop (what is asked for is not in it: :data:`ASKED`). ``operands`` are the
         arrays of :data:`INPUTS`, :data:`OUTPUTS` and :data:`CONTACT_OUTPUTS`, in order (a
         tuple: Numba's ``literally`` does not reach a call with ``*args``); the names they are
         unpacked into are checked against the tables when this module loads."""
         literally(flags)
-        (chunks, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
+        (control, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
          rolling_mu, share, scalars, history, roll_hist, bridge_hist, slots, ft_out, force, torque, packed, virial,
          mr_out, bridge_out, branch, normal, fn_out, over_out) = operands
         lin_k, dt, gamma_cos, contact_angle = scalars[0], scalars[1], scalars[2], scalars[3]
-        pieces = chunks[0]
-        want_virial = (flags & FLAG_VIRIAL) != 0
+        pieces, contacts, want_virial = control[0], control[1] != 0, control[2] != 0
         n = pos.shape[0]
         d = pos.shape[1]
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
@@ -598,11 +606,11 @@ if HAVE_NUMBA:
             _wide_vectors()
             lo = ((k * n_blocks) // pieces) * BLOCK
             hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
-            slot_pass(flags, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
+            slot_pass(flags, contacts, want_virial, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
                       friction, kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist,
                       bridge_hist, ft_out[lo:hi], mr_out[lo:hi], bridge_out[lo:hi], packed[lo:hi], blocks,
                       branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
-            if (flags & FLAG_CONTACTS) != 0:
+            if contacts:
                 lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
                 zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
         moments = (flags & FLAG_TANGENTIAL) != 0 and (flags & FLAG_ROTATION) != 0
@@ -681,31 +689,36 @@ if HAVE_NUMBA:
         table order. (Generated, so that the tables stay the one place the operands are
         listed: a chain of small compiled functions, one per operand, did the same but took
         some 20 s to compile for each feature set, against 4 s for this one function, as
-        long as the handler written out by hand took.)"""
-        contacts = (flags & FLAG_CONTACTS) != 0
-        results = OUTPUTS + (CONTACT_OUTPUTS if contacts else ())
-        arrays = []
+        long as the handler written out by hand took.) ``flags`` are the compiled features
+        (the :data:`ASKED` bits are dropped): whether the call has the contact set's results
+        is read at run time from ``control``, which the caller sets as it sets the results."""
+        flags = flags & ~ASKED
+        arrays, contact_arrays = [], []
         for table, ops, offset in (("a", INPUTS, 0), ("r", OUTPUTS, 0), ("r", CONTACT_OUTPUTS, len(OUTPUTS))):
             for k, op in enumerate(ops):
                 kind = ("_vector", "_matrix")[len(op.shape) - 1]
-                if ops is CONTACT_OUTPUTS and not contacts:
-                    call = f"_empty{kind}(r[0], {op.dtype})"
-                else:
-                    call = f"{kind}({table}[{offset + k}], {op.dtype})"
+                call = f"{kind}({table}[{offset + k}], {op.dtype})"
+                if ops is CONTACT_OUTPUTS:   # a name each (Numba takes no conditional inside a tuple)
+                    contact_arrays.append(f"    {op.name} = {call} if contacts else _empty{kind}(r[0], {op.dtype})")
+                    call = op.name
                 arrays.append(f"        {call},   # {op.name}")
+        n_out, n_all = len(OUTPUTS), len(OUTPUTS) + len(CONTACT_OUTPUTS)
         return "\n".join(["def handler(frame):",
                           "    if _metadata(frame):",
                           "        return _pointer(0)",
                           f"    a = _words(frame[_ARGS], {len(INPUTS)})   # the buffers' addresses",
-                          f"    r = _words(frame[_RETS], {len(results)})",
-                          f"    both_passes({flags}, ("] + arrays + ["    ))", "    return _pointer(0)", ""])
+                          "    contacts = _vector(a[0], int32)[1] != 0   # control: the contact set asked for",
+                          f"    r = _words(frame[_RETS], {n_all} if contacts else {n_out})"]
+                         + contact_arrays + [f"    both_passes({flags}, ("] + arrays
+                         + ["    ))", "    return _pointer(0)", ""])
 
     _HANDLER_NAMES = ("_metadata", "_pointer", "_words", "_vector", "_matrix", "_empty_vector", "_empty_matrix",
                       "both_passes", "_ARGS", "_RETS")
 
     def handler_module_source(real, flags: int) -> str:
         """A module defining the compiled handler for ``real`` and ``flags``, its compilation
-        cached on disk by Numba (``cache=True``) like the kernels'."""
+        cached on disk by Numba (``cache=True``) like the kernels' (``flags`` without :data:`ASKED`)."""
+        flags = flags & ~ASKED
         return "\n".join([
             f"# The fused pass's FFI handler for {np.dtype(real).name}, flags {flags}: written by",
             "# jaxdem.engine.fused (handler_source), compiled and cached by Numba. Do not edit.",
@@ -740,7 +753,7 @@ if HAVE_NUMBA:
         optimisation level."""
         kernels = Path(__file__).read_text() if kernels is None else kernels
         digest = hashlib.sha256("\0".join([src, kernels, numba.__version__, str(numba.config.OPT)]).encode())
-        return f"fused_handler_{np.dtype(real).name}_{flags}_{digest.hexdigest()[:16]}.py"
+        return f"fused_handler_{np.dtype(real).name}_{flags & ~ASKED}_{digest.hexdigest()[:16]}.py"
 
     def _make_handler(real, flags):
         """The typed FFI handler for the floating type ``real`` and the feature ``flags`` (a
@@ -811,7 +824,9 @@ _registered: dict = {}
 
 def _target(dtype, flags: int) -> str:
     """Register (once per process) and name the FFI target for ``dtype`` and the feature
-    ``flags`` (:func:`flags_of`); the first use of a feature set compiles its handler."""
+    ``flags`` (:func:`flags_of`; the :data:`ASKED` bits are dropped: one target serves every
+    call of a feature set); the first use of a feature set compiles its handler."""
+    flags = flags & ~ASKED
     name = _TARGET.format(np.dtype(dtype).name, flags)
     if name not in _registered:
         if not HAVE_NUMBA:
@@ -820,6 +835,7 @@ def _target(dtype, flags: int) -> str:
         new_capsule = ctypes.pythonapi.PyCapsule_New
         new_capsule.restype = ctypes.py_object
         new_capsule.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
+        numba.get_num_threads()   # starts Numba's threading layer, whose symbols a cached parallel loop links to
         handler = _make_handler(np.dtype(dtype).type, flags)
         jax.ffi.register_ffi_target(name, new_capsule(handler.address, b"xla._CUSTOM_CALL_TARGET", None),
                                     platform="cpu")
@@ -858,13 +874,12 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     capacity, width = idx.shape[1], slots.shape[1]
     pt = params.pairs
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
-    flags = (flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
-             | (FLAG_CONTACTS if contact_set else 0) | (FLAG_VIRIAL if virial else 0))
+    flags = flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
     wet = bool(features.capillary)
     sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling, wet)
     flat = lambda t: jnp.asarray(t).reshape(-1)
     values = dict(
-        chunks=np.array([chunks], np.int32), idx=idx, pos=state.position, vel=state.velocity,
+        control=np.array([chunks, contact_set, virial], np.int32), idx=idx, pos=state.position, vel=state.velocity,
         omega=state.angular_velocity.reshape(n, sizes["angular"]), box=state.box, lgrad=state.strain_rate,
         radius=params.radius, mass=params.mass, species=params.species, e_star=flat(pt.effective_young),
         damping=flat(pt.damping), friction=flat(pt.friction), kratio=flat(pt.stiffness_ratio),
