@@ -942,7 +942,7 @@ def recoveries() -> list[dict]:
     for path in sorted((RESULTS / "calibration").glob("calibrate_*.h5")):
         s = summary(f"calibration/{path.stem}")
         truth = next((e["parameters"] for e in evals if e["dim"] == s["dim"] and s["targets"]
-                      and all(abs(e[m] - v) < 0.01 for m, v in s["targets"].items())), None)
+                      and all(abs(e.get(m, math.inf) - v) < 0.01 for m, v in s["targets"].items())), None)
         if truth is not None:
             out.append({"name": path.stem, "summary": s, "truth": truth})
     return out
@@ -987,9 +987,11 @@ def cal_measured() -> str:
         commit = f"{str(s['versions'].get('commit'))[:10]} ({c})"
         if s.get("calibration") == "evaluate":
             what = ", ".join(f"{k} = {v:g}" for k, v in s["parameters"].items())
-            rows.append([f"`{path.name}`", f"evaluate at {what}", str(len(s["seeds"])),
-                         f"peak {s['peak_friction_angle_deg']:.2f} ± {s['peak_friction_angle_deg_se']:.2f}°, residual "
-                         f"{s['residual_friction_angle_deg']:.2f} ± {s['residual_friction_angle_deg_se']:.2f}°",
+            both = {"residual_friction_angle_deg": None}
+            tests = [""] + sorted({k.split(".")[0] + "." for k in s if k.endswith(".peak_friction_angle_deg")})
+            got = "; ".join((f"{t[:-1]}: " if t else "") + angles(t, s, both) for t in tests)
+            rows.append([f"`{path.name}`", f"evaluate at {what}", str(len(s["seeds"])) + (
+                f" per test ({len(tests)} tests)" if len(tests) > 1 else ""), got,
                          "1", f"{s['wall_time_s'] / 60:.1f}", memory(s), commit])
         else:
             tg = ", ".join(f"{k.split('_friction')[0]} {v:.2f}°" for k, v in s["targets"].items())
@@ -999,6 +1001,7 @@ def cal_measured() -> str:
                          + f" to {tg}", str(len(s["seeds"])),
                          f"{got} after {s['iterations']} iterations ({'converged' if s['converged'] else 'not converged'}); "
                          + angles("final_", s, s["targets"])
+                         + "".join(f"; {t}: " + angles("final_", v, {}) for t, v in (s.get("tests") or {}).items())
                          + (f"; fresh seeds: {angles('', ver, s['targets'])}" if ver else ""),
                          f"{s['forward_equivalents']:g}", f"{s['wall_time_s'] / 60:.1f}", memory(s), commit])
     return table(["result", "run", "packings", "result", "forward runs", "wall (min)", "peak memory (GB)", "commit"],
