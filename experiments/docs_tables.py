@@ -950,23 +950,26 @@ def recoveries() -> list[dict]:
 
 def calibration_overview_row() -> list[str]:
     """The README results row of the calibrations: the parameters recovered from --evaluate targets."""
-    parts, files = [], []
+    parts, files, labels = [], [], []
     short = lambda k: k.replace("rolling_friction", "μ_r").replace("friction", "μ")
     for r in recoveries():
         s, truth = r["summary"], r["truth"]
         off = lambda k, v: (f"off by {abs(s['calibrated'][k] - v):.3f}" if k == "friction"
                             else f"off by {abs(s['calibrated'][k] - v) / v:.0%}")
         got = ", ".join(f"{short(k)} {s['calibrated'][k]:.3f} (not told: {v:g}; {off(k, v)})" for k, v in truth.items())
-        parts.append(f"{got}: {len(s['seeds'])} packings, {s['iterations']} iterations, {s['forward_equivalents']:g} "
+        tests = "".join(f" + {t}" for t in (s.get("tests") or {}))
+        parts.append(f"{got}: {len(s['seeds'])} packings{' per test, dense' + tests if tests else ''}, "
+                     f"{s['iterations']} iterations, {s['forward_equivalents']:g} "
                      f"forward runs, {s['wall_time_s'] / 60:.0f} min{'' if s['converged'] else ', not converged'}")
         files.append(r["name"])
+        labels.append("iterates" + ("" if len(s["calibrated"]) == 1 else " (two)")
+                      + "".join(f" + {t}" for t in (s.get("tests") or {})))
     return ["calibration, 2D", "recovers contact frictions from target angles measured by `--evaluate` at "
             "values it is not told (packings of 400 discs, Gauss–Newton on CRN differences)", "; ".join(parts),
             "target: μ within ±0.02 (one parameter), μ within ±0.03 and μ_r within ±30 % (two)",
             "`jaxdem calibrate configs/calibrate_friction_2d.toml`; two parameters: "
             "`jaxdem calibrate configs/calibrate_friction_rolling_2d.toml`",
-            ", ".join(f"[iterates{'' if k == 0 else ' (two)'}]({RES}/calibration/{f}_iterates.png)"
-                      for k, f in enumerate(files))]
+            ", ".join(f"[{label}]({RES}/calibration/{f}_iterates.png)" for label, f in zip(labels, files))]
 
 
 def cal_measured() -> str:
