@@ -1001,7 +1001,7 @@ def cal_measured() -> str:
             got = ", ".join(f"{k} = {v:.4f}" for k, v in s["calibrated"].items())
             ver = s.get("verification") or {}
             rows.append([f"`{path.name}`", f"{s['optimizer']}" + (f" + {s['estimator']}" if s.get("estimator") else "")
-                         + f" to {tg}", str(len(s["seeds"])),
+                         + f" to {tg}", str(len(s["seeds"])) + (" per test" if s.get("tests") else ""),
                          f"{got} after {s['iterations']} iterations ({'converged' if s['converged'] else 'not converged'}); "
                          + angles("final_", s, s["targets"])
                          + "".join(f"; {t}: " + angles("final_", v, {}) for t, v in (s.get("tests") or {}).items())
