@@ -513,8 +513,11 @@ def test_further_tests_are_the_config_with_their_keys_set_and_their_targets_are_
     from jaxdem.io.config.calibration import check_tests, config_at, targets_of
     cfg = _dense_loose()
     check_tests(cfg)
-    assert targets_of(cfg) == {"peak_friction_angle_deg": 26.0, "residual_friction_angle_deg": 20.0,
-                               "loose.peak_friction_angle_deg": 22.0}
+    import tomllib
+    raw = tomllib.loads((ROOT / "configs" / "calibrate_dense_loose_2d.toml").read_text())["target"]
+    assert targets_of(cfg) == {"peak_friction_angle_deg": raw["peak_friction_angle_deg"],
+                               "residual_friction_angle_deg": raw["residual_friction_angle_deg"],
+                               "loose.peak_friction_angle_deg": raw["tests"][0]["peak_friction_angle_deg"]}
     at = config_at(cfg)
     dense, loose = at(0, 3, {"friction": 0.4, "rolling_friction": 0.1}), at(1, 3, {"friction": 0.4, "rolling_friction": 0.1})
     assert [st.get("friction") for st in dense["stages"]] == [0.035, 0.035, 0.4, None]
