@@ -43,11 +43,11 @@ def tests(cfg: dict) -> list[tuple[str | None, dict]]:
 def targets_of(cfg: dict) -> dict:
     """Every target of a resolved config, by measure name: the config's own test's as
     ``peak_friction_angle_deg`` …, a test's as ``NAME.peak_friction_angle_deg`` …."""
-    measures = ("peak_friction_angle_deg", "residual_friction_angle_deg")
+    from .schema import TARGET_MEASURES
     t = cfg.get("target") or {}
-    out = {m: t[m] for m in measures if t.get(m) is not None}
+    out = {m: t[m] for m in TARGET_MEASURES if t.get(m) is not None}
     for test in t.get("tests", []):
-        out.update({f"{test['name']}.{m}": test[m] for m in measures if test.get(m) is not None})
+        out.update({f"{test['name']}.{m}": test[m] for m in TARGET_MEASURES if test.get(m) is not None})
     return out
 
 
