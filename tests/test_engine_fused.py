@@ -286,34 +286,43 @@ def test_fused_pass_never_reads_what_a_disabled_feature_needs(off, dim):
     assert not np.all(np.isfinite(np.asarray(shows))), "the poisoned input is not read at all"
 
 
-def test_a_cached_handler_is_named_by_everything_it_was_compiled_from(monkeypatch):
-    """The handler modules Numba caches on disk are named by a digest of their own source, of the
-    kernels' source and of Numba's optimisation level, so a changed kernel or level never loads a
-    handler compiled before (Numba's own cache checks only the handler's file); the module
-    written for a feature set compiles and is the handler the pass registers. What a call asks for
-    (the contact set, the virial: fused.ASKED) is read at run time, not compiled: it names no handler."""
-    src = fused.handler_module_source(np.float64, fused.FLAG_HERTZ)
-    name = fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src)
-    assert name.startswith(f"fused_handler_float64_{fused.FLAG_HERTZ}_") and name.endswith(".py")
-    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src) == name
+def test_a_cached_piece_is_named_by_everything_it_was_compiled_from(monkeypatch):
+    """The modules Numba caches on disk (the driver, one per floating type, and each feature set's
+    piece of loop 1) are named by a digest of their own source, of the kernels' source and of
+    Numba's optimisation level, so a changed kernel or level never loads a function compiled
+    before (Numba's own cache checks only the module's file); the modules written for a feature
+    set compile and are what the pass registers. What a call asks for (the contact set, the
+    virial: fused.ASKED) is read at run time, not compiled: it names no piece."""
+    src = fused.piece_module_source(np.float64, fused.FLAG_HERTZ)
+    name = fused.piece_module_name(np.float64, fused.FLAG_HERTZ, src)
+    assert name.startswith(f"fused_piece_float64_{fused.FLAG_HERTZ}_") and name.endswith(".py")
+    assert fused.piece_module_name(np.float64, fused.FLAG_HERTZ, src) == name
     asked = fused.FLAG_HERTZ | fused.FLAG_CONTACTS | fused.FLAG_VIRIAL
-    assert fused.handler_module_source(np.float64, asked) == src
-    assert fused.handler_module_name(np.float64, asked, fused.handler_module_source(np.float64, asked)) == name
+    assert fused.piece_module_source(np.float64, asked) == src
+    assert fused.piece_module_name(np.float64, asked, fused.piece_module_source(np.float64, asked)) == name
     kernels = fused.Path(fused.__file__).read_text()
-    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src, kernels + "\n# edited") != name
-    assert fused.handler_module_name(np.float32, fused.FLAG_HERTZ,
-                                     fused.handler_module_source(np.float32, fused.FLAG_HERTZ)) != name
-    assert fused.handler_module_name(np.float64, 0, fused.handler_module_source(np.float64, 0)) != name
+    assert fused.piece_module_name(np.float64, fused.FLAG_HERTZ, src, kernels + "\n# edited") != name
+    assert fused.piece_module_name(np.float32, fused.FLAG_HERTZ,
+                                   fused.piece_module_source(np.float32, fused.FLAG_HERTZ)) != name
+    assert fused.piece_module_name(np.float64, 0, fused.piece_module_source(np.float64, 0)) != name
+    driver = fused.driver_module_source(np.float64)
+    driver_name = fused.driver_module_name(np.float64, driver)
+    assert "both_passes(" in driver and "slot_piece(" not in driver   # the driver has no feature set in it
+    assert fused.driver_module_name(np.float64, driver) != fused.driver_module_name(
+        np.float32, fused.driver_module_source(np.float32))
     monkeypatch.setattr(fused.numba.config, "OPT", 0)
-    assert fused.handler_module_name(np.float64, fused.FLAG_HERTZ, src) != name
+    assert fused.piece_module_name(np.float64, fused.FLAG_HERTZ, src) != name
+    assert fused.driver_module_name(np.float64, driver) != driver_name
     monkeypatch.undo()
-    compile(src, name, "exec")   # the module is valid Python
+    compile(src, name, "exec")   # the modules are valid Python
+    compile(driver, "driver", "exec")
     sc, st = _scene(dim=2, n=30)
     fused.fused_pair_sums(sc.features, sc.params, st)
-    written = {p.name for p in fused._handler_folder().glob("fused_handler_*.py")}
+    written = {p.name for p in fused._handler_folder().glob("fused_*.py")}
     flags = fused.flags_of(sc.features) | fused.FLAG_ONE_SPECIES * (sc.params.pairs.effective_young.size == 1)
     dtype = np.asarray(st.position).dtype.type
-    assert fused.handler_module_name(dtype, flags, fused.handler_module_source(dtype, flags)) in written
+    assert fused.piece_module_name(dtype, flags, fused.piece_module_source(dtype, flags)) in written
+    assert fused.driver_module_name(dtype, fused.driver_module_source(dtype)) in written
 
 
 def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
@@ -323,9 +332,11 @@ def test_operand_tables_are_what_the_kernel_unpacks(monkeypatch):
     instead of running with buffers read as the wrong arrays."""
     names = tuple(op.name for op in fused.INPUTS + fused.OUTPUTS + fused.CONTACT_OUTPUTS)
     assert fused.kernel_operand_names() == names
+    assert fused.kernel_operand_names(fused.both_passes) == names
     fused.check_operand_tables()
-    source = fused.handler_source(fused.FLAG_CONTACTS)
-    assert [line.rsplit("# ", 1)[1] for line in source.splitlines() if line.startswith(" " * 8) and "# " in line] == list(names)
+    for source in (fused.piece_source(fused.FLAG_CONTACTS), fused.driver_source()):
+        assert [line.rsplit("# ", 1)[1] for line in source.splitlines()
+                if line.startswith(" " * 8) and "# " in line] == list(names)
     swapped = list(fused.INPUTS)
     swapped[2], swapped[3] = swapped[3], swapped[2]   # pos <-> vel: same dtype and shape
     monkeypatch.setattr(fused, "INPUTS", tuple(swapped))

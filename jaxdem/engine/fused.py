@@ -25,8 +25,10 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    stress (:data:`FLAG_VIRIAL`, summed per block of slots so that the result does not
    depend on the number of threads). The feature switches are a compile-time constant
    (``flags``; one species is a flag too), so every feature set is its own compiled loop
-   (10–20 s of Numba compiling the first time a feature set runs on a machine, cached
-   afterwards). What is asked for is not a feature: it is read at run time
+   (:func:`slot_piece`, about 5–8 s of Numba compiling the first time a feature set runs on a
+   machine, cached afterwards; the threads, loop 2 and the virial's sum, :func:`both_passes`,
+   are compiled once per floating type and call a feature set's loop through its address).
+   What is asked for is not a feature: it is read at run time
    (:data:`ASKED`, the ``control`` operand), and only decides which blocks are copied out, so
    the step and the records of one scene run one compiled loop;
 2. per particle: the force and moment sums over its slots (the slot map of
@@ -78,9 +80,10 @@ from jaxdem.physics.contact import NormalLaw
 
 try:  # numba is a dependency; the reference path still works without it
     import numba
-    from numba import carray, literally, njit, prange, types
+    from numba import carray, cfunc, literally, njit, prange, types
     from numba.core import cgutils
     from numba.extending import intrinsic, overload
+    from llvmlite import ir as llvm_ir
 
     HAVE_NUMBA = True
     # Numba's TBB layer hangs when XLA's threads call a parallel loop (a new caller thread
@@ -134,7 +137,7 @@ _TARGET = "jaxdem_fused_pairs_{}_{}"
 
 
 class Operand(NamedTuple):
-    """One array of the FFI call: ``name`` is the name :func:`both_passes` unpacks it into,
+    """One array of the FFI call: ``name`` is the name :func:`slot_piece` unpacks it into,
     ``dtype`` is ``"int32"`` or ``"real"`` (the scene's floating type), ``shape`` is written in
     the sizes of :func:`_sizes` (names) and plain numbers."""
 
@@ -151,7 +154,7 @@ class Operand(NamedTuple):
 #: :func:`both_passes`, whose unpacking of them is checked against the names when this
 #: module loads (:func:`check_operand_tables`).
 INPUTS = (
-    Operand("control", "int32", (3,)),                # pieces each loop is cut into (threads), contact set, virial
+    Operand("control", "int32", (4,)),                # pieces each loop is cut into (threads), contact set, virial, flags
     Operand("idx", "int32", (2, "capacity")),         # the pair list: i, j per slot (n in padding)
     Operand("pos", "real", ("n", "dim")),             # fractional in a periodic cell
     Operand("vel", "real", ("n", "dim")),
@@ -579,43 +582,64 @@ if HAVE_NUMBA:
             else:
                 torque[q, 0] = mz
 
-    @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
-    def both_passes(flags, operands):
-        """Both loops over ``control[0]`` pieces each, run on Numba's threads. The pieces of loop 1
-        share out the real pairs (the head of the list) in whole blocks, so the virial's
-        block sums, added up in block order at the end, do not depend on the pieces; with the
-        contact set (``control[1]``), piece k also zeroes a k-th of its padding; the virial is
-        summed with ``control[2]``. ``flags`` must be a compile-time constant: each feature set
-        is its own compiled loop (what is asked for is not in it: :data:`ASKED`). ``operands`` are the
-        arrays of :data:`INPUTS`, :data:`OUTPUTS` and :data:`CONTACT_OUTPUTS`, in order (a
-        tuple: Numba's ``literally`` does not reach a call with ``*args``); the names they are
-        unpacked into are checked against the tables when this module loads."""
+    @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
+    def slot_piece(flags, k, blocks_address, block_rows, operands):
+        """Piece k of loop 1's ``control[0]`` pieces: the pieces share out the real pairs (the
+        head of the list) in whole blocks, so the virial's block sums (into the ``block_rows``
+        × dim² array at ``blocks_address``, which :func:`both_passes` owns), added up in block
+        order at the end, do not depend on the pieces; with the contact set (``control[1]``),
+        piece k also zeroes a k-th of its padding. ``flags`` must be a compile-time constant:
+        each feature set is its own compiled piece (what is asked for is not in it:
+        :data:`ASKED`). ``operands`` are the arrays of :data:`INPUTS`, :data:`OUTPUTS` and
+        :data:`CONTACT_OUTPUTS`, in order (a tuple: Numba's ``literally`` does not reach a call
+        with ``*args``); the names they are unpacked into are checked against the tables when
+        this module loads."""
         literally(flags)
         (control, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
          rolling_mu, share, scalars, history, roll_hist, bridge_hist, slots, ft_out, force, torque, packed, virial,
          mr_out, bridge_out, branch, normal, fn_out, over_out) = operands
+        _wide_vectors()
         lin_k, dt, gamma_cos, contact_angle = scalars[0], scalars[1], scalars[2], scalars[3]
         pieces, contacts, want_virial = control[0], control[1] != 0, control[2] != 0
         n = pos.shape[0]
         d = pos.shape[1]
+        blocks = carray(_pointer(blocks_address), (block_rows, d * d), dtype=pos.dtype)
         n_pairs = np.searchsorted(idx[0], n)   # pairs fill the first slots, then padding (i = n)
         n_pad = idx.shape[1] - n_pairs
         n_blocks = (n_pairs + BLOCK - 1) // BLOCK
+        lo = ((k * n_blocks) // pieces) * BLOCK
+        hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
+        slot_pass(flags, contacts, want_virial, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
+                  friction, kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist,
+                  bridge_hist, ft_out[lo:hi], mr_out[lo:hi], bridge_out[lo:hi], packed[lo:hi], blocks,
+                  branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+        if contacts:
+            lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
+            zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+
+    @njit(parallel=True, boundscheck=False, error_model="numpy", cache=True, nogil=True)
+    def both_passes(piece, frame, operands):
+        """Both loops over ``control[0]`` pieces each, run on Numba's threads: loop 1's pieces are
+        calls of ``piece`` (the address of the feature set's compiled piece: a C function of the
+        call ``frame``'s address, k, the virial blocks' address and rows, which calls
+        :func:`slot_piece`), loop 2 and the virial's sum are here. Nothing here depends on the
+        feature set (loop 2 reads whether there are moments and rolling moments from
+        ``control[3]``, the flags), so this loop is compiled once per floating type, and a feature
+        set compiles only its piece."""
+        (control, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
+         rolling_mu, share, scalars, history, roll_hist, bridge_hist, slots, ft_out, force, torque, packed, virial,
+         mr_out, bridge_out, branch, normal, fn_out, over_out) = operands
+        pieces, want_virial, flags = control[0], control[2] != 0, control[3]
+        n = pos.shape[0]
+        d = pos.shape[1]
+        n_blocks = (np.searchsorted(idx[0], n) + BLOCK - 1) // BLOCK
         blocks = np.zeros((n_blocks if want_virial else 1, d * d), pos.dtype)
-        for k in prange(pieces):   # chunk k: a k-th of the pairs (whole blocks) and of the padding
-            _wide_vectors()
-            lo = ((k * n_blocks) // pieces) * BLOCK
-            hi = min(((k + 1) * n_blocks) // pieces * BLOCK, n_pairs)
-            slot_pass(flags, contacts, want_virial, lo, hi, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping,
-                      friction, kratio, rolling_mu, share, lin_k, dt, gamma_cos, contact_angle, history, roll_hist,
-                      bridge_hist, ft_out[lo:hi], mr_out[lo:hi], bridge_out[lo:hi], packed[lo:hi], blocks,
-                      branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
-            if contacts:
-                lo, hi = n_pairs + (k * n_pad) // pieces, n_pairs + ((k + 1) * n_pad) // pieces
-                zero_slots(branch[lo:hi], normal[lo:hi], fn_out[lo:hi], over_out[lo:hi])
+        rows, address = blocks.shape[0], blocks.ctypes.data
+        for k in prange(pieces):   # loop 1: chunk k is a k-th of the pairs (whole blocks) and of the padding
+            _call_piece(piece, frame, k, address, rows)
         moments = (flags & FLAG_TANGENTIAL) != 0 and (flags & FLAG_ROTATION) != 0
         rolling = (flags & FLAG_ROLLING) != 0
-        for k in prange(pieces):   # loop 2 compiles once for all feature sets
+        for k in prange(pieces):   # loop 2
             lo = (k * n) // pieces
             hi = ((k + 1) * n) // pieces
             particle_pass(lo, hi, idx.shape[1], moments, rolling, slots, radius, packed, mr_out, force[lo:hi],
@@ -642,6 +666,33 @@ if HAVE_NUMBA:
         def codegen(context, builder, signature, args):
             return builder.inttoptr(args[0], context.get_value_type(types.voidptr))
         return types.voidptr(address), codegen
+
+    @intrinsic
+    def _address(typingctx, pointer):
+        """The pointer ``pointer`` as an integer address."""
+        def codegen(context, builder, signature, args):
+            return builder.ptrtoint(args[0], context.get_value_type(types.int64))
+        return types.int64(pointer), codegen
+
+    def _c_call(typingctx, address, *args):
+        """Typing and code of a call of the C function at ``address`` (an integer) with
+        integer or pointer arguments ``args``, returning ``void*``: how loop 1's pieces and the
+        handler are called (see :func:`_target`)."""
+        def codegen(context, builder, signature, values):
+            fnty = llvm_ir.FunctionType(context.get_value_type(types.voidptr),
+                                        [context.get_value_type(t) for t in signature.args[1:]])
+            return builder.call(builder.inttoptr(values[0], fnty.as_pointer()), values[1:])
+        return types.voidptr(address, *args), codegen
+
+    @intrinsic
+    def _call_piece(typingctx, address, frame, k, blocks, rows):
+        """Call the piece at ``address``: ``piece(frame, k, blocks, rows)`` (all int64)."""
+        return _c_call(typingctx, address, frame, k, blocks, rows)
+
+    @intrinsic
+    def _call_driver(typingctx, address, frame, piece):
+        """Call the driver at ``address``: ``driver(frame, piece)`` (a pointer and an int64)."""
+        return _c_call(typingctx, address, frame, piece)
 
     @njit(inline="always")
     def _words(address, count):
@@ -683,16 +734,14 @@ if HAVE_NUMBA:
             return True
         return False
 
-    def handler_source(flags: int) -> str:
-        """The handler's Python source, written from the operand tables: buffer k of the
-        arguments (``a``) or results (``r``) as the array of operand k, all handed on in
-        table order. (Generated, so that the tables stay the one place the operands are
-        listed: a chain of small compiled functions, one per operand, did the same but took
-        some 20 s to compile for each feature set, against 4 s for this one function, as
-        long as the handler written out by hand took.) ``flags`` are the compiled features
-        (the :data:`ASKED` bits are dropped): whether the call has the contact set's results
-        is read at run time from ``control``, which the caller sets as it sets the results."""
-        flags = flags & ~ASKED
+    def _unpacking_source() -> list:
+        """Lines that read the call frame ``frame`` into the arrays of the operand tables and
+        bind ``operands`` to them (buffer k of the arguments ``a`` or results ``r`` as the array of
+        operand k, its dtype from the tables, its shape from XLA's buffer). Whether the call has
+        the contact set's results is read from ``control``, which the caller sets as it sets the
+        results. (Generated, so that the tables stay the one place the operands are listed: a
+        chain of small compiled functions, one per operand, did the same but took some 20 s to
+        compile.)"""
         arrays, contact_arrays = [], []
         for table, ops, offset in (("a", INPUTS, 0), ("r", OUTPUTS, 0), ("r", CONTACT_OUTPUTS, len(OUTPUTS))):
             for k, op in enumerate(ops):
@@ -703,32 +752,57 @@ if HAVE_NUMBA:
                     call = op.name
                 arrays.append(f"        {call},   # {op.name}")
         n_out, n_all = len(OUTPUTS), len(OUTPUTS) + len(CONTACT_OUTPUTS)
-        return "\n".join(["def handler(frame):",
+        return ([f"    a = _words(frame[_ARGS], {len(INPUTS)})   # the buffers' addresses",
+                 "    contacts = _vector(a[0], int32)[1] != 0   # control: the contact set asked for",
+                 f"    r = _words(frame[_RETS], {n_all} if contacts else {n_out})"]
+                + contact_arrays + ["    operands = ("] + arrays + ["    )"])
+
+    def driver_source() -> str:
+        """The driver's Python source: the C function ``driver(frame, piece)`` that answers XLA's
+        metadata query or runs :func:`both_passes` on the call frame ``frame`` with the feature
+        set's compiled ``piece`` (an address)."""
+        return "\n".join(["def driver(frame, piece):",
                           "    if _metadata(frame):",
-                          "        return _pointer(0)",
-                          f"    a = _words(frame[_ARGS], {len(INPUTS)})   # the buffers' addresses",
-                          "    contacts = _vector(a[0], int32)[1] != 0   # control: the contact set asked for",
-                          f"    r = _words(frame[_RETS], {n_all} if contacts else {n_out})"]
-                         + contact_arrays + [f"    both_passes({flags}, ("] + arrays
-                         + ["    ))", "    return _pointer(0)", ""])
+                          "        return _pointer(0)"]
+                         + _unpacking_source()
+                         + ["    both_passes(piece, _address(frame), operands)", "    return _pointer(0)", ""])
 
-    _HANDLER_NAMES = ("_metadata", "_pointer", "_words", "_vector", "_matrix", "_empty_vector", "_empty_matrix",
-                      "both_passes", "_ARGS", "_RETS")
-
-    def handler_module_source(real, flags: int) -> str:
-        """A module defining the compiled handler for ``real`` and ``flags``, its compilation
-        cached on disk by Numba (``cache=True``) like the kernels' (``flags`` without :data:`ASKED`)."""
+    def piece_source(flags: int) -> str:
+        """The piece's Python source: the C function ``piece(frame, k, blocks, rows)`` that runs
+        piece k of loop 1 (:func:`slot_piece`) for the feature ``flags`` (the :data:`ASKED` bits
+        are dropped) on the call frame at address ``frame``."""
         flags = flags & ~ASKED
+        return "\n".join(["def piece(frame_address, k, blocks, rows):",
+                          "    frame = _words(frame_address, _RETS + 1)"]
+                         + _unpacking_source()
+                         + [f"    slot_piece({flags}, k, blocks, rows, operands)", "    return _pointer(0)", ""])
+
+    _MODULE_NAMES = ("_metadata", "_pointer", "_address", "_words", "_vector", "_matrix", "_empty_vector",
+                     "_empty_matrix", "both_passes", "slot_piece", "_ARGS", "_RETS")
+
+    def _module_source(real, what: str, body: str, name: str, signature: str) -> str:
         return "\n".join([
-            f"# The fused pass's FFI handler for {np.dtype(real).name}, flags {flags}: written by",
-            "# jaxdem.engine.fused (handler_source), compiled and cached by Numba. Do not edit.",
+            f"# The fused pass's {what} for {np.dtype(real).name}: written by",
+            "# jaxdem.engine.fused, compiled and cached by Numba. Do not edit.",
             "import numpy as np",
             "from numba import cfunc, types",
-            f"from jaxdem.engine.fused import {', '.join(_HANDLER_NAMES)}",
+            f"from jaxdem.engine.fused import {', '.join(_MODULE_NAMES)}",
             "int32 = np.int32",
             f"real = np.{np.dtype(real).name}",
-            "", "", handler_source(flags),
-            "handler = cfunc(types.voidptr(types.CPointer(types.int64)), cache=True)(handler)", ""])
+            "", "", body,
+            f"{name} = cfunc({signature}, cache=True)({name})", ""])
+
+    def piece_module_source(real, flags: int) -> str:
+        """A module defining the compiled piece of loop 1 for ``real`` and ``flags`` (without
+        :data:`ASKED`), its compilation cached on disk by Numba (``cache=True``) like the kernels'."""
+        flags = flags & ~ASKED
+        return _module_source(real, f"loop-1 piece, flags {flags},", piece_source(flags), "piece",
+                              "types.voidptr(types.int64, types.int64, types.int64, types.int64)")
+
+    def driver_module_source(real) -> str:
+        """A module defining the compiled driver for ``real`` (one for every feature set)."""
+        return _module_source(real, "driver", driver_source(), "driver",
+                              "types.voidptr(types.CPointer(types.int64), types.int64)")
 
     def _handler_folder() -> Path:
         """Where the handler modules are written: under ``NUMBA_CACHE_DIR`` when set, else beside
@@ -747,25 +821,30 @@ if HAVE_NUMBA:
                 continue
         raise RuntimeError("the fused pair pass found no writable folder for its compiled handlers")
 
-    def handler_module_name(real, flags: int, src: str, kernels: str | None = None) -> str:
-        """File name of the handler module: its dtype, flags and a digest of its source ``src``,
-        of the kernels' source (``kernels``, default this file's) and of Numba's version and
-        optimisation level."""
+    def _module_name(stem: str, src: str, kernels: str | None) -> str:
         kernels = Path(__file__).read_text() if kernels is None else kernels
         digest = hashlib.sha256("\0".join([src, kernels, numba.__version__, str(numba.config.OPT)]).encode())
-        return f"fused_handler_{np.dtype(real).name}_{flags & ~ASKED}_{digest.hexdigest()[:16]}.py"
+        return f"{stem}_{digest.hexdigest()[:16]}.py"
 
-    def _make_handler(real, flags):
-        """The typed FFI handler for the floating type ``real`` and the feature ``flags`` (a
-        constant of the compiled handler: it selects the specialised loops).
+    def piece_module_name(real, flags: int, src: str, kernels: str | None = None) -> str:
+        """File name of a piece's module: its dtype, flags and a digest of its source ``src``,
+        of the kernels' source (``kernels``, default this file's) and of Numba's version and
+        optimisation level."""
+        return _module_name(f"fused_piece_{np.dtype(real).name}_{flags & ~ASKED}", src, kernels)
 
-        The handler is written to a module file whose name holds a digest of its source, of this
-        file and of Numba's version, so that Numba's on-disk cache (keyed by the handler's own
-        file only) can never serve a handler compiled against other kernels or at another
-        optimisation level (``NUMBA_OPT``): a handler is
-        compiled once per machine, not once per process (about 5 s each)."""
-        src = handler_module_source(real, flags)
-        path = _handler_folder() / handler_module_name(real, flags, src)
+    def driver_module_name(real, src: str, kernels: str | None = None) -> str:
+        """File name of the driver's module (its dtype and the digest, as for a piece)."""
+        return _module_name(f"fused_driver_{np.dtype(real).name}", src, kernels)
+
+    def _compiled(file_name: str, src: str, attr: str):
+        """The C function ``attr`` of the module ``src``, written to ``file_name`` in the handler
+        folder and compiled, or loaded from Numba's on-disk cache.
+
+        A module's file name holds a digest of its source, of this file and of Numba's version,
+        so that Numba's cache (keyed by the module's own file only) can never serve a function
+        compiled against other kernels or at another optimisation level (``NUMBA_OPT``): each is
+        compiled once per machine, not once per process."""
+        path = _handler_folder() / file_name
         name = path.stem
         if not path.exists():
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
@@ -773,10 +852,35 @@ if HAVE_NUMBA:
             os.replace(tmp, path)            # atomic: concurrent processes write the same text
         spec = importlib.util.spec_from_file_location(f"jaxdem_{name}", path)
         module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module      # Numba's cache finds the handler's globals by module name
+        sys.modules[spec.name] = module      # Numba's cache finds the functions' globals by module name
         with _one_process_at_a_time(path.with_suffix(".lock")):
-            spec.loader.exec_module(module)  # compiles the handler, or loads it from Numba's cache
-        return module.handler
+            spec.loader.exec_module(module)  # compiles, or loads from Numba's cache
+        return getattr(module, attr)
+
+    _drivers: dict = {}
+
+    def _make_handler(real, flags):
+        """The typed FFI handler for the floating type ``real`` and the feature ``flags``, in three
+        compiled parts: the driver (:func:`both_passes` on the call frame: the threads, loop 2,
+        the virial; one per floating type), the feature set's piece of loop 1
+        (:func:`slot_piece`, its flags a constant: the specialised loop, about 5 s of compiling),
+        both cached on disk, and the handler XLA calls, which calls the driver with the piece's
+        address. That address changes from process to process, so the handler (two calls) is
+        compiled anew in each, and never cached. Returns the handler and the parts it calls
+        (which must stay alive as long as it)."""
+        real = np.dtype(real).type
+        if real not in _drivers:
+            src = driver_module_source(real)
+            _drivers[real] = _compiled(driver_module_name(real, src), src, "driver")
+        driver = _drivers[real]
+        src = piece_module_source(real, flags)
+        piece = _compiled(piece_module_name(real, flags, src), src, "piece")
+        driver_address, piece_address = driver.address, piece.address
+
+        @cfunc(types.voidptr(types.CPointer(types.int64)))
+        def handler(frame):
+            return _call_driver(driver_address, frame, piece_address)
+        return handler, driver, piece
 
     @contextlib.contextmanager
     def _one_process_at_a_time(lock: Path):
@@ -798,21 +902,25 @@ if HAVE_NUMBA:
                 fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def kernel_operand_names() -> tuple:
-    """The names :func:`both_passes` unpacks its ``operands`` into, in order (read from its source)."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(both_passes.py_func)))
+def kernel_operand_names(kernel=None) -> tuple:
+    """The names ``kernel`` (:func:`slot_piece` by default, or :func:`both_passes`) unpacks its
+    ``operands`` into, in order (read from its source)."""
+    kernel = slot_piece if kernel is None else kernel
+    tree = ast.parse(textwrap.dedent(inspect.getsource(kernel.py_func)))
     for node in ast.walk(tree):
         if isinstance(node, ast.Assign) and isinstance(node.value, ast.Name) and node.value.id == "operands":
             return tuple(t.id for t in node.targets[0].elts)
-    raise RuntimeError("both_passes does not unpack its operands")
+    raise RuntimeError(f"{kernel.py_func.__name__} does not unpack its operands")
 
 
 def check_operand_tables() -> None:
-    """Raise unless :func:`both_passes` unpacks exactly the operands of the tables, in their order."""
+    """Raise unless :func:`slot_piece` and :func:`both_passes` unpack exactly the operands of the
+    tables, in their order."""
     listed = tuple(op.name for op in INPUTS + OUTPUTS + CONTACT_OUTPUTS)
-    if kernel_operand_names() != listed:
-        raise RuntimeError(f"fused.both_passes unpacks {kernel_operand_names()}, but the operand tables "
-                           f"list {listed}")
+    for kernel in (slot_piece, both_passes):
+        if kernel_operand_names(kernel) != listed:
+            raise RuntimeError(f"fused.{kernel.py_func.__name__} unpacks {kernel_operand_names(kernel)}, but the "
+                               f"operand tables list {listed}")
 
 
 if HAVE_NUMBA:
@@ -836,10 +944,10 @@ def _target(dtype, flags: int) -> str:
         new_capsule.restype = ctypes.py_object
         new_capsule.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
         numba.get_num_threads()   # starts Numba's threading layer, whose symbols a cached parallel loop links to
-        handler = _make_handler(np.dtype(dtype).type, flags)
-        jax.ffi.register_ffi_target(name, new_capsule(handler.address, b"xla._CUSTOM_CALL_TARGET", None),
+        compiled = _make_handler(np.dtype(dtype).type, flags)
+        jax.ffi.register_ffi_target(name, new_capsule(compiled[0].address, b"xla._CUSTOM_CALL_TARGET", None),
                                     platform="cpu")
-        _registered[name] = handler          # keeps the compiled function alive
+        _registered[name] = compiled         # keeps the compiled functions alive
     return name
 
 
@@ -879,7 +987,7 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling, wet)
     flat = lambda t: jnp.asarray(t).reshape(-1)
     values = dict(
-        control=np.array([chunks, contact_set, virial], np.int32), idx=idx, pos=state.position, vel=state.velocity,
+        control=np.array([chunks, contact_set, virial, flags & ~ASKED], np.int32), idx=idx, pos=state.position, vel=state.velocity,
         omega=state.angular_velocity.reshape(n, sizes["angular"]), box=state.box, lgrad=state.strain_rate,
         radius=params.radius, mass=params.mass, species=params.species, e_star=flat(pt.effective_young),
         damping=flat(pt.damping), friction=flat(pt.friction), kratio=flat(pt.stiffness_ratio),
