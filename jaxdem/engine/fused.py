@@ -869,6 +869,7 @@ if HAVE_NUMBA:
         compiled anew in each, and never cached. Returns the handler and the parts it calls
         (which must stay alive as long as it)."""
         real = np.dtype(real).type
+        numba.get_num_threads()   # starts Numba's threading layer, whose symbols a cached parallel loop links to
         if real not in _drivers:
             src = driver_module_source(real)
             _drivers[real] = _compiled(driver_module_name(real, src), src, "driver")
@@ -943,7 +944,6 @@ def _target(dtype, flags: int) -> str:
         new_capsule = ctypes.pythonapi.PyCapsule_New
         new_capsule.restype = ctypes.py_object
         new_capsule.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p)
-        numba.get_num_threads()   # starts Numba's threading layer, whose symbols a cached parallel loop links to
         compiled = _make_handler(np.dtype(dtype).type, flags)
         jax.ffi.register_ffi_target(name, new_capsule(compiled[0].address, b"xla._CUSTOM_CALL_TARGET", None),
                                     platform="cpu")
