@@ -12,7 +12,11 @@ is validated.
 """
 from __future__ import annotations
 
+import ast
 import functools
+import inspect
+import itertools
+import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -394,3 +398,64 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     for k in (22, 23, 24, 25, 27, 28, 29):   # ft_out, mr_out, bridge_out, packed, branch, normal, fn_out
         assert np.any(f64[k][0] != 0)
         np.testing.assert_allclose(f32[k][0], f64[k][0], rtol=2e-6, atol=1e-6 * np.max(np.abs(f64[k][0])))
+
+
+@pytest.mark.skipif(not fused.available(), reason="numba not installed")
+def test_folding_the_switches_keeps_what_a_kernel_computes():
+    """A feature set's loop 1 is compiled from slot_pass's source with its switches written in as
+    constants (fused.folded_source). The switches it folds are every name slot_pass binds from
+    ``flags``; the folded source reads none of them; and on a kernel that uses every form the
+    folding rewrites (if/else, conditional expressions, and/or/not, derived switches), the folded
+    function computes what the original computes, for every value of its switches."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(fused.slot_pass.py_func)))
+    bound = {t.id for node in ast.walk(tree) if isinstance(node, ast.Assign)
+             for t in node.targets if isinstance(t, ast.Name)
+             and any(isinstance(x, ast.Name) and x.id in ("flags", "tangential") for x in ast.walk(node.value))}
+    assert bound == set(fused.SWITCHES) | {"moments"}
+    for flags in (0, 255, 1167, 7295):
+        loads = {n.id for n in ast.walk(ast.parse(fused.folded_source(fused.slot_pass, flags)))
+                 if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
+        assert not loads & (set(fused.SWITCHES) | {"moments"}), flags
+    namespace = {"njit": fused.njit, "FLAG_HERTZ": fused.FLAG_HERTZ, "FLAG_3D": fused.FLAG_3D,
+                 "FLAG_ROLLING": fused.FLAG_ROLLING, "FLAG_TANGENTIAL": fused.FLAG_TANGENTIAL,
+                 "FLAG_ROTATION": fused.FLAG_ROTATION}
+    exec(compile(textwrap.dedent(_TOY_KERNEL), "toy", "exec"), namespace)
+    toy = namespace["toy"]
+    x = np.linspace(-1.0, 2.0, 7)
+    for bits in itertools.product((0, 1), repeat=5):
+        flags = sum(b * f for b, f in zip(bits, (fused.FLAG_HERTZ, fused.FLAG_3D, fused.FLAG_ROLLING,
+                                                  fused.FLAG_TANGENTIAL, fused.FLAG_ROTATION)))
+        folded = dict(namespace)
+        exec(compile(fused.fold_switches(_TOY_KERNEL, flags), "folded", "exec"), folded)
+        for v in x:
+            assert folded["toy"](flags, v) == toy(flags, v), (flags, v)
+
+
+_TOY_KERNEL = '''
+@njit
+def toy(flags, v):
+    hertz = (flags & FLAG_HERTZ) != 0
+    three = (flags & FLAG_3D) != 0
+    rolling = (flags & FLAG_ROLLING) != 0
+    tangential = (flags & FLAG_TANGENTIAL) != 0
+    rotation = (flags & FLAG_ROTATION) != 0
+    moments = tangential and rotation
+    d = 3 if three else 2
+    out = v * d
+    if hertz:
+        out = out * abs(v) ** 0.5
+    else:
+        out -= 1.0
+    if v > 0 and rolling:
+        out += 10.0
+    if not moments or v < 0:
+        out *= -1.0
+    if three or v > 1.5:
+        out += 0.25
+    if moments:
+        if three:
+            out += 100.0
+        else:
+            pass
+    return out
+'''

@@ -25,8 +25,8 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    stress (:data:`FLAG_VIRIAL`, summed per block of slots so that the result does not
    depend on the number of threads). The feature switches are a compile-time constant
    (``flags``; one species is a flag too), so every feature set is its own compiled loop
-   (:func:`slot_piece`, about 5–8 s of Numba compiling the first time a feature set runs on a
-   machine, cached afterwards; the threads, loop 2 and the virial's sum, :func:`both_passes`,
+   (:func:`slot_piece`, with :func:`slot_pass` folded for the feature set: :func:`folded_source`;
+   about 4–6 s of Numba compiling the first time a feature set runs on a machine, cached afterwards; the threads, loop 2 and the virial's sum, :func:`both_passes`,
    are compiled once per floating type and call a feature set's loop through its address).
    What is asked for is not a feature: it is read at run time
    (:data:`ASKED`, the ``control`` operand), and only decides which blocks are copied out, so
@@ -767,26 +767,115 @@ if HAVE_NUMBA:
                          + _unpacking_source()
                          + ["    both_passes(piece, _address(frame), operands)", "    return _pointer(0)", ""])
 
+    #: The feature switches :func:`slot_pass` binds from ``flags`` (its local names), and their bits;
+    #: ``moments`` is derived (tangential and rotation).
+    SWITCHES = dict(hertz=FLAG_HERTZ, damped=FLAG_DAMPED, tangential=FLAG_TANGENTIAL, rotation=FLAG_ROTATION,
+                    deforming=FLAG_DEFORMING, periodic=FLAG_PERIODIC, three=FLAG_3D, one_species=FLAG_ONE_SPECIES,
+                    rolling=FLAG_ROLLING, capillary=FLAG_CAPILLARY, rabinovich=FLAG_RABINOVICH)
+
+    def switch_values(flags: int) -> dict:
+        """Each switch of :data:`SWITCHES` (and ``moments``) as ``flags`` sets it."""
+        values = {name: bool(flags & bit) for name, bit in SWITCHES.items()}
+        values["moments"] = values["tangential"] and values["rotation"]
+        return values
+
+    class _FoldSwitches(ast.NodeTransformer):
+        """Write the switches in as constants and remove what they decide: their assignments,
+        the statements, conditional expressions, ``and``/``or``/``not`` whose value they fix."""
+
+        def __init__(self, values: dict):
+            self.values = values
+
+        def visit_Name(self, node):
+            if isinstance(node.ctx, ast.Load) and node.id in self.values:
+                return ast.copy_location(ast.Constant(self.values[node.id]), node)
+            return node
+
+        def visit_Assign(self, node):
+            if len(node.targets) == 1 and getattr(node.targets[0], "id", None) in self.values:
+                return None
+            return self.generic_visit(node)
+
+        def visit_UnaryOp(self, node):
+            self.generic_visit(node)
+            if isinstance(node.op, ast.Not) and isinstance(node.operand, ast.Constant):
+                return ast.copy_location(ast.Constant(not node.operand.value), node)
+            return node
+
+        def visit_BoolOp(self, node):
+            self.generic_visit(node)
+            decisive = isinstance(node.op, ast.Or)     # the constant that decides an or (True), an and (False)
+            rest = []
+            for value in node.values:
+                if isinstance(value, ast.Constant) and isinstance(value.value, bool):
+                    if value.value is decisive:
+                        return ast.copy_location(ast.Constant(decisive), node)
+                    continue
+                rest.append(value)
+            if not rest:
+                return ast.copy_location(ast.Constant(not decisive), node)
+            node.values = rest
+            return rest[0] if len(rest) == 1 else node
+
+        def visit_IfExp(self, node):
+            self.generic_visit(node)
+            if isinstance(node.test, ast.Constant):
+                return node.body if node.test.value else node.orelse
+            return node
+
+        def visit_If(self, node):
+            self.generic_visit(node)
+            if isinstance(node.test, ast.Constant):
+                return (node.body if node.test.value else node.orelse) or [ast.Pass()]
+            return node
+
+    def folded_source(kernel, flags: int) -> str:
+        """The source of the compiled function ``kernel`` (:func:`slot_pass`), decorator included,
+        with its feature switches written in as the constants ``flags`` gives them and the
+        branches they decide removed. The compiled loop is the same either way (the compiler
+        folds the branches too), but Numba types and lowers every branch of what it is given:
+        folded, a feature set compiles in about three quarters of the time."""
+        return fold_switches(inspect.getsource(kernel.py_func), flags)
+
+    def fold_switches(source: str, flags: int) -> str:
+        """The Python ``source`` with the switches of :data:`SWITCHES` (and ``moments``) folded
+        as ``flags`` sets them (see :func:`folded_source`)."""
+        tree = ast.parse(textwrap.dedent(source))
+        return ast.unparse(ast.fix_missing_locations(_FoldSwitches(switch_values(flags)).visit(tree)))
+
+    def _global_names(*kernels) -> list:
+        """The names of this module that the compiled functions ``kernels`` read (from their code)."""
+        names, codes = set(), [k.py_func.__code__ for k in kernels]
+        while codes:
+            code = codes.pop()
+            names.update(code.co_names)
+            codes.extend(c for c in code.co_consts if inspect.iscode(c))
+        return sorted(n for n in names if n in globals())
+
     def piece_source(flags: int) -> str:
         """The piece's Python source: the C function ``piece(frame, k, blocks, rows)`` that runs
         piece k of loop 1 (:func:`slot_piece`) for the feature ``flags`` (the :data:`ASKED` bits
-        are dropped) on the call frame at address ``frame``."""
+        are dropped) on the call frame at address ``frame``; :func:`slot_pass` is written into
+        the piece's module folded for ``flags`` (:func:`folded_source`), with a copy of
+        :func:`slot_piece` that calls it."""
         flags = flags & ~ASKED
-        return "\n".join(["def piece(frame_address, k, blocks, rows):",
+        return "\n".join([folded_source(slot_pass, flags), "", "",
+                          textwrap.dedent(inspect.getsource(slot_piece.py_func)), "",
+                          "def piece(frame_address, k, blocks, rows):",
                           "    frame = _words(frame_address, _RETS + 1)"]
                          + _unpacking_source()
                          + [f"    slot_piece({flags}, k, blocks, rows, operands)", "    return _pointer(0)", ""])
 
-    _MODULE_NAMES = ("_metadata", "_pointer", "_address", "_words", "_vector", "_matrix", "_empty_vector",
-                     "_empty_matrix", "both_passes", "slot_piece", "_ARGS", "_RETS")
+    _MODULE_NAMES = ("np", "_metadata", "_pointer", "_address", "_words", "_vector", "_matrix", "_empty_vector",
+                     "_empty_matrix", "both_passes", "_ARGS", "_RETS")
 
-    def _module_source(real, what: str, body: str, name: str, signature: str) -> str:
+    def _module_source(real, what: str, body: str, name: str, signature: str, names=()) -> str:
+        imported = sorted(set(_MODULE_NAMES) | set(names))
         return "\n".join([
             f"# The fused pass's {what} for {np.dtype(real).name}: written by",
             "# jaxdem.engine.fused, compiled and cached by Numba. Do not edit.",
-            "import numpy as np",
             "from numba import cfunc, types",
-            f"from jaxdem.engine.fused import {', '.join(_MODULE_NAMES)}",
+            f"from jaxdem.engine.fused import {', '.join(imported)}",
             "int32 = np.int32",
             f"real = np.{np.dtype(real).name}",
             "", "", body,
@@ -797,7 +886,8 @@ if HAVE_NUMBA:
         :data:`ASKED`), its compilation cached on disk by Numba (``cache=True``) like the kernels'."""
         flags = flags & ~ASKED
         return _module_source(real, f"loop-1 piece, flags {flags},", piece_source(flags), "piece",
-                              "types.voidptr(types.int64, types.int64, types.int64, types.int64)")
+                              "types.voidptr(types.int64, types.int64, types.int64, types.int64)",
+                              ["njit", "np"] + _global_names(slot_pass, slot_piece))
 
     def driver_module_source(real) -> str:
         """A module defining the compiled driver for ``real`` (one for every feature set)."""
