@@ -26,8 +26,9 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    depend on the number of threads). The feature switches are a compile-time constant
    (``flags``; one species is a flag too), so every feature set is its own compiled loop
    (:func:`slot_piece`, with :func:`slot_pass` folded for the feature set: :func:`folded_source`;
-   about 4–6 s of Numba compiling the first time a feature set runs on a machine, cached afterwards; the threads, loop 2 and the virial's sum, :func:`both_passes`,
-   are compiled once per floating type and call a feature set's loop through its address).
+   about 4–6 s of Numba compiling the first time a feature set runs on a machine, cached
+   afterwards; the threads, loop 2 and the virial's sum, :func:`both_passes`, are compiled once
+   per floating type and call a feature set's loop through its address).
    What is asked for is not a feature: it is read at run time
    (:data:`ASKED`, the ``control`` operand), and only decides which blocks are copied out, so
    the step and the records of one scene run one compiled loop;
@@ -272,7 +273,8 @@ if HAVE_NUMBA:
         outputs ``ft_out``, ``packed`` and the contact set are indexed by s − lo, ``virial``
         by the global block number (a block's Σ f ⊗ l, row-major). Arrays are C-ordered;
         angular arrays are ``(n, a)`` with a = 1 in 2D. ``flags`` is a compile-time constant
-        (one specialisation per feature set), so the branches below fold away and each
+        (one specialisation per feature set, compiled from this source folded for its switches:
+        :func:`folded_source`), so the branches below fold away and each
         block of :data:`BLOCK` slots runs as one vector loop: gathers, the contact law
         written branch-free (inactive and padded slots select zeros), stores into a stack
         block; a second loop copies the block out. ``contacts`` and ``want_virial`` (what is
@@ -895,7 +897,7 @@ if HAVE_NUMBA:
                               "types.voidptr(types.CPointer(types.int64), types.int64)")
 
     def _handler_folder() -> Path:
-        """Where the handler modules are written: under ``NUMBA_CACHE_DIR`` when set, else beside
+        """Where the driver's and the pieces' modules are written: under ``NUMBA_CACHE_DIR`` when set, else beside
         this file's bytecode when writable (where Numba caches the kernels), else the user's
         cache folder."""
         candidates = [Path(__file__).parent / "__pycache__" / "fused_handlers",
