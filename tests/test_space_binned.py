@@ -12,6 +12,9 @@
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -171,10 +174,28 @@ def test_a_run_on_the_binned_list_is_the_run_on_jax_mds_list():
     assert err < 1e-9, err   # fractional coordinates: 1e-9 of the cell, about 1e-8 of a radius
 
 
-def test_a_batch_on_binned_lists_is_its_members_run_alone():
+CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+
+
+def test_a_batch_on_binned_lists_is_its_members_run_alone(request):
     """Two members (friction 0.1 and 0.5) batched on binned lists, 300 steps with rebuilds: each member's
     state is bitwise that of the member run alone on the batch's list structure (the rebuild under
-    ``vmap`` prunes with each member's own radii and bins on the shared cells)."""
+    ``vmap`` prunes with each member's own radii and bins on the shared cells).
+
+    Checked under XLA's default CPU emitters, the library's, in a process of its own: with the
+    classic emitters the suite compiles with (tests/conftest.py) the batched and the single program
+    can fuse a multiply-add into an FMA differently (seen on an AVX-512 CPU, AMD family 26: the
+    integrator's velocity differs by one rounding from the second step on, positions by 1e-13 after
+    300 steps)."""
+    if CLASSIC_EMITTERS in os.environ.get("XLA_FLAGS", ""):
+        env = dict(os.environ, XLA_FLAGS=os.environ["XLA_FLAGS"].replace(CLASSIC_EMITTERS, "").strip()
+                   + " --xla_cpu_use_fusion_emitters=true")
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0",
+                               "--durations=0", request.node.nodeid], env=env, capture_output=True, text=True,
+                              cwd=os.path.join(os.path.dirname(__file__), ".."), timeout=600)
+        assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+        assert "1 passed" in proc.stdout, proc.stdout[-2000:]
+        return
     from jaxdem.engine.ensemble import Batch, run_batch
     rows, x, r = relaxed_packing(200, 3, 0.58, seed=12, iters=0, box_rows=SHEARED[3])
     scenes = [make_scene(dim=3, position=x, radius=r, species=[0] * len(r), species_names=["glass"],
