@@ -914,13 +914,27 @@ def true_triaxial_overview_row(name: str) -> list[str]:
     err = s["criterion_fit_error"]
     seeds = len(pts[0]["seeds"])
     bs = ", ".join(f"{p['path_b']:g}" for p in pts)
-    return ["true triaxial, 3D", f"paper §4.2.1, Figs. 10–12: radial paths b = {bs} at constant mean stress from the Table II dense "
-            f"sample, {seeds} seeds; limit points fitted by three criteria",
-            f"S_II/I₁ at the limit {fmt(pts[0]['s_ii_over_i1'], 3)} (b = {pts[0]['path_b']:g}) → "
-            f"{fmt(pts[-1]['s_ii_over_i1'], 3)} (b = {pts[-1]['path_b']:g}); rms fit error Mohr–Coulomb "
-            f"{100 * err['mohr_coulomb']:.1f} %, Lade–Duncan {100 * err['lade_duncan']:.1f} %, CJS {100 * err['cjs']:.1f} %",
-            "Lade–Duncan and CJS fit well; Mohr–Coulomb underestimates the limit for b between 0.25 and 0.75",
-            f"`jaxdem run configs/{name}.toml`", f"[criterion]({RES}/{name}_plane.png)"]
+    row = ["true triaxial, 3D", f"paper §4.2.1, Figs. 10–12: radial paths b = {bs} at constant mean stress from the Table II dense "
+           f"sample, {seeds} seeds; limit points fitted by three criteria",
+           f"S_II/I₁ at the limit {fmt(pts[0]['s_ii_over_i1'], 3)} (b = {pts[0]['path_b']:g}) → "
+           f"{fmt(pts[-1]['s_ii_over_i1'], 3)} (b = {pts[-1]['path_b']:g}); rms fit error Mohr–Coulomb "
+           f"{100 * err['mohr_coulomb']:.1f} %, Lade–Duncan {100 * err['lade_duncan']:.1f} %, CJS {100 * err['cjs']:.1f} %",
+           "Lade–Duncan and CJS fit well; Mohr–Coulomb underestimates the limit for b between 0.25 and 0.75",
+           f"`jaxdem run configs/{name}.toml`", f"[criterion]({RES}/{name}_plane.png)"]
+    if (RESULTS / "induced_anisotropy_3d.h5").exists():
+        # §4.2.2 in the same row (the README keeps one line per experiment family)
+        ind = {round(r["direction_deg"]) % 360: r for r in induced_rows()}
+        same, opposite = ind[0], ind[180]
+        row[1] += (f"; §4.2.2, Figs. 13–18: {len(ind)} paths after compression to ε₁ = 10 % and unloading "
+                   "(induced anisotropy)")
+        row[2] += (f"; induced: S_II/I₁ at e_II = 1 % {fmt(same['at_0.01'][0], 3)} along the first loading, "
+                   f"{fmt(opposite['at_0.01'][0], 3)} opposite it (virgin {fmt(opposite['virgin_at_0.01'][0], 3)}), "
+                   f"contraction {fmt(100 * same['contraction'][0], 2)} % and {fmt(100 * opposite['contraction'][0], 2)} %")
+        row[3] += ("; induced: initial slopes fall and contraction grows as the path turns away from the first "
+                   "loading, loading surfaces shifted towards it")
+        row[4] += " and `configs/induced_anisotropy_3d.toml`"
+        row[5] += f", [loading surfaces]({RES}/induced_anisotropy_3d_plane.png)"
+    return row
 
 
 def lab_true_triaxial() -> str:
@@ -930,6 +944,118 @@ def lab_true_triaxial() -> str:
     return limit_table(s) + (f"\n\nSource: `{RES}/true_triaxial_3d.h5` ({s['n_members']} members of "
                              f"{s['n_particles']} spheres, one batched program, wall {s['wall_time_s'] / 60:.1f} min "
                              f"on 2 cores; commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'}).")
+
+
+def _path_rows(h: dict, member: int, stage: int, key: str = "s_ii_over_i1"):
+    sel = (h["member"] == member) & (h["stage"] == stage)
+    return h["deviatoric_strain"][sel], h[key][sel]
+
+
+def _dilatancy_slope(e, ev, lo: float, hi: float) -> float:
+    """Least-squares slope dε_v/de_II over lo ≤ e_II ≤ hi (contraction positive: < 0 dilates)."""
+    sel = (e >= lo) & (e <= hi)
+    return float(np.polyfit(e[sel], ev[sel], 1)[0]) if sel.sum() >= 3 else math.nan
+
+
+def _ratio_at(e, r, level: float) -> float:
+    """S_II/I_1 where a path first reaches e_II = ``level`` (linear between records); NaN if it does not."""
+    k = int(np.argmax(e >= level)) if e.size else 0
+    if e.size == 0 or e[k] < level:
+        return math.nan
+    return float(r[0]) if k == 0 else float(r[k - 1] + (r[k] - r[k - 1]) * (level - e[k - 1]) / (e[k] - e[k - 1]))
+
+
+def _mean_se(xs) -> tuple[float, float]:
+    xs = np.asarray([x for x in xs if np.isfinite(x)], float)
+    if xs.size == 0:
+        return math.nan, math.nan
+    return float(xs.mean()), float(xs.std(ddof=1) / np.sqrt(xs.size)) if xs.size > 1 else math.nan
+
+
+def _pm(x: float, se: float, d: int = 3) -> str:
+    x = 0.0 if abs(x) < 0.5 * 10.0 ** -d else x      # no "-0.00"
+    return "—" if not np.isfinite(x) else f"{x:.{d}f}" + ("" if not np.isfinite(se) else f" ± {se:.{d}f}")
+
+
+def _direction_name(theta: float) -> str:
+    """The loading of a direction of the deviatoric plane (θ from axis 0 towards axis 1)."""
+    names = {0: "compression along axis 0", 60: "extension along axis 2", 120: "compression along axis 1",
+             180: "extension along axis 0", 240: "compression along axis 2", 300: "extension along axis 1"}
+    k = int(round(theta)) % 360
+    return names.get(k, f"between {(k - 30) % 360}° and {(k + 30) % 360}°")
+
+
+def _fabric_norm(f) -> np.ndarray:
+    """The deviatoric norm of fabric tensors ``(..., d, d)`` (as ``deviatoric_invariants`` gives it)."""
+    d = f.shape[-1]
+    dev = f - np.trace(f, axis1=-2, axis2=-1)[..., None, None] / d * np.eye(d)
+    return np.sqrt(np.sum(dev * dev, axis=(-2, -1)))
+
+
+INDUCED_LEVELS = (0.01, 0.02)
+INDUCED_DILATANCY = (0.04, 0.08)   # the e_II range of the dilatancy slope
+
+
+def induced_rows(induced: str = "induced_anisotropy_3d", virgin: str = "true_triaxial_3d") -> list[dict]:
+    """Per direction of the induced-anisotropy ensemble: the limit point (seed mean ± SE), the virgin
+    limit of the same b, and S_II/I_1 at e_II = 1 and 2 % from the unloaded sample and from the virgin
+    one (seed means ± SE), the fabric's deviatoric norm at the path's start and its mean UFI."""
+    si, sv = summary(induced), summary(virgin)
+    hi = history(induced, "member", "stage", "deviatoric_strain", "s_ii_over_i1", "fabric")
+    hv = history(virgin, "member", "stage", "deviatoric_strain", "s_ii_over_i1", "volumetric_strain")
+    hi["volumetric_strain"] = history(induced, "volumetric_strain")["volumetric_strain"]
+    virgin_by_b = {}
+    for m in sv["members"]:
+        virgin_by_b.setdefault(round(m["stress_path"]["b"], 6), []).append(m)
+    vlimit = {round(p["path_b"], 6): p for p in sv["limit_points"]}
+    out = []
+    for p in sorted(si["limit_points"], key=lambda p: p["direction_deg"]):
+        mem = [m for m in si["members"] if abs(m["stress_path"]["direction_deg"] - p["direction_deg"]) < 1e-6]
+        b = round(p["path_b"], 6)
+        row = {"direction_deg": p["direction_deg"], "b": p["path_b"], "n": p["n"], "limit": p["s_ii_over_i1"],
+               "limit_se": p["s_ii_over_i1_se"], "limit_e_ii": p["deviatoric_strain"],
+               "limit_e_ii_se": p["deviatoric_strain_se"], "mean_ufi": p["mean_unbalanced_force_index"],
+               "virgin_limit": vlimit[b]["s_ii_over_i1"] if b in vlimit else math.nan,
+               "virgin_limit_se": vlimit[b]["s_ii_over_i1_se"] if b in vlimit else math.nan}
+        starts = []
+        for lev in INDUCED_LEVELS:
+            ind = [_ratio_at(*_path_rows(hi, m["member"], m["stress_path"]["stage"]), lev) for m in mem]
+            vir = [_ratio_at(*_path_rows(hv, m["member"], m["stress_path"]["stage"]), lev) for m in virgin_by_b.get(b, [])]
+            row[f"at_{lev}"], row[f"virgin_at_{lev}"] = _mean_se(ind), _mean_se(vir)
+        vmem = virgin_by_b.get(b, [])
+        for key, h, ms in (("", hi, mem), ("virgin_", hv, vmem)):
+            paths = [_path_rows(h, m["member"], m["stress_path"]["stage"], "volumetric_strain") for m in ms]
+            row[f"{key}contraction"] = _mean_se([float(np.max(ev)) for _, ev in paths])
+            row[f"{key}dilatancy"] = _mean_se([_dilatancy_slope(e, ev, *INDUCED_DILATANCY) for e, ev in paths])
+        for m in mem:
+            sel = (hi["member"] == m["member"]) & (hi["stage"] == m["stress_path"]["stage"])
+            starts.append(float(_fabric_norm(hi["fabric"][sel][:1])[0]))
+        row["fabric_start"] = _mean_se(starts)
+        out.append(row)
+    return out
+
+
+def lab_induced() -> str:
+    """The induced-anisotropy paths against the virgin ones (docs/laboratory.md)."""
+    rows = []
+    for r in induced_rows():
+        rows.append([f"{r['direction_deg']:.0f}", f"{r['b']:g}", _direction_name(r["direction_deg"]),
+                     _pm(r["limit"], r["limit_se"]), _pm(100 * r["limit_e_ii"], 100 * r["limit_e_ii_se"], 1),
+                     _pm(r["virgin_limit"], r["virgin_limit_se"]),
+                     *[f"{_pm(*r[f'at_{lev}'])} / {_pm(*r[f'virgin_at_{lev}'])}" for lev in INDUCED_LEVELS],
+                     f"{_pm(100 * r['contraction'][0], 100 * r['contraction'][1], 2)} / "
+                     f"{_pm(100 * r['virgin_contraction'][0], 100 * r['virgin_contraction'][1], 2)}",
+                     f"{_pm(*r['dilatancy'], 2)} / {_pm(*r['virgin_dilatancy'], 2)}",
+                     f"{100 * r['mean_ufi']:.2f} %"])
+    s, v = summary("induced_anisotropy_3d"), summary("induced_anisotropy_3d")["versions"]
+    head = ["θ (°)", "b", "loading", "S_II/I_1 at the limit", "e_II at the limit (%)", "virgin limit, same b",
+            "S_II/I_1 at e_II = 1 %: from B / virgin", "at e_II = 2 %: from B / virgin",
+            "largest contraction ε_v (%): from B / virgin", "dε_v/de_II at e_II = 4–8 %: from B / virgin", "mean UFI"]
+    return table(head, rows) + (f"\n\nSource: `{RES}/induced_anisotropy_3d.h5` ({s['n_members']} members of "
+                                f"{s['n_particles']} spheres, one batched program, wall {s['wall_time_s'] / 60:.1f} min "
+                                f"on 2 cores; commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'}); "
+                                f"virgin paths from `{RES}/true_triaxial_3d.h5`. Seed means ± standard errors; UFI "
+                                f"after e_II = 1 %, seed mean.")
 
 
 def recoveries() -> list[dict]:
@@ -1146,6 +1272,8 @@ if (RESULTS / "calibration" / "validate_gradients.json").exists():
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
+if (RESULTS / "induced_anisotropy_3d.h5").exists():
+    BLOCKS["lab_induced"] = ("docs/laboratory.md", lab_induced)
 if (RESULTS / "rolling_sweep_2d.h5").exists():
     BLOCKS["lab_rolling_2d"] = ("docs/laboratory.md", lambda: sweep_table("rolling_sweep_2d", "rolling_friction"))
 

@@ -61,7 +61,8 @@ def induced_vs_virgin(virgin: dict, induced: dict, out: Path) -> str:
         a.set_title(f"b = {b:g}"), a.set_ylabel("S_II / I_1"), a.legend(fontsize=7)
         v.set_ylabel("volumetric strain ε_v (%, contraction +)")
         f.set_xlabel("deviatoric strain e_II (%)"), f.set_ylabel("fabric anisotropy (deviatoric norm of F)")
-    fig.suptitle(f"induced anisotropy (compression along axis 1 to ε₁ = 10 %, unloaded) against virgin paths, "
+    fig.suptitle(f"induced anisotropy (compression along axis 0, the paper's direction 1, to ε₁ = 10 %, unloaded) "
+                 f"against virgin paths, "
                  f"seed {seed} (paper Figs. 15-17)", fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=130)
