@@ -1040,9 +1040,8 @@ def induced_rows(induced: str = "induced_anisotropy_3d", virgin: str = "true_tri
     limit of the same b, and S_II/I_1 at e_II = 1 and 2 % from the unloaded sample and from the virgin
     one (seed means ± SE), the fabric's deviatoric norm at the path's start and its mean UFI."""
     si, sv = summary(induced), summary(virgin)
-    hi = history(induced, "member", "stage", "deviatoric_strain", "s_ii_over_i1", "fabric")
-    hv = history(virgin, "member", "stage", "deviatoric_strain", "s_ii_over_i1", "volumetric_strain")
-    hi["volumetric_strain"] = history(induced, "volumetric_strain")["volumetric_strain"]
+    keys = ("member", "stage", "deviatoric_strain", "s_ii_over_i1", "volumetric_strain")
+    hi, hv = history(induced, *keys, "fabric"), history(virgin, *keys)
     virgin_by_b = {}
     for m in sv["members"]:
         virgin_by_b.setdefault(round(m["stress_path"]["b"], 6), []).append(m)
