@@ -191,7 +191,7 @@ def test_a_batch_on_binned_lists_is_its_members_run_alone(request):
         env = dict(os.environ, XLA_FLAGS=os.environ["XLA_FLAGS"].replace(CLASSIC_EMITTERS, "").strip()
                    + " --xla_cpu_use_fusion_emitters=true")
         proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0",
-                               "--durations=0", request.node.nodeid], env=env, capture_output=True, text=True,
+                               request.node.nodeid], env=env, capture_output=True, text=True,
                               cwd=os.path.join(os.path.dirname(__file__), ".."), timeout=600)
         assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
         assert "1 passed" in proc.stdout, proc.stdout[-2000:]
