@@ -868,43 +868,51 @@ def lab_friction_2d() -> str:
     return sweep_table("friction_sweep_2d")
 
 
-SWEEP_SLOW = "friction_sweep_2d_high_mu_half_rate"
+#: the sweep's high-friction points rerun at half the shear rate, one file per friction
+SWEEP_SLOW = tuple(n for n in ("friction_sweep_2d_mu0.7_half_rate", "friction_sweep_2d_mu0.9_half_rate")
+                   if (RESULTS / f"{n}.h5").exists())
 
 
-def sweep_rate_check(base: str = "friction_sweep_2d", slow: str = SWEEP_SLOW) -> str:
-    """The points of ``slow`` (the sweep's config at a lower shear rate) against the same points of
-    ``base``: peak and residual angles, their change and its standard error (both runs' seed SEs in
-    quadrature), the unbalanced-force index and the share of shear records above 2 %."""
-    sb, ss = summary(base), summary(slow)
+def sweep_rate_check(base: str = "friction_sweep_2d", slow: tuple = SWEEP_SLOW) -> str:
+    """The points of the ``slow`` results (the sweep's config at a lower shear rate) against the same
+    points of ``base``: peak and residual angles, their change and its standard error (both runs' seed
+    SEs in quadrature), the unbalanced-force index and the share of shear records above 2 %."""
+    sb = summary(base)
     rate = lambda name: next(st["strain_rate"] for st in config(name)["stages"] if st["kind"] == "shear")
-    rb, rs = rate(base), rate(slow)
+    rb, rs = rate(base), {rate(n) for n in slow}
+    assert len(rs) == 1, f"the slow runs have shear rates {sorted(rs)}"
+    rs = rs.pop()
     share_b, _ = sweep_unbalanced(base)
-    share_s, _ = sweep_unbalanced(slow)
     key = lambda p: (p["friction"], bool(p["rotation_blocked"]))
     by_base = {key(p): p for p in sb["by_point"]}
     same_prep = {(m["seed"], m["friction"], bool(m["rotation_blocked"])): m["initial_void_ratio"] for m in sb["members"]}
-    rows, equal_e0 = [], []
-    for p in sorted(ss["by_point"], key=lambda p: (bool(p["rotation_blocked"]), p["friction"])):
-        q = by_base[key(p)]
-        cells = [f"{p['friction']:g}", "blocked" if p["rotation_blocked"] else "free"]
-        for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"):
-            d, se = p[k] - q[k], math.hypot(p[f"{k}_se"], q[f"{k}_se"])
-            cells += [f"{fmt(q[k], 1)} / {fmt(p[k], 1)}", f"{d:+.1f} ± {se:.1f}"]
-        cells += [f"{100 * q['mean_unbalanced_force_index']:.2f} / {100 * p['mean_unbalanced_force_index']:.2f} %",
-                  f"{100 * share_b[key(p)]:.1f} / {100 * share_s[key(p)]:.1f} %"]
-        rows.append(cells)
-    for m in ss["members"]:
-        e0 = same_prep.get((m["seed"], m["friction"], bool(m["rotation_blocked"])))
-        equal_e0.append(e0 is not None and e0 == m["initial_void_ratio"])
+    rows, equal_e0, sources = [], [], []
+    for name in slow:
+        ss = summary(name)
+        share_s, _ = sweep_unbalanced(name)
+        for p in sorted(ss["by_point"], key=lambda p: (bool(p["rotation_blocked"]), p["friction"])):
+            q = by_base[key(p)]
+            cells = [f"{p['friction']:g}", "blocked" if p["rotation_blocked"] else "free"]
+            for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"):
+                d, se = p[k] - q[k], math.hypot(p[f"{k}_se"], q[f"{k}_se"])
+                cells += [f"{fmt(q[k], 1)} / {fmt(p[k], 1)}", f"{d:+.1f} ± {se:.1f}"]
+            cells += [f"{100 * q['mean_unbalanced_force_index']:.2f} / {100 * p['mean_unbalanced_force_index']:.2f} %",
+                      f"{100 * share_b[key(p)]:.1f} / {100 * share_s[key(p)]:.1f} %"]
+            rows.append(cells)
+        for m in ss["members"]:
+            e0 = same_prep.get((m["seed"], m["friction"], bool(m["rotation_blocked"])))
+            equal_e0.append(e0 is not None and e0 == m["initial_void_ratio"])
+        v = ss["versions"]
+        sources.append(f"`{RES}/{name}.h5` ({ss['n_members']} members, "
+                       f"{ss.get('stages_wall_time_s', ss['wall_time_s']) / 60:.0f} min of wall time over its stages; "
+                       f"commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'})")
     head = ["μ", "rotations", f"φ_peak (°) at {rb:g} / {rs:g} s⁻¹", "change ± SE", f"φ_res (°) at {rb:g} / {rs:g} s⁻¹",
             "change ± SE", "mean UFI", "UFI > 2 % (share)"]
-    v = ss["versions"]
     return table(head, rows) + (
-        f"\n\nSeed means over {len(ss['by_point'][0]['seeds'])} seeds; SE of a change: the two runs' standard errors "
+        f"\n\nSeed means over {len(sb['by_point'][0]['seeds'])} seeds; SE of a change: the two runs' standard errors "
         f"in quadrature. The members' initial void ratios equal those of `{base}` exactly in "
-        f"{sum(equal_e0)} of {len(equal_e0)} (the same preparations). Source: `{RES}/{slow}.h5` "
-        f"({ss['n_members']} members, {ss.get('stages_wall_time_s', ss['wall_time_s']) / 60:.0f} min of wall time over "
-        f"its stages; commit {str(v.get('commit'))[:10]}, {'dirty' if v.get('dirty') else 'clean'}) against `{RES}/{base}.h5`.")
+        f"{sum(equal_e0)} of {len(equal_e0)} (the same preparations). Sources: {', '.join(sources)}, against "
+        f"`{RES}/{base}.h5`.")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1310,7 +1318,7 @@ if (RESULTS / "calibration" / "validate_gradients.json").exists():
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
-if (RESULTS / f"{SWEEP_SLOW}.h5").exists():
+if SWEEP_SLOW:
     BLOCKS["lab_friction_2d_half_rate"] = ("docs/laboratory.md", sweep_rate_check)
 if (RESULTS / "induced_anisotropy_3d.h5").exists():
     BLOCKS["lab_induced"] = ("docs/laboratory.md", lab_induced)
