@@ -1063,20 +1063,16 @@ def induced_rows(induced: str = "induced_anisotropy_3d", virgin: str = "true_tri
                "limit_e_ii_se": p["deviatoric_strain_se"], "mean_ufi": p["mean_unbalanced_force_index"],
                "virgin_limit": vlimit[b]["s_ii_over_i1"] if b in vlimit else math.nan,
                "virgin_limit_se": vlimit[b]["s_ii_over_i1_se"] if b in vlimit else math.nan}
-        starts = []
-        for lev in INDUCED_LEVELS:
-            ind = [_ratio_at(*_path_rows(hi, m["member"], m["stress_path"]["stage"]), lev) for m in mem]
-            vir = [_ratio_at(*_path_rows(hv, m["member"], m["stress_path"]["stage"]), lev) for m in virgin_by_b.get(b, [])]
-            row[f"at_{lev}"], row[f"virgin_at_{lev}"] = _mean_se(ind), _mean_se(vir)
-        vmem = virgin_by_b.get(b, [])
-        for key, h, ms in (("", hi, mem), ("virgin_", hv, vmem)):
-            paths = [_path_rows(h, m["member"], m["stress_path"]["stage"], "volumetric_strain") for m in ms]
-            row[f"{key}contraction"] = _mean_se([float(np.max(ev)) for _, ev in paths])
-            row[f"{key}dilatancy"] = _mean_se([_dilatancy_slope(e, ev, *INDUCED_DILATANCY) for e, ev in paths])
-        for m in mem:
-            sel = (hi["member"] == m["member"]) & (hi["stage"] == m["stress_path"]["stage"])
-            starts.append(float(_fabric_norm(hi["fabric"][sel][:1])[0]))
-        row["fabric_start"] = _mean_se(starts)
+        for key, h, ms in (("", hi, mem), ("virgin_", hv, virgin_by_b.get(b, []))):
+            stages = [(m["member"], m["stress_path"]["stage"]) for m in ms]
+            ratios = [_path_rows(h, *st) for st in stages]
+            volumes = [_path_rows(h, *st, "volumetric_strain") for st in stages]
+            for lev in INDUCED_LEVELS:
+                row[f"{key}at_{lev}"] = _mean_se([_ratio_at(e, r, lev) for e, r in ratios])
+            row[f"{key}contraction"] = _mean_se([float(np.max(ev)) for _, ev in volumes])
+            row[f"{key}dilatancy"] = _mean_se([_dilatancy_slope(e, ev, *INDUCED_DILATANCY) for e, ev in volumes])
+        starts = [(hi["member"] == m["member"]) & (hi["stage"] == m["stress_path"]["stage"]) for m in mem]
+        row["fabric_start"] = _mean_se([float(_fabric_norm(hi["fabric"][sel][:1])[0]) for sel in starts])
         out.append(row)
     return out
 
