@@ -67,7 +67,7 @@ def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto", 
     t0 = time.perf_counter()
     scene = build_scene(cfg) if scene_kind == "lattice" else random_packing_scene(n, cfg)
     build_s = time.perf_counter() - t0
-    out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False)
+    out = run(scene, steps, record_every=steps, chunk_steps=steps, progress=False, donate=True)
     contacts = float(out.history["contacts"][-1])
     # cost of one neighbor-list rebuild (jax-md cell list + our per-pair pruning), compiled alone
     import jax

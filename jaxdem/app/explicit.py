@@ -55,7 +55,7 @@ def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict,
         out = run_scene(scene, steps, r["record_every"], chunk_steps=r["chunk_steps"],
                         trajectory_every=r["trajectory_every"] if r["trajectory"] else 0, progress=r["progress"],
                         label="run", ke_limit=ke_limit, checkpoint_every=r["checkpoint_every"],
-                        on_checkpoint=on_checkpoint, resume=snap)
+                        on_checkpoint=on_checkpoint, resume=snap, donate=True)
     except (RunInterrupted, SimulationError) as err:
         if err.snapshot is not None and checkpoint_path is not None:
             err.checkpoint = str(checkpoint_path)

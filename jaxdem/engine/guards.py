@@ -12,6 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdem.engine.record import kinetic_energy
 from jaxdem.engine.scene import Scene
 from jaxdem.engine.state import State
 from jaxdem.geometry import sphere_pairs, sphere_plane
@@ -118,6 +119,8 @@ def guard_fields(features, space, params, state) -> dict:
     g["_coincident"] = jnp.sum(close).astype(jnp.int32)
     g["_coincident_pair"] = jnp.stack([i[k], j[k]]).astype(jnp.int32)
     g["_nbr_error"] = state.neighbors.error.code.astype(jnp.int32)
+    g["_step"] = state.step
+    g["_kinetic_energy"] = kinetic_energy(params, state)
     if features.n_segments:   # candidates found beyond the segment list's capacity were dropped
         g["_segment_excess"] = (state.segments.count - features.segment_capacity).astype(jnp.int32)
     return g
@@ -131,24 +134,37 @@ def critical_note(scene: Scene) -> str:
     return f"dt = {dt:.3e} s"
 
 
+def checks(rows: dict, ke_limit, xp=np) -> dict:
+    """Each guard's verdict per record, the one rule for the host's rows (``xp`` numpy, after a
+    chunk) and for one row inside the compiled chunk (``xp`` jax.numpy, which ends the chunk at
+    the first record that fails): ``bad`` (non-finite), ``over`` (kinetic energy above
+    ``ke_limit``; None: no limit), ``through``, ``fast``, ``coincide``, ``excess``, and ``any``."""
+    ke = xp.asarray(rows["_kinetic_energy"] if "_kinetic_energy" in rows else rows["kinetic_energy"])
+    none = xp.zeros(ke.shape, bool)
+    finite = xp.asarray(rows["_finite"]) if "_finite" in rows else ~none
+    c = dict(ke=ke, finite=finite, bad=~xp.isfinite(ke) | ~finite,
+             over=none if ke_limit is None else (ke > ke_limit),
+             through=xp.asarray(rows["_wall_depth"]) > 0 if "_wall_depth" in rows else none,
+             fast=xp.asarray(rows["_travel"]) > MAX_TRAVEL if "_travel" in rows else none,
+             coincide=xp.asarray(rows["_coincident"]) > 0 if "_coincident" in rows else none,
+             excess=xp.asarray(rows["_segment_excess"]) > 0 if "_segment_excess" in rows else none)
+    c["any"] = c["bad"] | c["over"] | c["through"] | c["fast"] | c["coincide"] | c["excess"]
+    return c
+
+
 def first_failure(scene: Scene, rows: dict, ke_limit: float | None):
     """The first record of ``rows`` that fails a runtime guard, as
     ``(index, message, details)``, or None. ``details`` has step, particle, quantity, value;
-    particles are named by the caller's ids (:meth:`Scene.user_id`)."""
-    ke = np.asarray(rows["kinetic_energy"])
-    m = ke.shape[0]
-    if m == 0:
+    particles are named by the caller's ids (:meth:`Scene.user_id`). The step and the kinetic
+    energy are the guard fields' (``_step``, ``_kinetic_energy``) where the rows have them: those
+    of the state the guards judged, which the single runner's chunk replaces by the last good
+    one in the row of a failed record."""
+    if np.asarray(rows["kinetic_energy"]).shape[0] == 0:
         return None
-    steps = np.asarray(rows["step"])
-    bad = ~np.isfinite(ke)
-    finite = np.asarray(rows["_finite"]) if "_finite" in rows else np.ones(m, bool)
-    bad |= ~finite
-    over = np.zeros(m, bool) if ke_limit is None else (ke > ke_limit)
-    through = np.asarray(rows["_wall_depth"]) > 0 if "_wall_depth" in rows else np.zeros(m, bool)
-    fast = np.asarray(rows["_travel"]) > MAX_TRAVEL if "_travel" in rows else np.zeros(m, bool)
-    coincide = np.asarray(rows["_coincident"]) > 0 if "_coincident" in rows else np.zeros(m, bool)
-    excess = np.asarray(rows["_segment_excess"]) > 0 if "_segment_excess" in rows else np.zeros(m, bool)
-    any_bad = bad | over | through | fast | coincide | excess
+    steps = np.asarray(rows["_step"] if "_step" in rows else rows["step"])
+    c = checks(rows, ke_limit)
+    ke, finite, bad, over, through, fast, coincide, excess, any_bad = (
+        c[k] for k in ("ke", "finite", "bad", "over", "through", "fast", "coincide", "excess", "any"))
     if not any_bad.any():
         return None
     j = int(np.argmax(any_bad))

@@ -18,10 +18,11 @@ so that they too are independent of the chunking):
   (more capacity, cells sized for a box compressed further), the tangential history
   is remapped and the run goes on, so no contact is ever lost silently;
 * runtime guards (NaN/inf, runaway kinetic energy, particles through walls) are
-  evaluated per record; at the first bad record the chunk is rerun up to the record
-  before it (the last good state), a checkpoint of that state is handed to
-  ``on_checkpoint`` and :class:`SimulationError` is raised naming the step, the
-  particle and the quantity;
+  evaluated per record, inside the chunk (which ends at the first bad record and returns
+  the state before it, the last good one) and again on the host, by the same rule
+  (:func:`jaxdem.engine.guards.checks`), to word the failure: a checkpoint of the last
+  good state is handed to ``on_checkpoint`` and :class:`SimulationError` is raised naming
+  the step, the particle and the quantity;
 * an interruption (SIGINT/SIGTERM caught by :func:`catch_signals`, or a
   ``KeyboardInterrupt``) is honoured at the next chunk boundary: a checkpoint of the
   last completed chunk goes to ``on_checkpoint`` and :class:`RunInterrupted` is
@@ -47,7 +48,7 @@ import numpy as np
 from jax import lax
 
 from jaxdem.engine import reallocation
-from jaxdem.engine.guards import SimulationError, check_memory_maps, first_failure, guard_fields
+from jaxdem.engine.guards import SimulationError, check_memory_maps, checks, first_failure, guard_fields
 from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.scene import Scene
@@ -91,8 +92,11 @@ TRAJECTORY_FIELDS = ("position", "velocity", "angular_velocity")
 
 
 def _chunk_fn(scene: Scene, capacity: int, record_every: int, trajectory: bool, stop_fn):
-    """``chunk(params, state, goal, n) -> (state, done, rows, m)``: up to ``n`` (traced,
-    ``<= capacity``) records; ``m`` rows were written (fewer when ``stop`` held)."""
+    """``chunk(params, state, goal, n, ke_limit) -> (state, done, rows, m)``: up to ``n``
+    (traced, ``<= capacity``) records; ``m`` rows were written (fewer when ``stop`` held, or
+    when a record lost a neighbor-list entry or failed a guard: that record is the last row and
+    the state returned is the one before it). The input state is donated: the chunk updates it
+    in place, and the caller must not read it afterwards."""
     step = scene.step_fn()
     features, space = scene.features, scene.space
 
@@ -102,36 +106,54 @@ def _chunk_fn(scene: Scene, capacity: int, record_every: int, trajectory: bool, 
             row["position"] = space.real_position(state.position, state.box)
             row["velocity"] = state.velocity
             row["angular_velocity"] = state.angular_velocity
-        row.update(guard_fields(features, space, params, state))
         return row
 
-    def chunk(params, state, goal, n):
-        shapes = jax.eval_shape(record, params, state)
+    def chunk(params, state, goal, n, ke_limit):
+        shapes = jax.eval_shape(lambda p, s: {**record(p, s), **guard_fields(features, space, p, s)}, params, state)
         rows = jax.tree.map(lambda s: jnp.zeros((capacity,) + s.shape, s.dtype), shapes)
 
         def cond(carry):
-            i, _, _, done, _, lost = carry
-            return (i < n) & ~done & ~lost
+            i, _, done, _, back = carry
+            return (i < n) & ~done & ~back
 
         def body(carry):
-            i, state, _, done, rows, _ = carry
-            start = state
-            state = lax.fori_loop(0, record_every, lambda _, st: step(params, st), state)
-            row = record(params, state)
+            i, start, done, rows, _ = carry
+            state = lax.fori_loop(0, record_every, lambda _, st: step(params, st), start)
+            # the guards judge the new state; a record that lost a neighbor-list entry or
+            # failed a guard ends the chunk with the state before it (the last good one), so
+            # the host reallocates or reports there without a rerun. The choice is made before
+            # the measurements, so that these never hold both states at once.
+            guard = guard_fields(features, space, params, state)
+            lost = (guard["_nbr_error"] & LOSSY_BITS) != 0
+            back = lost | checks(guard, ke_limit, jnp)["any"]
+            state = jax.tree.map(lambda a, b: jnp.where(back, b, a), state, start)
+            row = {**record(params, state), **guard}
             rows = jax.tree.map(lambda buf, r: lax.dynamic_update_index_in_dim(buf, r, i, 0), rows, row)
-            lost = (row["_nbr_error"] & LOSSY_BITS) != 0
             if stop_fn is not None:
-                done = done | (stop_fn(goal, params, state, row) & ~lost)
-            return i + 1, state, start, done, rows, lost
+                done = done | (stop_fn(goal, params, state, row) & ~back)
+            return i + 1, state, done, rows, back
 
-        m, state, start, done, rows, lost = lax.while_loop(
-            cond, body, (jnp.asarray(0, jnp.int32), state, state, jnp.asarray(False), rows, jnp.asarray(False)))
-        # a record with a neighbor-list error ends the chunk; the state returned is the one
-        # before it (the last good one), so the host reallocates there without a rerun
-        state = jax.tree.map(lambda a, b: jnp.where(lost, b, a), state, start)
+        m, state, done, rows, _ = lax.while_loop(
+            cond, body, (jnp.asarray(0, jnp.int32), state, jnp.asarray(False), rows, jnp.asarray(False)))
         return state, done, rows, m
 
-    return jax.jit(chunk)
+    return jax.jit(chunk, donate_argnums=(1,))
+
+
+def _own(state, copy_all: bool = False):
+    """``state`` with buffers of its own that a chunk may take (donate): every leaf copied
+    (``copy_all``), or only a leaf that shares its buffer with another (one buffer cannot be
+    donated twice)."""
+    seen = set()
+
+    def own(x):
+        if not isinstance(x, jax.Array):
+            return x
+        if copy_all or id(x) in seen:
+            x = jnp.array(x, copy=True)
+        seen.add(id(x))
+        return x
+    return jax.tree.map(own, state)
 
 
 _CACHE: dict = {}
@@ -157,7 +179,7 @@ def _compiled_chunk(scene: Scene, capacity, record_every, trajectory, stop_fn, a
 def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int = 2000, trajectory_every: int = 0,
         progress: bool = True, stop=None, label: str = "run", ke_limit: float | None = None,
         max_reallocations: int = 20, checkpoint_every: int = 0, on_checkpoint=None,
-        resume: RunSnapshot | None = None, progress_fn=None) -> RunOutput:
+        resume: RunSnapshot | None = None, progress_fn=None, donate: bool = False) -> RunOutput:
     """Advance ``scene`` by ``steps`` steps, recording every ``record_every``.
 
     ``ceil(steps / record_every)`` records are taken, so the run ends on a record.
@@ -180,6 +202,9 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
         on_checkpoint: callable receiving a :class:`RunSnapshot`; also called with the
             last good state before :class:`SimulationError` and with the last completed
             chunk before :class:`RunInterrupted` is raised.
+        donate: hand the state of ``scene`` (or of ``resume``) to the run, whose chunks update
+            it in place: one copy of the state less in memory, and ``scene.state`` must not be
+            read afterwards. By default the run works on its own copy.
         resume: a :class:`RunSnapshot` (:func:`jaxdem.io.checkpoint.load_checkpoint`)
             to continue from; its ``scene`` replaces ``scene``, ``steps`` and
             ``record_every`` must be those of the original run. The result (history,
@@ -218,7 +243,8 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
         reallocs = resume.reallocations
         origin = resume.origin_step
         prior_wall, prior_compile = resume.wall_time_s, resume.compile_time_s
-    state = scene.state
+    # the chunks update the state in place (donated buffers): the caller's scene keeps its own
+    state = _own(scene.state, copy_all=not donate)
     if resume is None:
         origin = int(state.step)
     session_start = int(state.step)
@@ -278,41 +304,47 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
         return SimulationError(message, state=state, snapshot=snap, **details)
 
     committed = (state, False, records_done, len(hist_parts), len(traj_parts))
+    ke_arg = jnp.asarray(np.inf if ke_limit is None else ke_limit, state.position.dtype)
+
+    def settle(out):
+        """Commit what a chunk returned: its good rows and the state after them. Returns
+        ``(cut, j_nbr, fail, codes, bad_step)``: ``cut < m`` when its last row lost a neighbor-list
+        entry (``j_nbr``) or failed a guard (``fail``, from :func:`first_failure`)."""
+        new_state, new_done, rows, m = out
+        rows = jax.device_get(rows)
+        m = int(m)
+        rows = {name: np.asarray(v)[:m] for name, v in rows.items()}
+        codes = rows["_nbr_error"] & LOSSY_BITS
+        j_nbr = int(np.argmax(codes != 0)) if (codes != 0).any() else None
+        fail = first_failure(scene, rows, ke_limit)
+        j_fail = fail[0] if fail is not None else None
+        cut = min(j for j in (j_nbr, j_fail, m) if j is not None)
+        if cut < m - 1:  # pragma: no cover - the chunk's own guard check and the host's disagree
+            raise RuntimeError(f"a chunk went on past its record {cut}, which failed a check")
+        bad_step = int(rows["_step"][cut]) if cut < m else None
+        if cut > 0:
+            accept(rows, cut, new_state, bool(new_done) if cut == m else False)
+        else:   # nothing to keep but the state, which came back in new buffers
+            nonlocal committed
+            committed = (new_state,) + committed[1:]
+        return cut, m, j_nbr, fail, codes, bad_step
+
     try:
         while records_done < n_records_total and not done:
             signum = interrupt_requested()
             if signum is not None:
                 raise interrupted(signum)
+            out = None
             try:
                 k = min(per_chunk, n_records_total - records_done)
                 n_arg = jnp.asarray(k, jnp.int32)
                 fn, tc = _compiled_chunk(scene, per_chunk, record_every, traj, stop_fn,
-                                         (scene.params, state, goal, n_arg))
+                                         (scene.params, state, goal, n_arg, ke_arg))
                 compile_time += tc
-                new_state, new_done, rows, m = fn(scene.params, state, goal, n_arg)
-                rows = jax.device_get(rows)
-                m = int(m)
-                rows = {name: np.asarray(v)[:m] for name, v in rows.items()}
-                codes = rows["_nbr_error"] & LOSSY_BITS
-                j_nbr = int(np.argmax(codes != 0)) if (codes != 0).any() else None
-                fail = first_failure(scene, rows, ke_limit)
-                j_fail = fail[0] if fail is not None else None
-                cut = min(j for j in (j_nbr, j_fail, m) if j is not None)
-                bad_step = int(rows["step"][cut]) if cut < m else None
-                if cut == m:
-                    accept(rows, m, new_state, new_done)
-                elif cut == m - 1 and j_nbr == cut:
-                    # the chunk stopped at its first record with a neighbor-list error and returned
-                    # the state before it: the good rows are committed as they are
-                    accept(rows, cut, new_state, False)
-                else:
-                    if cut > 0:
-                        # rerun up to the last good record: same compiled function, same inputs
-                        new_state, new_done, rows, m2 = fn(scene.params, state, goal, jnp.asarray(cut, jnp.int32))
-                        rows = jax.device_get(rows)
-                        if int(m2) != cut:  # pragma: no cover - determinism violated
-                            raise RuntimeError("rerun of a chunk did not reproduce it")
-                        accept(rows, cut, new_state, new_done)
+                # the chunk takes the state's buffers (donated): from here the state lives in `out`
+                out = fn(scene.params, _own(state), goal, n_arg, ke_arg)
+                cut, m, j_nbr, fail, codes, bad_step = settle(out)
+                out = None
                 state, done, records_done = committed[:3]
                 if cut < m:
                     cap = int(state.neighbors.idx.shape[1])
@@ -336,6 +368,12 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
                 if _chunk_hook is not None:
                     _chunk_hook(state)
             except KeyboardInterrupt:
+                if out is not None and committed[0] is not out[0]:
+                    # the chunk holds the only copy of the state: keep what it computed
+                    settle(out)
+                elif committed[0].position.is_deleted():  # pragma: no cover - between the call and `out`
+                    raise RunInterrupted("run interrupted while its state was handed to a chunk: no snapshot "
+                                         "(use catch_signals, or a checkpoint)") from None
                 # back to the last committed chunk
                 state, done, records_done = committed[:3]
                 del hist_parts[committed[3]:], traj_parts[committed[4]:]
