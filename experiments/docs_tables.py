@@ -500,6 +500,26 @@ def perf_precision() -> str:
               "medians.")
 
 
+def perf_precision_split() -> str:
+    """Where float32 pays (profile_precision.py): the step, its fused pair pass, the rest of the step,
+    and loop 2 of the pair pass alone, float64 and float32 medians and their ratio."""
+    d = load_json("profile_precision.json")
+    parts = (("step_us", "step"), ("pair_pass_us", "pair pass"), ("rest_us", "rest of the step"),
+             ("loop2_us", "loop 2 alone, 1 thread"))
+    rows = []
+    for e in d["table"]:
+        row = [f"{e['dim']}D", f"{e['n']:,}"]
+        for key, _ in parts:
+            c = e[key]
+            row.append(f"{c['float64']:,.0f} / {c['float32']:,.0f} ({c['ratio']:.2f}×)")
+        rows.append(row)
+    m, git = d["meta"], d["meta"].get("git", {})
+    return (table(["dim", "N"] + [f"{label}: µs, float64 / float32" for _, label in parts], rows)
+            + f"\n\nSource: `experiments/results/profile_precision.json` ({m['date'].replace('T', ' ')}, "
+              f"{m['machine']}, {m['cpus']} CPUs, Python {m['python']}, jax {m['jax']}); {m.get('cpu_model', '')}; "
+              f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}); {m['rounds']} rounds, medians.")
+
+
 def perf_1e7() -> str:
     """Ten million spheres (bench_throughput.py --sizes 10000000, binned build), float32 and float64."""
     rows, sources = [], []
@@ -1293,6 +1313,7 @@ BLOCKS = {
     "perf_builds": ("docs/performance.md", perf_builds),
     "perf_1e7": ("docs/performance.md", perf_1e7),
     "perf_precision": ("docs/performance.md", perf_precision),
+    "perf_precision_split": ("docs/performance.md", perf_precision_split),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
     "perf_numbering": ("docs/performance.md", perf_numbering),
