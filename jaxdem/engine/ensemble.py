@@ -181,48 +181,48 @@ def _chunk_fn(scene: Scene, capacity: int, record_every: int, stop_fn):
                              scene.setup.skin)
     features, space = scene.features, scene.space
 
-    def record(params, state):
-        row = measure(features, space, params, state)
-        row.update(guard_fields(features, space, params, state))
-        return row
-
-    record_b = jax.vmap(record)
+    measure_b = jax.vmap(lambda p, s: measure(features, space, p, s))
+    guards_b = jax.vmap(lambda p, s: guard_fields(features, space, p, s))
 
     def chunk(params, state, goal, n):
         members = n.shape[0]
-        shapes = jax.eval_shape(record, jax.tree.map(lambda a: a[0], params), jax.tree.map(lambda a: a[0], state))
+        one_member = lambda tree: jax.tree.map(lambda a: a[0], tree)
+        shapes = jax.eval_shape(lambda p, s: {**measure(features, space, p, s), **guard_fields(features, space, p, s)},
+                                one_member(params), one_member(state))
         rows = jax.tree.map(lambda s: jnp.zeros((members, capacity) + s.shape, s.dtype), shapes)
         zeros = jnp.zeros(members, bool)
+        per_member = lambda flag, a: flag.reshape((-1,) + (1,) * (a.ndim - 1))
 
         def cond(carry):
-            return jnp.any(carry[3])
+            return jnp.any(carry[2])
 
         def body(carry):
-            state, start, m, active, done, lost, rows, refreshed = carry
-            start = jax.tree.map(lambda a, b: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                                 state, start)
+            start, m, active, done, lost, rows, refreshed = carry
 
             def one(_, c):
                 s, r = c
                 s, any_r = step(params, s, active)
                 return s, r + any_r.astype(r.dtype)
 
-            state, refreshed = lax.fori_loop(0, record_every, one, (state, refreshed))
-            row = record_b(params, state)
+            state, refreshed = lax.fori_loop(0, record_every, one, (start, refreshed))
+            # a member whose list lost an entry goes back to its state before the record, chosen
+            # before the measurements (as the single runner does), so they never hold both states
+            guard = guards_b(params, state)
+            now_lost = active & ((guard["_nbr_error"] & LOSSY_BITS) != 0)
+            state = jax.tree.map(lambda a, b: jnp.where(per_member(now_lost, a), b, a), state, start)
+            row = {**measure_b(params, state), **guard}
             slot = jnp.where(active, m, capacity)   # out of range: dropped
             rows = jax.tree.map(lambda buf, r: jax.vmap(lambda b, x, i: b.at[i].set(x, mode="drop"))(buf, r, slot),
                                 rows, row)
-            now_lost = active & ((row["_nbr_error"] & LOSSY_BITS) != 0)
             if stop_fn is not None:
                 done = done | (active & jax.vmap(stop_fn)(goal, params, state, row) & ~now_lost)
             m = m + active.astype(m.dtype)
             lost = lost | now_lost
             active = active & ~done & ~lost & (m < n)
-            return state, start, m, active, done, lost, rows, refreshed
+            return state, m, active, done, lost, rows, refreshed
 
-        init = (state, state, jnp.zeros(members, jnp.int32), n > 0, zeros, zeros, rows, jnp.zeros((), jnp.int32))
-        state, start, m, _, done, lost, rows, refreshed = lax.while_loop(cond, body, init)
-        state = jax.tree.map(lambda a, b: jnp.where(lost.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), state, start)
+        init = (state, jnp.zeros(members, jnp.int32), n > 0, zeros, zeros, rows, jnp.zeros((), jnp.int32))
+        state, m, _, done, lost, rows, refreshed = lax.while_loop(cond, body, init)
         return state, done, rows, m, lost, refreshed.reshape(1)
 
     return chunk
@@ -255,7 +255,8 @@ def _compiled_chunk(batch: Batch, capacity, record_every, stop_fn, args, devices
                               # replication types of the loops' carries need not be tracked
                               check_vma=False)
     with quiet_scatter_warning():
-        _CACHE[key] = jax.jit(chunk).lower(*args).compile()
+        # the members' states are a copy taken for this chunk (the running ones): updated in place
+        _CACHE[key] = jax.jit(chunk, donate_argnums=(1,)).lower(*args).compile()
     return _CACHE[key], _time.perf_counter() - t0
 
 
