@@ -91,7 +91,16 @@ def one_case(dim: int, n: int, precision: str, steps: int, build: str = "auto", 
             "neighbor_capacity": int(out.scene.state.neighbors.idx.shape[1]),
             "rebuilds": int(out.scene.state.rebuilds), "rebuild_ms": rebuild_ms,
             "rebuild_share": int(out.scene.state.rebuilds) * rebuild_ms / (1e3 * out.run_time_s),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "device_peak_mb": _device_peak_mb()}
+
+
+def _device_peak_mb():
+    """The accelerator's peak memory in use (MiB) where its runtime reports it (a GPU), else None."""
+    import jax
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**20
 
 
 def main() -> None:

@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import functools
 import itertools
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -355,3 +358,12 @@ def test_zero_friction_with_tangential_springs_gives_the_frictionless_forces():
         # and the same call at μ > 0 does differ: the springs are really there
         c = on(sc.params, st)
         assert _relative(b.force, c.force) > 1e-3
+
+
+def test_the_gpu_benchmark_refuses_a_machine_without_a_gpu():
+    """experiments/bench_gpu.sh runs nothing and says why (exit 3) where JAX sees no GPU."""
+    root = Path(__file__).resolve().parent.parent
+    p = subprocess.run(["bash", str(root / "experiments" / "bench_gpu.sh")], capture_output=True, text=True,
+                       timeout=120, env={"PYTHON": sys.executable, "PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu"})
+    assert p.returncode == 3, p.stderr
+    assert "JAX sees no GPU" in p.stderr and "device: cpu" in p.stdout
