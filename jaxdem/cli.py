@@ -63,6 +63,9 @@ def _resume_command(args, out, checkpoint) -> str:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from jaxdem.io.config import ConfigError
+    if args.command in ("run", "calibrate"):
+        from jaxdem.app.cache import enable_compilation_cache
+        enable_compilation_cache()
     if args.command == "run":
         from pathlib import Path
         cfg = _load(args)

@@ -26,6 +26,8 @@ _OWNER = _CACHE_ENV not in os.environ
 if _OWNER:
     os.environ[_CACHE_ENV] = tempfile.mkdtemp(prefix="jaxdem-test-jit-")
 jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+# the CLI's own cache (jaxdem.app.cache), for the tests that run it in this process: the same folder
+os.environ.setdefault("JAXDEM_CACHE_DIR", os.environ[_CACHE_ENV])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

@@ -357,6 +357,5 @@ def dump_toml(cfg: Mapping[str, Any]) -> str:
     rendered: dict[str, str] = {}
     token = "@@jaxdem-numbers-%x-" % id(rendered)
     text = tomli_w.dumps(_compact_numbers(data, rendered, token))
-    for name, value in rendered.items():
-        text = text.replace(f'"{name}"', value)
-    return text
+    # one pass over the text (a replace per list would be quadratic: 17 s for 8,000 spheres)
+    return re.sub('"(' + re.escape(token) + r'\d+@@)"', lambda m: rendered[m.group(1)], text)
