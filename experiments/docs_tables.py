@@ -210,8 +210,9 @@ def readme_results() -> str:
              "its summary JSON, printed on stdout (not a committed result)", "—",
              "`jaxdem run configs/quickstart.toml`", "—"]]
     rows += [overview_lab_row(n, summary(n)) for n in LAB]
-    if (RESULTS / "friction_sweep_2d.h5").exists():
-        rows.append(sweep_overview_row("friction_sweep_2d"))
+    for name in ("friction_sweep_2d", "friction_sweep_3d_free"):
+        if (RESULTS / f"{name}.h5").exists():
+            rows.append(sweep_overview_row(name))
     if (RESULTS / "true_triaxial_3d.h5").exists():
         rows.append(true_triaxial_overview_row("true_triaxial_3d"))
     if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
@@ -518,6 +519,26 @@ def perf_precision_split() -> str:
             + f"\n\nSource: `experiments/results/profile_precision.json` ({m['date'].replace('T', ' ')}, "
               f"{m['machine']}, {m['cpus']} CPUs, Python {m['python']}, jax {m['jax']}); {m.get('cpu_model', '')}; "
               f"commit {str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}); {m['rounds']} rounds, medians.")
+
+
+def perf_startup() -> str:
+    """Start-up of a whole `jaxdem run` process (bench_startup.py): medians per case and part."""
+    d = load_json("startup.json")
+    m, git = d["meta"], d["meta"].get("git", {})
+    names = {"cold": "first run on the machine (no cache)", "first": "first run of this scene (Numba's cache warm)",
+             "second": "every later run (both caches warm)"}
+    parts = ("imports_s", "config_s", "setup_s", "compile_s", "run_s", "rest_s")
+    rows = []
+    for case in ("cold", "first", "second"):
+        med = d["medians"][case]
+        walls = [r["wall_s"] for r in d["rows"] if r["case"] == case]
+        rows.append([names[case], f"{med['wall_s']:.1f}", span(walls, 1)] + [f"{med[p]:.1f}" for p in parts])
+    return (table(["case", "whole process (s)", "per round", "imports", "config", "scene set-up", "compile",
+                   f"run ({m['steps']} steps)", "write, exit"], rows)
+            + f"\n\nSource: `experiments/results/startup.json` ({m['date'].replace('T', ' ')}, {m['machine']}, "
+              f"{m['cpus']} CPUs, Python {m['python']}, jax {m['jax']}); {m.get('cpu_model', '')}; commit "
+              f"{str(git.get('commit'))[:10]} (dirty: {git.get('dirty')}); {m['rounds']} rounds, medians; the parts "
+              "in seconds.")
 
 
 def perf_1e7() -> str:
@@ -852,10 +873,18 @@ def sweep_overview_row(name: str) -> list[str]:
     if dynamic:
         text.append(f"not quasi-static from μ {dynamic[0]:g} on (more than 1 % of the shear records above the "
                     "2 % unbalanced-force bound)")
-    return ["friction study, 2D", f"paper §3.2, Figs. 6–7: {s['n_members']} members of {s['n_particles']} discs "
-            "(5 μ × rotations free/blocked × 4 seeds), one batched program", "; ".join(text),
-            "peak rises with μ, non-linearly; residual angles come together; blocking rotations raises both",
-            f"`jaxdem run configs/{name.replace('friction_sweep', 'friction_sweep')}.toml`",
+    dim = config(name)["dim"]
+    mus = sorted({m["friction"] for m in s["members"]})
+    modes = sorted({bool(m["rotation_blocked"]) for m in s["members"]})
+    seeds = sorted({m["seed"] for m in s["members"]})
+    rot = "rotations free/blocked" if len(modes) == 2 else f"rotations {'blocked' if modes[0] else 'free'}"
+    return [f"friction study, {dim}D", f"paper §3.2, Figs. 6–7: {s['n_members']} members of {s['n_particles']} "
+            f"{'discs' if dim == 2 else 'spheres'} ({len(mus)} μ × {rot} × {len(seeds)} seeds), one batched program",
+            "; ".join(text),
+            ("" if dim == 2 else "in 2D: ") + "peak rises with μ, non-linearly; residual angles come together; "
+            "blocking rotations raises both",
+            f"`jaxdem run configs/friction_sweep_{dim}d.toml`" + ("" if len(modes) == 2 else
+                                                                 f" `--set 'ensemble.rotation=[\"{rot[10:]}\"]'`"),
             f"[trends]({RES}/{name}_trends.png)"]
 
 
@@ -1314,6 +1343,7 @@ BLOCKS = {
     "perf_1e7": ("docs/performance.md", perf_1e7),
     "perf_precision": ("docs/performance.md", perf_precision),
     "perf_precision_split": ("docs/performance.md", perf_precision_split),
+    "perf_startup": ("docs/performance.md", perf_startup),
     "perf_features": ("docs/performance.md", perf_features),
     "perf_peers": ("docs/performance.md", perf_peers),
     "perf_numbering": ("docs/performance.md", perf_numbering),
