@@ -234,7 +234,8 @@ def readme_results() -> str:
                  "(and `--scene random`)", f"[peers]({RES}/peers_jaxdem_liggghts_lammps_yade.png)"])
     if (RESULTS / "throughput_1e7_f64.json").exists():
         big = load_json("throughput_1e7_f64.json")["rows"][0]
-        builds = {(r["n"], r["neighbor_build"]): r for r in load_json("throughput_builds.json")["rows"]}
+        builds = {(r["n"], r["neighbor_build"]): r for name, _, rows in build_parts() if "random" not in name
+                  for r in rows}
         mb = {b: builds[(1_000_000, b)]["peak_rss_mb"] for b in ("jax_md", "binned")}
         rows.append(["scale", "the periodic lattice of the peer benchmark, 3D, float64, 2 cores, 23.5 GiB",
                      f"{big['n'] / 1e6:.1f} million spheres: peak {big['peak_rss_mb'] / 1024:.1f} GiB, "
@@ -458,16 +459,27 @@ def perf_throughput() -> str:
             + "; N = 10⁶: " + _throughput_source("throughput_fused_1e6.json", b) + ".")
 
 
+def build_parts() -> list:
+    """The neighbor-build benchmark's files and their rows: the binned build on the lattice
+    (throughput_builds.json), jax-md's (the jax_md rows of throughput_builds_jax_md.json, an older
+    run: jax-md's build at 10⁶ needs most of the machine's memory) and the binned build on the dense
+    random packing (throughput_random_1e6.json), each ``(name, json, rows)``."""
+    parts = []
+    for name, build in (("throughput_builds.json", None), ("throughput_builds_jax_md.json", "jax_md"),
+                        ("throughput_random_1e6.json", None)):
+        if (RESULTS / name).exists():
+            d = load_json(name)
+            parts.append((name, d, [r for r in d["rows"] if build is None or r["neighbor_build"] == build]))
+    return parts
+
+
 def perf_builds() -> str:
     """The two neighbor builds side by side (bench_throughput.py --builds jax_md binned), and the
     binned build on the dense random packing (--scene random) when its result file is there."""
-    d = load_json("throughput_builds.json")
-    parts = [("throughput_builds.json", d)]
-    if (RESULTS / "throughput_random_1e6.json").exists():
-        parts.append(("throughput_random_1e6.json", load_json("throughput_random_1e6.json")))
+    parts = [(name, d) for name, d, _ in build_parts()]
     rows = []
-    for _, part in parts:
-        for r in sorted(part["rows"], key=lambda r: (r["dim"], r["n"], r["precision"], r["neighbor_build"])):
+    for _, _, part_rows in build_parts():
+        for r in sorted(part_rows, key=lambda r: (r["dim"], r["n"], r["precision"], r["neighbor_build"])):
             rows.append([r.get("scene", "lattice"), f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"],
                          f"{r['build_s']:.1f}", f"{r['ms_per_step']:.3g}", f"{r['particle_steps_per_s'] / 1e6:.2f}",
                          f"{ms(r['rebuild_ms'])} ({r['rebuild_ms'] / r['ms_per_step']:.1f})",
@@ -544,12 +556,14 @@ def perf_startup() -> str:
 def perf_1e7() -> str:
     """Ten million spheres (bench_throughput.py --sizes 10000000, binned build), float32 and float64."""
     rows, sources = [], []
-    for name in ("throughput_1e7.json", "throughput_1e7_f64.json"):
+    for name in ("throughput_1e7.json", "throughput_1e7_f64.json", "throughput_random_1e7.json",
+                 "throughput_random_1e7_f64.json"):
         if not (RESULTS / name).exists():
             continue
         d = load_json(name)
         for r in d["rows"]:
-            rows.append([f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"], f"{r['build_s']:.0f}",
+            rows.append([r.get("scene", "lattice"), f"{r['dim']}D", f"{r['n']:,}", r["precision"], r["neighbor_build"],
+                         f"{r['build_s']:.0f}",
                          f"{r['compile_s']:.1f}", f"{r['ms_per_step'] / 1e3:.2f}",
                          f"{r['particle_steps_per_s'] / 1e6:.2f}",
                          f"{r['rebuild_ms'] / 1e3:.1f} ({r['rebuild_ms'] / r['ms_per_step']:.1f})",
@@ -557,7 +571,7 @@ def perf_1e7() -> str:
         git = d["meta"].get("git", {})
         sources.append(f"{_throughput_source(name, d)}; {d['meta'].get('cpu_model', '')}; commit "
                        f"{str(git.get('commit'))[:10]} (dirty: {git.get('dirty')})")
-    return (table(["dim", "N", "precision", "build", "scene set-up (s)", "compile (s)", "s/step",
+    return (table(["scene", "dim", "N", "precision", "build", "scene set-up (s)", "compile (s)", "s/step",
                    "M particle-steps/s", "one rebuild, s (steps)", "peak RSS (GiB)", "KiB per particle"], rows)
             + "\n\nSources: " + "; ".join(sources) + ".")
 
@@ -1364,6 +1378,8 @@ if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
+if (RESULTS / "friction_sweep_3d_free.h5").exists():
+    BLOCKS["lab_friction_3d"] = ("docs/laboratory.md", lambda: sweep_table("friction_sweep_3d_free"))
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
 if SWEEP_SLOW:
     BLOCKS["lab_friction_2d_half_rate"] = ("docs/laboratory.md", sweep_rate_check)
