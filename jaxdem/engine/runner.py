@@ -308,8 +308,9 @@ def run(scene: Scene, steps: int, record_every: int = 100, *, chunk_steps: int =
 
     def settle(out):
         """Commit what a chunk returned: its good rows and the state after them. Returns
-        ``(cut, j_nbr, fail, codes, bad_step)``: ``cut < m`` when its last row lost a neighbor-list
-        entry (``j_nbr``) or failed a guard (``fail``, from :func:`first_failure`)."""
+        ``(cut, m, j_nbr, fail, codes, bad_step)``: ``cut < m`` (the rows returned) when its last
+        row lost a neighbor-list entry (``j_nbr``) or failed a guard (``fail``, from
+        :func:`first_failure`)."""
         new_state, new_done, rows, m = out
         rows = jax.device_get(rows)
         m = int(m)
