@@ -42,22 +42,21 @@ CASES = ("cold", "first", "second")
 PARTS = ("imports_s", "config_s", "setup_s", "compile_s", "run_s", "rest_s")
 
 
-def _scene_toml(steps: int, side: int = 20) -> str:
-    """The peer benchmark's lattice (configs/bench/periodic_3d.toml: quartz, d = 0.5 mm, each sphere
-    overlapping its 6 neighbours by 0.1 % of d) written out sphere by sphere: ``side``³ spheres in a
-    ``[particles]`` table and their periodic ``[cell]``."""
+def _scene_toml(steps: int) -> str:
+    """The peer benchmark's lattice (configs/bench/periodic_3d.toml, :func:`jaxdem.lab.sample.cubic_lattice`)
+    written out sphere by sphere: a ``[particles]`` table and its periodic ``[cell]``."""
     import tomllib
 
-    import numpy as np
     import tomli_w
+
+    from jaxdem.lab.sample import cubic_lattice
     base = tomllib.loads((ROOT / "configs" / "bench" / "periodic_3d.toml").read_text())
-    d = base["sample"]["diameters"][0]
-    a = d * (1.0 - base["sample"]["lattice_overlap"])
-    grid = (np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) * a
+    smp = base["sample"]
+    box, position, radius = cubic_lattice(smp["n_particles"], smp["diameters"][0], base["dim"], smp["lattice_overlap"])
     cfg = {k: v for k, v in base.items() if k != "sample"}
-    cfg["particles"] = {"material": "quartz", "radius": [d / 2] * len(grid), "position": grid.tolist(),
-                        "velocity": [[0.0, 0.0, 0.0]] * len(grid)}
-    cfg["cell"] = {"box": (np.eye(3) * side * a).tolist()}
+    cfg["particles"] = {"material": "quartz", "radius": radius.tolist(), "position": position.tolist(),
+                        "velocity": [[0.0] * base["dim"]] * len(radius)}
+    cfg["cell"] = {"box": box.tolist()}
     cfg["run"] = dict(base["run"], steps=steps, record_every=min(steps, 50), progress=False)
     return tomli_w.dumps(cfg)
 

@@ -15,13 +15,10 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
-import gzip
 import json
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
@@ -43,7 +40,7 @@ def measure(dim: int, n: int, precision: str, steps: int) -> dict:
     import jaxdem
     from jaxdem.app.scenes import build_scene
     from jaxdem.engine import fused
-    from profile_step import _hlo_kinds
+    from profile_step import _hlo_kinds, trace_events
     cfg = jaxdem.load_config(ROOT / "configs" / "bench" / f"periodic_{dim}d.toml",
                              [f"sample.n_particles={n}", f"precision=\"{precision}\""])
     scene = build_scene(cfg)
@@ -55,13 +52,7 @@ def measure(dim: int, n: int, precision: str, steps: int) -> dict:
     t0 = time.perf_counter()
     state = jax.block_until_ready(compiled(scene.params, state))
     wall = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as d:
-        jax.profiler.start_trace(d)
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(compiled(scene.params, state))
-        profiled = time.perf_counter() - t0
-        jax.profiler.stop_trace()
-        events = json.load(gzip.open(glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)[0]))["traceEvents"]
+    state, events, profiled = trace_events(lambda: compiled(scene.params, state))
     # the FFI calls' share of the profiled run, applied to the unprofiled one (tracing slows the rest)
     share = 1e-6 * sum(e["dur"] for e in events if e.get("ph") == "X" and kinds.get(e.get("name")) == "custom-call") \
         / profiled

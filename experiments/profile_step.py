@@ -56,6 +56,19 @@ def _hlo_kinds(hlo_text: str) -> dict[str, str]:
     return kinds
 
 
+def trace_events(call):
+    """``(result, trace events, wall seconds)`` of ``call()`` run under ``jax.profiler`` (waited for)."""
+    import jax
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(call())
+        wall = time.perf_counter() - t0
+        jax.profiler.stop_trace()
+        files = glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)
+        return out, json.load(gzip.open(files[0]))["traceEvents"], wall
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(ROOT / "configs" / "bench" / "periodic_3d.toml"))
@@ -104,13 +117,7 @@ def main() -> None:
     state = compiled(scene.params, state)
     jax.block_until_ready(state)
     wall = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as d:
-        jax.profiler.start_trace(d, create_perfetto_trace=True)
-        state = compiled(scene.params, state)
-        jax.block_until_ready(state)
-        jax.profiler.stop_trace()
-        files = glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)
-        events = json.load(gzip.open(files[0]))["traceEvents"]
+    state, events, _ = trace_events(lambda: compiled(scene.params, state))
     total = collections.Counter()
     count = collections.Counter()
     for e in events:
