@@ -155,6 +155,32 @@ def test_error_bits_fire_when_the_list_cannot_hold_its_pairs():
     assert bool(update(pos, small, jnp.asarray(box)).overflow)
 
 
+def test_error_bits_stay_set_after_a_rebuild_that_fits(build="binned"):
+    """An overflow at one rebuild is remembered by the next, which fits again: pairs were missed in
+    between, and the runner looks at the bits only at records (a list whose bits reset let a long
+    record interval run on with missing contacts). jax-md's build: ``test_stability.py``."""
+    import dataclasses
+    pec = partition.PartitionErrorCode
+    rows, x, r = relaxed_packing(800, 3, 0.5, seed=5, iters=0, box_rows=SHEARED[3])
+    box = np.asarray(rows, float).T
+    nb, upd, fns = lists(x, r, box, build)
+    pos = jnp.asarray(np.linalg.solve(box, x.T).T % 1.0)
+    update = jax.jit(lambda p, nb, b: fns.update(p, nb, box=b))
+    assert int(upd.error.code) == 0 and not bool(upd.overflow)
+    # the list's own overflow at half its slots; then the cell dilated by half: few pairs, which fit
+    small = dataclasses.replace(nb, idx=nb.idx[:, : nb.idx.shape[1] // 2])
+    full = update(pos, small, jnp.asarray(box))
+    assert bool(full.overflow)
+    fits = update(pos, full, jnp.asarray(1.5 * box))
+    alone = update(pos, small, jnp.asarray(1.5 * box))
+    assert not bool(alone.overflow)                  # this rebuild alone fits
+    assert bool(fits.overflow)                       # but the list remembers the earlier one
+    if build == "binned":   # the grid's own bits too
+        squeezed = update(pos, nb, jnp.asarray(0.8 * box))
+        assert int(squeezed.error.code) & int(pec.CELL_SIZE_TOO_SMALL)
+        assert int(update(pos, squeezed, jnp.asarray(box)).error.code) & int(pec.CELL_SIZE_TOO_SMALL)
+
+
 def test_a_run_on_the_binned_list_is_the_run_on_jax_mds_list():
     """A frictional 3D packing relaxing in a sheared periodic cell for 400 steps with rebuilds: the two
     builds give the same contacts at every record and positions equal to round-off (the pair order,

@@ -265,6 +265,45 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
     np.testing.assert_array_equal(h["contacts"], counts)
 
 
+def test_an_overflow_between_records_is_caught_at_the_next_record():
+    """39 spheres fall into a box of five planes and pile up: their pair list overflows at a
+    rebuild between two records 2,500 steps apart, and a later rebuild fits again. The run must
+    still reallocate and redo that record (the list's error bits stay set until a reallocation):
+    at every record the kinetic plus potential energy stays below its start (the box dissipates),
+    and at the end every touching pair is in the list. (With bits that a fitting rebuild cleared,
+    the run went on without the lost pairs and the pile blew up: 1.3e-4 J of kinetic energy out
+    of 3e-5 J of potential energy.)"""
+    from jaxdem.engine import Material, Wall
+    rng = np.random.default_rng(5)
+    r0, lo, hi, g = 0.001, 0.0, 0.012, 9.81
+    pos = np.column_stack([rng.uniform(lo + r0, hi - r0, 60), rng.uniform(lo + r0, hi - r0, 60),
+                           rng.uniform(lo + 1.5 * r0, 0.014, 60)])
+    keep = [0]
+    for k in range(1, 60):
+        if np.min(np.linalg.norm(pos[keep] - pos[k], axis=1)) > 2.1 * r0:
+            keep.append(k)
+    pos = pos[keep]
+    n = len(pos)
+    planes = [Wall((0, 0, 0), (0, 0, 1)), Wall((0, 0, 0), (1, 0, 0)), Wall((0, 0, 0), (0, 1, 0)),
+              Wall((hi, hi, 0), (-1, 0, 0)), Wall((hi, hi, 0), (0, -1, 0))]
+    sc = make_scene(dim=3, position=pos, radius=np.full(n, r0), species=np.zeros(n, int),
+                    materials={"g": Material(5.0e7, 0.25, 2500.0, 0.3, 0.3)}, species_names=["g"], walls=planes,
+                    gravity=[0.0, 0.0, -g], pair_kernel="xla", domain=[0.02, 0.02, 0.02], neighbor_build="jax_md")
+    out = run(sc, 10000, 2500, progress=False, trajectory_every=2500)
+    assert out.scene.state.neighbors.idx.shape[1] > sc.state.neighbors.idx.shape[1]   # it did reallocate
+    m = np.asarray(sc.params.mass)
+    potential = lambda x: float(np.sum(m * g * x[:, 2]))
+    start = potential(pos)
+    for ke, x in zip(out.history["kinetic_energy"], out.trajectory["position"]):
+        assert ke + potential(x) < start
+    x = np.asarray(out.scene.state.position)
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + 1e9 * np.eye(n)
+    touching = {(int(i), int(j)) for i, j in np.argwhere(d < 2 * r0) if i < j}
+    idx = np.asarray(out.scene.state.neighbors.idx)
+    listed = {(int(min(i, j)), int(max(i, j))) for i, j in idx.T if i < n}
+    assert len(touching) > 10 and touching <= listed
+
+
 # ----------------------------------------------------------------------------- 4./5. energy, precision
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxdem.engine import Material, Wall, make_scene
+from jaxdem.engine import Material, Segment, Triangle, Wall, make_scene
 from jaxdem.lab.sample import cubic_lattice, generate_sample
 from jaxdem.space.order import resolve_order
 
@@ -30,6 +30,20 @@ def scene_kwargs(cfg: dict) -> dict:
         walls=[Wall(tuple(w["point"]), tuple(w["normal"]), w["material"]) for w in cfg["walls"]],
         skin_ratio=nb["skin"], capacity_multiplier=nb["capacity_multiplier"], neighbor_build=nb["build"],
         pair_kernel=run["pair_kernel"])
+
+
+def finite_walls(cfg: dict) -> dict:
+    """``make_scene``'s ``segments`` (2D) or ``triangles`` (3D) from ``[[facets]]``: a 3D polygon is
+    cut into triangles fanning from its first corner."""
+    facets = cfg.get("facets", [])
+    if not facets:
+        return {}
+    if cfg["dim"] == 2:
+        return {"segments": [Segment(tuple(f["vertices"][0]), tuple(f["vertices"][1]), f["material"], f["on"])
+                             for f in facets]}
+    from jaxdem.geometry.triangles import polygon_triangles
+    return {"triangles": [Triangle(tuple(t[0]), tuple(t[1]), tuple(t[2]), f["material"], f["on"])
+                          for f in facets for t in polygon_triangles(f["vertices"])]}
 
 
 def sample_arrays(cfg: dict):
@@ -74,7 +88,7 @@ def build_scene(cfg: dict):
     return make_scene(position=np.asarray(p["position"], float), radius=np.asarray(p["radius"], float),
                       species=species, velocity=np.asarray(p["velocity"], float),
                       angular_velocity=np.asarray(p["angular_velocity"], float), box_rows=box,
-                      order=particle_order(cfg, n, True), **scene_kwargs(cfg))
+                      order=particle_order(cfg, n, True), **finite_walls(cfg), **scene_kwargs(cfg))
 
 
 def build_lab_scene(cfg: dict):

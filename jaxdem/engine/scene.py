@@ -64,6 +64,19 @@ class Segment:
 
 
 @dataclass(frozen=True)
+class Triangle:
+    """A finite wall in 3D: the triangle of corners ``a``, ``b``, ``c``, acting on both faces
+    (:mod:`jaxdem.geometry.triangles`); corners that coincide with another triangle's (within 10⁻⁹ of
+    the mesh's size) make them neighbours of a mesh. ``on`` False starts it switched off."""
+
+    a: tuple
+    b: tuple
+    c: tuple
+    material: str = "rigid"
+    on: bool = True
+
+
+@dataclass(frozen=True)
 class Capillary:
     """Pendular liquid bridges (:mod:`jaxdem.physics.capillary`): ``law`` ``"willett"`` or
     ``"rabinovich"``, surface tension γ (N/m), contact angle θ (rad), water content w (mass of
@@ -193,7 +206,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
                linear_stiffness=0.0, stiffness_ratio=None,
                dt=None, dt_factor=0.2, damping=0.0, local_damping=0.0, gravity=None,
                thickness=None, deforming=False, skin_ratio=0.1, capacity_multiplier=1.5,
-               precision="float64", alloc_box_factor=1.0, pair_kernel="auto", segments=(),
+               precision="float64", alloc_box_factor=1.0, pair_kernel="auto", segments=(), triangles=(),
                capillary: Capillary | None = None, exit_level=None, park_position=None, domain=None,
                min_pair_capacity: int = 0, min_pair_width: int = 0, neighbor_build: str = "auto",
                order: str = "input") -> Scene:
@@ -223,7 +236,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             traced ``Params.rotation_blocked`` (1.0 or 0.0), so blocked and free scenes share one
             compiled step; needs ``rotation``.
         gravity: ``(dim,)`` (m/s²) compiles the body force in (zeros included); None leaves it out.
-        segments: :class:`Segment` list (finite walls, :mod:`jaxdem.engine.segments`).
+        segments: :class:`Segment` list (finite walls in 2D, :mod:`jaxdem.engine.segments`).
+        triangles: :class:`Triangle` list (finite walls in 3D: a mesh, or separate triangles).
         capillary: :class:`Capillary` compiles liquid bridges in (None: dry, compiled out); the
             neighbor skin is widened to cover the largest rupture distance.
         exit_level, park_position: compile the discharge in: a sphere whose centre falls below
@@ -313,7 +327,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
         fused_pairs=use_fused_pairs(pair_kernel), rolling=bool(rolling),
-        n_segments=len(segments), capillary="" if capillary is None else capillary.law,
+        n_segments=len(segments) + len(triangles), capillary="" if capillary is None else capillary.law,
         discharge=exit_level is not None)
 
     r_contact = 2.0 * float(radius.max())
@@ -353,6 +367,28 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
     if thickness is None:
         thickness = 2.0 * float(radius.mean())
     seg_kw, seg_state = {}, {}
+    if segments and dim != 2:
+        raise ValueError("segment walls are 2D walls; in 3D give triangles")
+    if triangles and dim != 3:
+        raise ValueError("triangle walls are 3D walls; in 2D give segments")
+    if triangles and capillary is not None:
+        raise ValueError("liquid bridges with triangle walls are not supported: a bridge would not follow a "
+                         "sphere from one triangle of a mesh to the next (segment walls in 2D have them)")
+    if triangles:
+        from jaxdem.geometry.triangles import mesh_topology
+        corners = np.array([[tr.a, tr.b, tr.c] for tr in triangles], float).reshape(-1, 3, 3)
+        verts, vid, nbrs_t = mesh_topology(corners, 1e-9 * max(1.0, float(np.abs(corners).max())))
+        tri_species = np.array([-1 if tr.material == "rigid" else species_names.index(tr.material)
+                                for tr in triangles], np.int32)
+        seg_kw = dict(triangle_vertices=f(verts), triangle_vertex_id=jnp.asarray(vid),
+                      triangle_neighbors=jnp.asarray(nbrs_t),
+                      segment_on=f([1.0 if tr.on else 0.0 for tr in triangles]),
+                      segment_pairs=mix_walls(table, jnp.asarray(tri_species), law.exponent, stiffness_ratio),
+                      segment_reach=f(skin + s_c))
+        edges = np.roll(verts, -1, axis=1) - verts
+        areas = 0.5 * np.linalg.norm(np.cross(verts[:, 1] - verts[:, 0], verts[:, 2] - verts[:, 0]), axis=1)
+        features = replace(features, segment_capacity=min(n * len(triangles), segments_mod.capacity_for(
+            np.linalg.norm(edges, axis=2).sum(1), 2.0 * float(radius.min()), capacity_multiplier, areas=areas)))
     if segments:
         starts = np.array([sg.start for sg in segments], float).reshape(-1, dim)
         ends = np.array([sg.end for sg in segments], float).reshape(-1, dim)
@@ -381,7 +417,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         linear_stiffness=f(linear_stiffness), gravity=f(np.zeros(dim) if gravity is None else gravity),
         thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype),
         rotation_blocked=f(1.0 if rotation_blocked else 0.0), **seg_kw)
-    if segments:
+    if segments or triangles:
         lst = segments_mod.build(params, f(pos_internal), features.segment_capacity)
         c = features.segment_capacity
         seg_state = dict(segments=lst, segment_history=jnp.zeros((c, dim), dtype),

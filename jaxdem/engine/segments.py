@@ -1,6 +1,9 @@
-r"""Finite walls (segments): their candidate list and their force pass.
+r"""Finite walls (segments in 2D, triangles in 3D): their candidate list and their force pass.
 
-A scene with segment walls keeps a short list of (sphere, segment) candidates, rebuilt with the
+Both kinds share everything here; only their geometry differs (:mod:`jaxdem.geometry.segments`,
+:mod:`jaxdem.geometry.triangles`: the closest point and the rule that keeps one contact where
+neighbouring walls meet), chosen by :func:`wall_contacts` and :func:`wall_distances` from the
+scene's parameters. A scene with finite walls keeps a short list of (sphere, segment) candidates, rebuilt with the
 neighbor list: every combination whose centre–segment distance is below R_i + skin (plus the
 rupture distance of a liquid bridge when capillary forces are compiled in). Between rebuilds no
 sphere moves more than half the skin, so every contact is in the list, and the force pass runs
@@ -9,8 +12,8 @@ list is built by one dense distance pass over spheres × segments, at rebuilds o
 
 Slots are ordered by the key ``i · W + w`` (``jnp.nonzero`` keeps the order), so a contact's
 history (tangential force, liquid bridge) is carried over a rebuild by a binary search of its
-key among the old slots. Padding slots hold ``i = n`` and ``w = W``. ``count`` is the number of
-candidates found at the last build: more than the capacity means some were dropped, which the
+key among the old slots. Padding slots hold ``i = n`` and ``w = W``. ``count`` is the largest number
+of candidates found at a build so far: more than the capacity means some were dropped, which the
 runtime guards report (:func:`jaxdem.engine.guards.guard_fields`).
 """
 from __future__ import annotations
@@ -21,6 +24,7 @@ import jax.numpy as jnp
 from jaxdem.jaxmd import dataclasses
 
 from jaxdem.geometry.segments import segment_distances, sphere_segments
+from jaxdem.geometry.triangles import sphere_triangles, triangle_distances
 from jaxdem.physics import capillary
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness, rolling_moment,
                                     rolling_stiffness, tangential_force)
@@ -36,11 +40,58 @@ class SegmentList:
     count: jnp.ndarray
 
 
+def n_walls(params) -> int:
+    """Number of finite walls of the scene."""
+    return params.segment_on.shape[0]
+
+
+def wall_distances(params, position):
+    """``(n, W)`` distance of every centre to every finite wall."""
+    if params.triangle_vertices is not None:
+        return triangle_distances(position, params.triangle_vertices, params.triangle_vertex_id)
+    return segment_distances(position, params.segment_start, params.segment_end)
+
+
+def wall_contacts(params, position, i, w):
+    """``(geometry, active)`` of the candidates ``(i, w)`` (padding ``w == W``): the segment or
+    triangle geometry, and which candidates are contacts that count."""
+    if params.triangle_vertices is not None:
+        return sphere_triangles(position, params.radius, params.triangle_vertices, params.triangle_vertex_id,
+                                params.segment_on, params.triangle_neighbors, i, w)
+    return sphere_segments(position, params.radius, params.segment_start, params.segment_end, params.segment_on,
+                           params.segment_start_partner, params.segment_end_partner, i, w)
+
+
+def handover(params, lst: SegmentList, active, *histories):
+    """Histories of the candidate slots with a contact that moved onto a neighbouring triangle.
+
+    A sphere rolling or sliding over a mesh passes from one triangle to the next: the contact is
+    the same, but its slot is not. A slot whose contact is new this step (active, history zero)
+    takes the history of a slot of the same sphere and a triangle sharing a vertex with its own
+    (``Params.triangle_neighbors``) whose contact has just ended (inactive, history non-zero): the
+    first such slot in the neighbour list. Triangle walls only; segments keep theirs per slot."""
+    n_seg = n_walls(params)
+    adjacent = params.triangle_neighbors[:, :3, :].reshape(n_seg, -1)        # (W, 3M): sharing a vertex
+    valid = lst.w < n_seg
+    wc = jnp.where(valid, lst.w, 0)
+    nb = adjacent[wc]                                                          # (C, 3M)
+    keys = lst.i * n_seg + lst.w
+    want = lst.i[:, None] * n_seg + nb
+    pos = jnp.clip(jnp.searchsorted(keys, want), 0, keys.shape[0] - 1)
+    lead = histories[0]
+    held = jnp.any(lead != 0, axis=-1)
+    donor = (nb < n_seg) & (keys[pos] == want) & ~active[pos] & held[pos]
+    fresh = valid & active & ~held & jnp.any(donor, axis=1)
+    take = jnp.take_along_axis(pos, jnp.argmax(donor, axis=1)[:, None], axis=1)[:, 0]
+    return tuple(None if h is None else jnp.where(fresh.reshape((-1,) + (1,) * (h.ndim - 1)), h[take], h)
+                 for h in histories)
+
+
 def build(params, position, capacity: int) -> SegmentList:
     """The candidate list at ``position`` (real coordinates), ``capacity`` slots."""
     n = position.shape[0]
-    n_seg = params.segment_start.shape[0]
-    dist = segment_distances(position, params.segment_start, params.segment_end)   # (n, W)
+    n_seg = n_walls(params)
+    dist = wall_distances(params, position)   # (n, W)
     near = dist < (params.radius + params.segment_reach)[:, None]
     flat = near.reshape(-1)
     (k,) = jnp.nonzero(flat, size=capacity, fill_value=n * n_seg)
@@ -60,12 +111,17 @@ def remap(old: SegmentList, history, new: SegmentList, n_seg: int):
     return jnp.where(found[:, None], history[pos], 0.0)
 
 
-def capacity_for(lengths, d_min: float, multiplier: float) -> int:
-    """Slots for spheres of diameter ≥ ``d_min`` along segments of ``lengths``: one row of spheres
-    within reach of a segment, at most ``length / d_min`` of them and two more at its ends, with
-    head-room ``multiplier`` (a list that overflows is reported by the guards)."""
+def capacity_for(lengths, d_min: float, multiplier: float, areas=None) -> int:
+    """Slots for spheres of diameter ≥ ``d_min`` along finite walls, with head-room ``multiplier``
+    (a list that overflows is reported by the guards). Segments of ``lengths``: one row of spheres
+    within reach, at most ``length / d_min`` of them and two more at its ends. Triangles of
+    ``areas`` and perimeters ``lengths``: one layer of spheres, at most 1.16 ``area / d_min²`` of
+    them (hexagonal packing), one row along its perimeter and three at its corners."""
     import math
-    return int(math.ceil(multiplier * sum(float(length) / d_min + 2.0 for length in lengths))) + 1
+    if areas is None:
+        return int(math.ceil(multiplier * sum(float(length) / d_min + 2.0 for length in lengths))) + 1
+    return int(math.ceil(multiplier * sum(1.16 * float(a) / d_min ** 2 + float(p) / d_min + 3.0
+                                          for a, p in zip(areas, lengths)))) + 1
 
 
 def segment_contacts(features, space, params, state):
@@ -78,13 +134,11 @@ def segment_contacts(features, space, params, state):
     n, dim = state.position.shape
     lst = state.segments
     x = space.real_position(state.position, state.box)
-    n_seg = params.segment_start.shape[0]
+    n_seg = n_walls(params)
     valid = lst.w < n_seg
     i = jnp.where(valid, lst.i, 0)
     w = jnp.where(valid, lst.w, 0)
-    geom, active = sphere_segments(x, params.radius, params.segment_start, params.segment_end, params.segment_on,
-                                   params.segment_start_partner, params.segment_end_partner, i,
-                                   jnp.where(valid, lst.w, n_seg))
+    geom, active = wall_contacts(params, x, i, jnp.where(valid, lst.w, n_seg))
     normal = geom.normal
     r = params.radius[i]
     s = params.species[i]
@@ -96,6 +150,9 @@ def segment_contacts(features, space, params, state):
     fn, _ = normal_force(features.law, geom.overlap, rate, k, m, wt.damping[s, w], features.normal_damping)
     fn = jnp.where(active, fn, 0.0)
     ft, mr = jnp.zeros_like(normal), None
+    history, rolling_history = state.segment_history, state.segment_rolling
+    if features.tangential and params.triangle_vertices is not None:
+        history, rolling_history = handover(params, lst, active, history, rolling_history)
     if features.tangential:
         v_c = v
         if features.rotation:
@@ -104,11 +161,11 @@ def segment_contacts(features, space, params, state):
             v_c = v_c + omega_cross(spin, normal)
         k_tangent = elastic_tangent_stiffness(features.law, geom.overlap, k)
         k_t = wt.stiffness_ratio[s, w] * k_tangent
-        ft, _ = tangential_force(state.segment_history, normal, v_c, params.dt, k_t, wt.friction[s, w], fn, active)
+        ft, _ = tangential_force(history, normal, v_c, params.dt, k_t, wt.friction[s, w], fn, active)
         if features.rolling:
             mu_r = wt.rolling_friction[s, w]
             w_i = state.angular_velocity[i].reshape(state.segment_rolling.shape)
-            mr = rolling_moment(state.segment_rolling, normal, w_i, params.dt, rolling_stiffness(mu_r, r, k_tangent),
+            mr = rolling_moment(rolling_history, normal, w_i, params.dt, rolling_stiffness(mu_r, r, k_tangent),
                                 mu_r * r * fn, active)
     net = fn
     bridges = None
@@ -136,7 +193,8 @@ def refresh(features, space, params, state):
     """``state`` with its candidate list rebuilt at its positions and its history carried over."""
     old = state.segments
     lst = build(params, space.real_position(state.position, state.box), features.segment_capacity)
-    n_seg = params.segment_start.shape[0]
+    lst = replace(lst, count=jnp.maximum(lst.count, old.count))   # sticky: the guards look only at records
+    n_seg = n_walls(params)
     return replace(state, segments=lst, segment_history=remap(old, state.segment_history, lst, n_seg),
                    segment_bridge=remap(old, state.segment_bridge, lst, n_seg),
                    segment_rolling=remap(old, state.segment_rolling, lst, n_seg))

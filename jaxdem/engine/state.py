@@ -37,8 +37,9 @@ class Features:
         rolling: rolling resistance (elastic–plastic rolling spring,
             :func:`jaxdem.physics.contact.rolling_moment`); needs ``rotation``. Each contact's
             rolling moment is history of its own (``State.pair_rolling``, ``wall_rolling``).
-        n_segments: number of finite walls (segments, :mod:`jaxdem.engine.segments`; 0 compiles
-            them out); ``segment_capacity`` the slots of their candidate list.
+        n_segments: number of finite walls (segments in 2D, triangles in 3D,
+            :mod:`jaxdem.engine.segments`; 0 compiles them out); ``segment_capacity`` the slots of
+            their candidate list.
         capillary: ``""`` (dry: compiled out), or the liquid-bridge law, ``"willett"`` or
             ``"rabinovich"`` (:mod:`jaxdem.physics.capillary`); needs the ``jax.numpy`` pair pass.
         discharge: spheres whose centre falls below ``Params.exit_level`` (along the last axis)
@@ -114,14 +115,17 @@ class Params:
     thickness: jnp.ndarray       # out-of-plane thickness for 2D stresses (m)
     control: Control
     rotation_blocked: jnp.ndarray  # 1.0: angular velocities held at their value (torques still computed); 0.0: free
-    # finite walls (Features.n_segments; None without them)
-    segment_start: jnp.ndarray | None = None    # (W, dim) m
-    segment_end: jnp.ndarray | None = None      # (W, dim) m
+    # finite walls (Features.n_segments; None without them): segments in 2D, triangles in 3D
+    segment_start: jnp.ndarray | None = None    # (W, dim) m (segments)
+    segment_end: jnp.ndarray | None = None      # (W, dim) m (segments)
     segment_on: jnp.ndarray | None = None       # (W,) 1.0 switched on, 0.0 off (a gate)
     segment_start_partner: jnp.ndarray | None = None  # (W,) int, segment sharing the start (W: none)
     segment_end_partner: jnp.ndarray | None = None    # (W,) int
     segment_pairs: PairTable | None = None      # (S, W) sphere–segment parameters
     segment_reach: jnp.ndarray | None = None    # m: candidate radius R + this (skin, + rupture distance)
+    triangle_vertices: jnp.ndarray | None = None   # (W, 3, 3) m, corners as rows (triangles)
+    triangle_vertex_id: jnp.ndarray | None = None  # (W, 3) int, the mesh's id of each corner
+    triangle_neighbors: jnp.ndarray | None = None  # (W, 7, M) int, per feature the triangles sharing it (W: none)
     # discharge (Features.discharge)
     exit_level: jnp.ndarray | None = None       # m, along the last axis
     park_position: jnp.ndarray | None = None    # (n, dim) where a sphere that left is kept

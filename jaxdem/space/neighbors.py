@@ -268,7 +268,9 @@ class PairListFns:
         idx, count = self._prune(grid.idx, position, box_now, capacity, radius)
         n = position.shape[0]
         slots, too_many = slot_map(idx, n, pairs.slots.shape[1])
-        return PairList(idx, slots, grid, (count >= capacity) | too_many)  # the last slot must stay padding
+        # sticky, as jax-md's own bits: a list that overflowed at one rebuild and fits at the next
+        # still missed pairs in between, and the runner looks only at records
+        return PairList(idx, slots, grid, pairs.overflow | (count >= capacity) | too_many)  # last slot: padding
 
 
 #: ``neighbors.build = "auto"`` bins particles from this many on (below it jax-md's list is as fast and
@@ -402,15 +404,14 @@ class BinnedPairListFns:
                                                      grid.max_occupancy, capacity, row_capacity=width, jit=False)
             slots, too_many = slot_map(idx, n, width)
         pec = partition.PartitionErrorCode
-        error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(pec.CELL_LIST_OVERFLOW,
-                                                                        most > grid.max_occupancy)
+        error = pairs.grid.error.update(pec.CELL_LIST_OVERFLOW, most > grid.max_occupancy)   # sticky
         if self.periodic:   # cells narrower than r_list across (the box was compressed or sheared)
             across = binned.perpendicular_widths(box_now) * jnp.asarray(np.asarray(grid.cell_size), box_now.dtype)
             split = jnp.asarray(np.asarray(grid.cells) >= 3)
             error = error.update(pec.CELL_SIZE_TOO_SMALL, jnp.any(split & (across < self.r_list)))
         grid = std_dataclasses.replace(grid, error=error)
         # a chunk's block spills only if some particle has more than `width` pairs: too_many then too
-        return PairList(idx, slots, grid, (count >= capacity) | too_many | spill)
+        return PairList(idx, slots, grid, pairs.overflow | (count >= capacity) | too_many | spill)
 
 
 def slot_map(idx, n: int, width: int):

@@ -26,7 +26,7 @@ __all__ = ["describe", "reference_markdown", "REGENERATE"]
 REGENERATE = "python -m jaxdem.io.config --write docs/configuration.md"
 
 #: Keys of the top level that are tables (each has its own section).
-_SUBTABLES = ("materials", "contact", "particles", "sample", "cell", "walls", "run", "neighbors", "servo",
+_SUBTABLES = ("materials", "contact", "particles", "sample", "cell", "walls", "facets", "run", "neighbors", "servo",
               "stages", "output", "ensemble", "calibration", "target", "silo", "capillary")
 
 
@@ -194,8 +194,8 @@ def describe(key: str | None = None) -> str:
             parts = ["materials", "<name>", parts[1]]
         else:
             parts[1] = "<name>"
-    if parts[0] == "walls":
-        parts[0] = "walls[]"
+    if parts[0] in ("walls", "facets"):
+        parts[0] += "[]"
     if parts[:2] == ["target", "tests"]:
         parts[:2] = ["target.tests[]"]
     k = ".".join(parts)

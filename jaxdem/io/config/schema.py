@@ -721,6 +721,36 @@ class Wall(Table):
         self.normal = [x / norm for x in self.normal]
 
 
+class Facet(Table):
+    """A finite wall, any number of them: ``[[facets]]`` (a segment in 2D, a planar convex polygon in
+    3D, cut into triangles; ``docs/silo.md``). Facets whose corners coincide form one wall (a
+    polyline, a mesh): a sphere where they meet has one contact."""
+
+    table: ClassVar[str] = "facets[]"
+
+    vertices: VECTORS = key("Corners in order: 2 in 2D (a segment), 3 or more coplanar ones around a convex "
+                            "polygon in 3D.", required=True, unit="m")
+    material: Annotated[str, Text()] = key("'rigid' or a material name.", "rigid")
+    on: BOOL = key("false: the facet starts switched off (it exerts nothing).", True)
+
+    def rules(self, ctx):
+        dim = ctx.get("dim", 3)
+        k = len(self.vertices)
+        if dim == 2 and k != 2:
+            raise Invalid("vertices", f"a facet in 2D is a segment: give exactly 2 corners (got {k})", self.vertices)
+        if dim == 2:
+            if self.vertices[0] == self.vertices[1]:
+                raise Invalid("vertices", "the segment's two corners coincide", self.vertices)
+            return
+        if k < 3:
+            raise Invalid("vertices", f"a facet in 3D is a polygon: give 3 or more corners (got {k})", self.vertices)
+        from jaxdem.geometry.triangles import polygon_triangles  # numpy only
+        try:
+            polygon_triangles(self.vertices)
+        except ValueError as err:
+            raise Invalid("vertices", str(err), self.vertices) from None
+
+
 class Run(Table):
     """Time integration and recording."""
 
@@ -1279,7 +1309,8 @@ class CapillaryTable(Table):
         "Closed form of the bridge force: Willett et al. 2000 or Rabinovich et al. 2005.", "willett")
 
 
-_TABLE_DEFAULTS = {"contact": {}, "run": {}, "neighbors": {}, "servo": {}, "output": {}, "walls": [], "stages": []}
+_TABLE_DEFAULTS = {"contact": {}, "run": {}, "neighbors": {}, "servo": {}, "output": {}, "walls": [], "facets": [],
+                   "stages": []}
 
 
 class Config(Table):
@@ -1300,6 +1331,7 @@ class Config(Table):
     sample: Sample = key("Generated sample; give it or [particles].")
     cell: Cell = key("Periodic cell; absent: free space.")
     walls: list[Wall] = key("Planes: [[walls]], any number.", [])
+    facets: list[Facet] = key("Finite walls: [[facets]], any number (explicit experiments in free space).", [])
     run: Run = key("Time integration and recording.")
     neighbors: Neighbors = key("Neighbor list options.")
     servo: Servo = key("Stress servo of the periodic cell.")
@@ -1348,7 +1380,7 @@ class Config(Table):
                 data[name] = copy.copy(empty)
         return data
 
-    @field_validator("walls", "stages", mode="before")
+    @field_validator("walls", "facets", "stages", mode="before")
     @classmethod
     def _array_of_tables(cls, value, info):
         if isinstance(value, Mapping) or not isinstance(value, (list, tuple)):
@@ -1364,6 +1396,11 @@ class Config(Table):
             raise Invalid("neighbors.order", f"'space' renumbers the scene of an explicit experiment only; "
                           f"experiment '{self.experiment}' generates its sample numbered along space already "
                           f"(use 'auto' or 'input')", self.neighbors.order)
+        if self.facets and (self.experiment != "explicit" or self.cell is not None):
+            raise Invalid("facets", "finite walls need an explicit experiment in free space (no [cell]; the silo "
+                          "makes its own)")
+        if self.facets and self.capillary is not None and self.dim == 3:
+            raise Invalid("capillary", "liquid bridges with 3D facets (triangle walls) are not supported")
         self._stage_rules()
         self._ensemble_rules()
         self._calibration_rules()
@@ -1481,6 +1518,8 @@ class Config(Table):
                 raise Invalid("sample.material", "required key is missing (there is more than one material)")
         for i, w in enumerate(self.walls):
             _check_material_name(f"walls[{i}].material", w.material, mats, allow_rigid=True)
+        for i, w in enumerate(self.facets):
+            _check_material_name(f"facets[{i}].material", w.material, mats, allow_rigid=True)
 
     def _stage_rules(self):
         """Fills the defaults that come from other tables and checks the stages as a sequence."""
@@ -1533,7 +1572,7 @@ def _check_material_name(key_: str, name: str, materials: Mapping, allow_rigid: 
 #: Every table of the schema, by its name in the reference, in the order of the page.
 TABLES: dict[str, type[Table]] = {
     "": Config, "materials.<name>": Material, "contact": Contact, "particles": Particles, "sample": Sample,
-    "cell": Cell, "walls[]": Wall, "run": Run, "neighbors": Neighbors, "servo": Servo,
+    "cell": Cell, "walls[]": Wall, "facets[]": Facet, "run": Run, "neighbors": Neighbors, "servo": Servo,
     **{f"stages.{k}": m for k, m in STAGE_MODELS.items()}, "output": Output, "ensemble": Ensemble,
     "calibration": Calibration, "target": Target, "target.tests[]": TargetTest, "silo": Silo, "capillary": CapillaryTable,
 }
