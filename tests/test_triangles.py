@@ -313,3 +313,15 @@ def test_bad_facets_name_the_key(facet, message, tmp_path):
     with pytest.raises(ConfigError, match="facets") as err:
         load_config(path)
     assert message in str(err.value)
+
+
+def test_the_compacted_evaluation_is_the_full_one():
+    """:func:`jaxdem.geometry.triangles.compacted` gathers the rows that need a costly check into a
+    short block when they fit and computes every row when they do not: both give the full
+    computation's rows where ``need`` holds and zeros elsewhere."""
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(200, 3)))
+    fn = jax.jit(lambda need: tri.compacted(need, lambda a: jnp.sin(a) * jnp.sum(a, axis=1, keepdims=True), x))
+    full = np.sin(np.asarray(x)) * np.asarray(x).sum(1, keepdims=True)
+    for share in (0.02, 0.1, 0.5, 1.0):   # 4 and 20 rows fit the block of 25; 100 and 200 do not
+        need = np.random.default_rng(3).random(200) < share
+        np.testing.assert_array_equal(np.asarray(fn(jnp.asarray(need))), np.where(need[:, None], full, 0.0))

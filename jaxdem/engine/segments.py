@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jaxdem.jaxmd import dataclasses
 
 from jaxdem.geometry.segments import segment_distances, sphere_segments
-from jaxdem.geometry.triangles import sphere_triangles, triangle_distances
+from jaxdem.geometry.triangles import compacted, sphere_triangles, triangle_distances
 from jaxdem.physics import capillary
 from jaxdem.physics.contact import (elastic_tangent_stiffness, normal_force, normal_stiffness, rolling_moment,
                                     rolling_stiffness, tangential_force)
@@ -69,20 +69,25 @@ def handover(params, lst: SegmentList, active, *histories):
     the same, but its slot is not. A slot whose contact is new this step (active, history zero)
     takes the history of a slot of the same sphere and a triangle sharing a vertex with its own
     (``Params.triangle_neighbors``) whose contact has just ended (inactive, history non-zero): the
-    first such slot in the neighbour list. Triangle walls only; segments keep theirs per slot."""
+    first such slot in the neighbour list. Only the new contacts are searched
+    (:func:`jaxdem.geometry.triangles.compacted`). Triangle walls only; segments keep theirs per slot."""
     n_seg = n_walls(params)
     adjacent = params.triangle_neighbors[:, :3, :].reshape(n_seg, -1)        # (W, 3M): sharing a vertex
     valid = lst.w < n_seg
-    wc = jnp.where(valid, lst.w, 0)
-    nb = adjacent[wc]                                                          # (C, 3M)
     keys = lst.i * n_seg + lst.w
-    want = lst.i[:, None] * n_seg + nb
-    pos = jnp.clip(jnp.searchsorted(keys, want), 0, keys.shape[0] - 1)
-    lead = histories[0]
-    held = jnp.any(lead != 0, axis=-1)
-    donor = (nb < n_seg) & (keys[pos] == want) & ~active[pos] & held[pos]
-    fresh = valid & active & ~held & jnp.any(donor, axis=1)
-    take = jnp.take_along_axis(pos, jnp.argmax(donor, axis=1)[:, None], axis=1)[:, 0]
+    held = jnp.any(histories[0] != 0, axis=-1)
+
+    def donor_slot(i, w):
+        """For slots (i, w): the slot that hands over its history, and whether there is one."""
+        nb = adjacent[jnp.where(w < n_seg, w, 0)]                              # (k, 3M)
+        want = i[:, None] * n_seg + nb
+        pos = jnp.clip(jnp.searchsorted(keys, want), 0, keys.shape[0] - 1)
+        donor = (nb < n_seg) & (keys[pos] == want) & ~active[pos] & held[pos]
+        take = jnp.take_along_axis(pos, jnp.argmax(donor, axis=1)[:, None], axis=1)[:, 0]
+        return jnp.where(jnp.any(donor, axis=1), take + 1, 0)                 # 0: none; else slot + 1
+
+    take = compacted(valid & active & ~held, donor_slot, lst.i, lst.w)
+    fresh, take = take > 0, jnp.maximum(take - 1, 0)
     return tuple(None if h is None else jnp.where(fresh.reshape((-1,) + (1,) * (h.ndim - 1)), h[take], h)
                  for h in histories)
 

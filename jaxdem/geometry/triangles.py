@@ -106,25 +106,10 @@ def geometry(position, radius, vertices, vertex_id) -> SphereTriangle:
     return SphereTriangle(normal, dist, radius - dist, feature)
 
 
-def sphere_triangles(position, radius, vertices, vertex_id, on, neighbors, i, w) -> tuple:
-    """Geometry of the sphere–triangle candidates ``(i[k], w[k])`` and whether each is a contact.
-
-    Args:
-        position: ``(n, 3)`` centres; radius ``(n,)``.
-        vertices: ``(W, 3, 3)`` corners; vertex_id ``(W, 3)`` int, the mesh's id of each corner.
-        on: ``(W,)`` 1.0 for a triangle switched on.
-        neighbors: ``(W, 7, M)`` int, per feature the other triangles sharing its vertices (W: none).
-        i, w: ``(m,)`` candidate sphere and triangle indices (padding: ``w == W``).
-
-    Returns:
-        ``(SphereTriangle, active)``: ``active`` (m,) bool, a contact that counts (valid candidate,
-        triangle on, overlap > 0, not a duplicate at a shared edge or vertex).
-    """
+def _duplicates(x, r, g: SphereTriangle, wc, vertices, vertex_id, on, neighbors):
+    """For contacts of centres ``x`` (m, 3), radii ``r`` with triangles ``wc`` at geometry ``g``:
+    whether a triangle around the contact's feature takes it (the rule of the module docstring)."""
     n_tri = vertices.shape[0]
-    valid = w < n_tri
-    wc = jnp.where(valid, w, 0)
-    x, r = position[i], radius[i]
-    g = geometry(x, r, vertices[wc], vertex_id[wc])
     nb = neighbors[wc, g.feature]                                   # (m, M)
     has = nb < n_tri
     pc = jnp.where(has, nb, 0)
@@ -140,9 +125,58 @@ def sphere_triangles(position, radius, vertices, vertex_id, on, neighbors, i, w)
     beats = has & (on[pc] > 0) & (gp.overlap > 0) & ~fold & (
         (gp.feature == FACE) | (gp.distance < g.distance[:, None])
         | ((gp.distance == g.distance[:, None]) & (pc < wc[:, None])))
-    duplicate = (g.feature != FACE) & jnp.any(beats, axis=1)
-    active = valid & (on[wc] > 0) & (g.overlap > 0) & ~duplicate
-    return g, active
+    return jnp.any(beats, axis=1)
+
+
+def compacted(need, fn, *args):
+    """``fn(*args)`` (a boolean or array per row) where ``need`` holds and zeros elsewhere, computed
+    on the few rows that need it: ``need``'s rows are gathered into a short block (an eighth of the
+    rows, at least 16) when they fit, else every row is computed (``lax.cond``: one branch runs)."""
+    import jax
+    m = need.shape[0]
+    k = min(m, max(16, m // 8))
+
+    def full(_):
+        out = fn(*args)
+        return jnp.where(need.reshape((-1,) + (1,) * (out.ndim - 1)), out, jnp.zeros_like(out))
+
+    if k >= m:
+        return full(None)
+
+    def few(_):
+        (sel,) = jnp.nonzero(need, size=k, fill_value=m)
+        at = jnp.minimum(sel, m - 1)
+        out = fn(*jax.tree.map(lambda a: a[at], args))
+        out = jnp.where((sel < m).reshape((-1,) + (1,) * (out.ndim - 1)), out, jnp.zeros_like(out))
+        return jnp.zeros((m,) + out.shape[1:], out.dtype).at[sel].set(out, mode="drop")
+
+    return jax.lax.cond(jnp.sum(need) <= k, few, full, None)
+
+
+def sphere_triangles(position, radius, vertices, vertex_id, on, neighbors, i, w) -> tuple:
+    """Geometry of the sphere–triangle candidates ``(i[k], w[k])`` and whether each is a contact.
+
+    Args:
+        position: ``(n, 3)`` centres; radius ``(n,)``.
+        vertices: ``(W, 3, 3)`` corners; vertex_id ``(W, 3)`` int, the mesh's id of each corner.
+        on: ``(W,)`` 1.0 for a triangle switched on.
+        neighbors: ``(W, 7, M)`` int, per feature the other triangles sharing its vertices (W: none).
+        i, w: ``(m,)`` candidate sphere and triangle indices (padding: ``w == W``).
+
+    Returns:
+        ``(SphereTriangle, active)``: ``active`` (m,) bool, a contact that counts (valid candidate,
+        triangle on, overlap > 0, not a duplicate at a shared edge or vertex). The duplicate rule
+        runs only on the edge and corner contacts (:func:`compacted`).
+    """
+    n_tri = vertices.shape[0]
+    valid = w < n_tri
+    wc = jnp.where(valid, w, 0)
+    x, r = position[i], radius[i]
+    g = geometry(x, r, vertices[wc], vertex_id[wc])
+    touching = valid & (on[wc] > 0) & (g.overlap > 0)
+    duplicate = compacted(touching & (g.feature != FACE),
+                          lambda x, r, g, wc: _duplicates(x, r, g, wc, vertices, vertex_id, on, neighbors), x, r, g, wc)
+    return g, touching & ~duplicate
 
 
 def triangle_distances(position, vertices, vertex_id):
