@@ -1287,6 +1287,25 @@ def silo_jamming() -> str:
             f"commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
 
 
+def silo_hopper_3d() -> str:
+    """The 3D hopper of triangle walls (experiments/hopper_3d.py): the discharge and the walls' cost."""
+    d = load_json("hopper_3d.json")
+    m, t = d["meta"], {r["case"]: r for r in d["timing"]}
+    tri, none = t["triangle walls"], t["no walls"]
+    spread = lambda r: f"{min(r['per_round_ms']):.3f}–{max(r['per_round_ms']):.3f}"
+    rows = [[str(d["n"]), f"{d['triangles']} ({d['candidate_slots']} slots)", f"{d['opening_ratio']:g}",
+             f"{d['discharged']} of {d['n']} in {d['discharge_time_s']:g} s", fmt(1e3 * d["mass_flow_rate_kg_s"], 2),
+             f"{tri['ms_per_step']:.3f} ({spread(tri)})", f"{none['ms_per_step']:.3f} ({spread(none)})",
+             f"{100 * d['walls_share']:+.0f} %", f"{d['wall_time_s'] / 60:.1f} min"]]
+    head = ["spheres", "triangles", "b/D0", "discharged", "steady rate (g/s)", "ms/step, triangle walls (rounds)",
+            "ms/step, no walls (rounds)", "walls' share", "fill + discharge, wall time"]
+    v = m["versions"]
+    return (table(head, rows) + f"\n\nSource: `{RES}/hopper_3d.json` ({m['date'][:16].replace('T', ' ')}, "
+            f"{m['machine']}, {m['cpus']} CPUs, commit {str(m['git'].get('commit'))[:10]}"
+            f"{' (dirty)' if m['git'].get('dirty') else ''}, {versions_line(v)}); command "
+            f"`{m['command'].strip()}`; step times: medians of interleaved rounds from the mid-flow state.")
+
+
 def silo_name(b: str, w: str) -> str:
     return f"silo_2d_b{b}_{w}"
 
@@ -1374,6 +1393,10 @@ if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
     BLOCKS["silo_cases"] = ("docs/silo.md", silo_cases)
 if (RESULTS / "silo_jamming.json").exists():
     BLOCKS["silo_jamming"] = ("docs/silo.md", silo_jamming)
+if (RESULTS / "hopper_3d.json").exists():
+    BLOCKS["silo_hopper_3d"] = ("docs/silo.md", silo_hopper_3d)
+if (RESULTS / "friction_sweep_3d_blocked.h5").exists():
+    BLOCKS["lab_friction_3d_blocked"] = ("docs/laboratory.md", lambda: sweep_table("friction_sweep_3d_blocked"))
 if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "friction_sweep_2d.h5").exists():
