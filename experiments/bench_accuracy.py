@@ -1007,6 +1007,8 @@ def main() -> None:
     a = ap.parse_args()
     if a.worker:
         job = json.loads(a.job)
+        # a float64 worker (and the preparation, in float64) turns 64-bit mode on for its process
+        jax.config.update("jax_enable_x64", job.get("precision", "float64") == "float64")
         if a.worker == "A":
             r = impacts_worker(job["dt_factors"], job["speeds"], job["precision"])
         elif a.worker == "prep":
