@@ -26,7 +26,7 @@ for float32), to 6 % axial strain (the smoothed peak of a 300-sphere sample is a
 The reference is the default dt_factor / 4 at half the default rate, float64. Reported
 against it: the peak friction angle (the summary's definition, the largest recorded
 value), the peak of the curve smoothed over 0.5 % strain, the mean angle before 1 % strain,
-and the wall time of each variant's shear (measured, and steps x the best ms/step of its
+and the wall time of each variant's shear (measured, and steps x the median ms/step of its
 precision, which is less sensitive to the load of shared cores). Two float64 replicas of
 the default, nudged by 1e-9 of the cell, measure how far a single sample's peak moves for
 reasons other than Δt, rate or precision (chaotic divergence of the grain trajectories).
@@ -620,6 +620,19 @@ def _thin(curve: dict, n: int = 200) -> dict:
     return {name: [float(f"{x:.5g}") for x in list(values)[::k]] for name, values in curve.items()}
 
 
+def step_costs(variants) -> dict:
+    """Each variant's ``cost_s``: its steps times the median ms/step of its precision's variants (the
+    cores are shared, so a variant's own wall time carries the load of the moment; the median, not
+    the least, since one variant's time can be mismeasured: a float32 run once read 0.04 ms/step
+    beside 0.18–0.19 for the others). Returns that ms/step per precision."""
+    import statistics
+    ms = {prec: statistics.median(v["ms_per_step"] for v in variants if v["precision"] == prec)
+          for prec in PRECISIONS if any(v["precision"] == prec for v in variants)}
+    for v in variants:
+        v["cost_s"] = v["steps"] * ms[v["precision"]] / 1e3
+    return ms
+
+
 def shear_worker(job: dict) -> dict:
     """Part B for one precision (in its own process): every shear variant from the prepared sample."""
     config, n, prec = Path(job["config"]), job["n_particles"], job["precision"]
@@ -671,11 +684,7 @@ def part_b(config, n_particles, dt_factors, rate_factors, axial_strain, cache_di
         lo, hi = max(g0[0], g1[0]), min(g0[-1], g1[-1])
         grid = np.linspace(lo, hi, 200)
         v["curve_rms_deg"] = float(np.sqrt(np.mean((np.interp(grid, g1, y1) - np.interp(grid, g0, y0)) ** 2)))
-    # Cost on a quiet machine: the steps times the best (least loaded) ms/step measured for the precision.
-    # The cores are shared, so each variant's own wall time also carries the load of the moment.
-    best_ms = {prec: min(v["ms_per_step"] for v in variants if v["precision"] == prec) for prec in PRECISIONS}
-    for v in variants:
-        v["cost_s"] = v["steps"] * best_ms[v["precision"]] / 1e3
+    best_ms = step_costs(variants)
     # the sample's sensitivity: the default run and its replicas differ only by a 1e-9 nudge
     same = [v for v in variants if v["precision"] == "float64" and v["dt_factor"] == default_dt
             and v["strain_rate"] == default_rate]
@@ -702,7 +711,7 @@ def part_b(config, n_particles, dt_factors, rate_factors, axial_strain, cache_di
             "preparation": info, "alloc_box_factor": ShearTemplate.ALLOC_BOX_FACTOR,
             "replicas": {"count": replicas, "perturbation_fractional": PERTURBATION, "sensitivity": sensitivity},
             "smoothing": {"window_strain": SMOOTH_WINDOW, "grid_strain": SMOOTH_GRID}, "early_strain": EARLY_STRAIN,
-            "best_ms_per_step": best_ms,
+            "median_ms_per_step": best_ms,
             "float32_minus_float64": f32, "variants": variants}
 
 
@@ -789,7 +798,7 @@ def recommend(a: dict | None, b: dict | None) -> dict:
                 lines.append(f"triaxial {label}: cheapest variant within {ANGLE_THRESHOLD} deg: dt_factor "
                              f"{best['dt_factor']:g}, {best['strain_rate']:g}/s, {best['precision']} "
                              f"({best[err]:+.2f} deg, shear {best['cost_s']:.0f} s vs reference "
-                             f"{next(v for v in grid if v['reference'])['cost_s']:.0f} s at the best ms/step)")
+                             f"{next(v for v in grid if v['reference'])['cost_s']:.0f} s at the median ms/step)")
             else:
                 lines.append(f"triaxial {label}: no variant other than the reference is within {ANGLE_THRESHOLD} deg")
             lines.append(f"triaxial {label}: largest dt_factor within {ANGLE_THRESHOLD} deg: " + ", ".join(
@@ -821,11 +830,11 @@ def recommend(a: dict | None, b: dict | None) -> dict:
         else:
             lines.append("triaxial, combined: only the reference passes")
         if f32:
-            speed = b["best_ms_per_step"]["float64"] / b["best_ms_per_step"]["float32"]
+            speed = b["median_ms_per_step"]["float64"] / b["median_ms_per_step"]["float32"]
             diffs = [abs(r["err_smoothed_peak_deg"]) for r in f32]
-            rec["triaxial"]["float32"] = {"speedup_best_ms_per_step": speed, "mean_abs_smoothed_peak_diff_deg":
+            rec["triaxial"]["float32"] = {"speedup_median_ms_per_step": speed, "mean_abs_smoothed_peak_diff_deg":
                                           float(np.mean(diffs))}
-            lines.append(f"triaxial float32: {speed:.2f}x faster per step than float64 (best ms/step of each); smoothed peak "
+            lines.append(f"triaxial float32: {speed:.2f}x faster per step than float64 (median ms/step of each); smoothed peak "
                          f"differs from float64 at the same dt and rate by {np.mean(diffs):.2f} deg on average "
                          f"(max {np.max(diffs):.2f})")
     rec["lines"] = lines
@@ -1023,6 +1032,8 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     if a.from_json:
         result = json.loads(Path(a.from_json).read_text())
+        if result.get("part_b"):
+            result["part_b"]["median_ms_per_step"] = step_costs(result["part_b"]["variants"])
         result["recommendation"] = recommend(result.get("part_a"), result.get("part_b"))
         for v in (result.get("part_b") or {}).get("variants", []):
             v["smoothed_curve"], v["curve"] = _thin(v["smoothed_curve"]), _thin(v["curve"])

@@ -705,7 +705,7 @@ def val_triaxial() -> str:
     ref = next(v for v in b["variants"] if v["dt_factor"] == b["reference"]["dt_factor"]
                and v["strain_rate"] == b["reference"]["strain_rate"] and v["precision"] == b["reference"]["precision"]
                and v.get("replica") is None)
-    best = b["best_ms_per_step"]
+    best = b["median_ms_per_step"]
     rows = []
     for v in b["variants"]:
         tag = f"{v['dt_factor']:g}" + (f" (replica {v['replica']})" if v.get("replica") else "")
@@ -723,7 +723,7 @@ def val_triaxial() -> str:
             + f"\n\nOne {b['n_particles']}-sphere sample of `{b['config']}` prepared once (e = {p['void_ratio']:.3f}, "
               f"Z = {p['coordination_number']:.2f}), sheared to {100 * b['axial_strain']:g} % axial strain; Δ against "
               f"the reference (dt_factor {b['reference']['dt_factor']:g}, {b['reference']['strain_rate']:g} s⁻¹, "
-              f"{b['reference']['precision']}); cost = steps × the best ms/step of the precision. Replicas of the "
+              f"{b['reference']['precision']}); cost = steps × the median ms/step of the precision. Replicas of the "
               f"default nudged by {b['replicas']['perturbation_fractional']:g} of the cell spread by "
               f"{sens['peak_friction_angle_deg']['range']:.2f}° (peak), "
               f"{sens['smoothed_peak_friction_angle_deg']['range']:.2f}° (smoothed peak) and "
