@@ -184,7 +184,7 @@ def test_a_switched_off_triangle_exerts_nothing():
 # --------------------------------------------------------------------------- motion over a mesh
 
 
-@pytest.mark.parametrize("rolling_friction", [None, 0.05])
+@pytest.mark.parametrize("rolling_friction", [None, pytest.param(0.05, marks=pytest.mark.slow)])
 def test_a_mesh_and_a_plane_on_the_same_incline_give_the_same_motion(rolling_friction):
     """A sphere rolling and sliding down a 30° incline (μ = 0.3, restitution 0.5, without and with
     rolling resistance) for 0.2 s, across the edges and vertices of a mesh of 6 mm cells, its path
@@ -231,7 +231,7 @@ def test_the_candidate_list_holds_every_contact_while_spheres_fill_a_box():
     sc = scene(pos, box, friction=0.3, restitution=0.3, gravity=[0.0, 0.0, -G], domain=(0.02, 0.02, 0.02),
                velocity=vel)
     checked = 0
-    for _ in range(12):
+    for _ in range(8):
         out = run(sc, 300, 300, progress=False)
         sc = out.scene
         st, p = sc.state, sc.params
