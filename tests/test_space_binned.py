@@ -155,30 +155,31 @@ def test_error_bits_fire_when_the_list_cannot_hold_its_pairs():
     assert bool(update(pos, small, jnp.asarray(box)).overflow)
 
 
-def test_error_bits_stay_set_after_a_rebuild_that_fits(build="binned"):
+@pytest.mark.parametrize("build", ["binned", "jax_md"])
+def test_error_bits_stay_set_after_a_rebuild_that_fits(build):
     """An overflow at one rebuild is remembered by the next, which fits again: pairs were missed in
     between, and the runner looks at the bits only at records (a list whose bits reset let a long
-    record interval run on with missing contacts). jax-md's build: ``test_stability.py``."""
+    record interval run on with missing contacts; the run: ``test_stability.py``, slow)."""
     import dataclasses
     pec = partition.PartitionErrorCode
     rows, x, r = relaxed_packing(800, 3, 0.5, seed=5, iters=0, box_rows=SHEARED[3])
     box = np.asarray(rows, float).T
-    nb, upd, fns = lists(x, r, box, build)
-    pos = jnp.asarray(np.linalg.solve(box, x.T).T % 1.0)
-    update = jax.jit(lambda p, nb, b: fns.update(p, nb, box=b))
+    periodic = build == "binned"            # jax-md's build in free space (its cells want a diagonal box)
+    nb, upd, fns = lists(x, r, box if periodic else None, build)
+    pos = jnp.asarray(np.linalg.solve(box, x.T).T % 1.0) if periodic else jnp.asarray(x)
+    b = jnp.asarray(box) if periodic else None
+    update = jax.jit(lambda p, nb: fns.update(p, nb, box=b))
     assert int(upd.error.code) == 0 and not bool(upd.overflow)
-    # the list's own overflow at half its slots; then the cell dilated by half: few pairs, which fit
+    # the list's own overflow at half its slots
     small = dataclasses.replace(nb, idx=nb.idx[:, : nb.idx.shape[1] // 2])
-    full = update(pos, small, jnp.asarray(box))
-    assert bool(full.overflow)
-    fits = update(pos, full, jnp.asarray(1.5 * box))
-    alone = update(pos, small, jnp.asarray(1.5 * box))
-    assert not bool(alone.overflow)                  # this rebuild alone fits
-    assert bool(fits.overflow)                       # but the list remembers the earlier one
-    if build == "binned":   # the grid's own bits too
-        squeezed = update(pos, nb, jnp.asarray(0.8 * box))
+    assert bool(update(pos, small).overflow)
+    # a list that overflowed at its last rebuild, rebuilt where its pairs fit: still flagged
+    assert not bool(update(pos, nb).overflow)
+    assert bool(update(pos, dataclasses.replace(nb, overflow=jnp.asarray(True))).overflow)
+    if periodic:   # the grid's own bits too
+        squeezed = jax.jit(lambda p, nb, bb: fns.update(p, nb, box=bb))(pos, nb, jnp.asarray(0.8 * box))
         assert int(squeezed.error.code) & int(pec.CELL_SIZE_TOO_SMALL)
-        assert int(update(pos, squeezed, jnp.asarray(box)).error.code) & int(pec.CELL_SIZE_TOO_SMALL)
+        assert int(update(pos, squeezed).error.code) & int(pec.CELL_SIZE_TOO_SMALL)
 
 
 def test_a_run_on_the_binned_list_is_the_run_on_jax_mds_list():

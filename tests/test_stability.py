@@ -265,6 +265,8 @@ def test_rapid_compaction_reallocates_and_loses_no_contact(cell_scene, monkeypat
     np.testing.assert_array_equal(h["contacts"], counts)
 
 
+# slow (about 50 s, several reallocations): the list's sticky bits are checked in test_space_binned.py
+@pytest.mark.slow
 def test_an_overflow_between_records_is_caught_at_the_next_record():
     """39 spheres fall into a box of five planes and pile up: their pair list overflows at a
     rebuild between two records 2,500 steps apart, and a later rebuild fits again. The run must
