@@ -378,13 +378,8 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         from jaxdem.geometry.triangles import mesh_topology
         corners = np.array([[tr.a, tr.b, tr.c] for tr in triangles], float).reshape(-1, 3, 3)
         verts, vid, nbrs_t = mesh_topology(corners, 1e-9 * max(1.0, float(np.abs(corners).max())))
-        tri_species = np.array([-1 if tr.material == "rigid" else species_names.index(tr.material)
-                                for tr in triangles], np.int32)
         seg_kw = dict(triangle_vertices=f(verts), triangle_vertex_id=jnp.asarray(vid),
-                      triangle_neighbors=jnp.asarray(nbrs_t),
-                      segment_on=f([1.0 if tr.on else 0.0 for tr in triangles]),
-                      segment_pairs=mix_walls(table, jnp.asarray(tri_species), law.exponent, stiffness_ratio),
-                      segment_reach=f(skin + s_c))
+                      triangle_neighbors=jnp.asarray(nbrs_t))
         edges = np.roll(verts, -1, axis=1) - verts
         areas = 0.5 * np.linalg.norm(np.cross(verts[:, 1] - verts[:, 0], verts[:, 2] - verts[:, 0]), axis=1)
         features = replace(features, segment_capacity=min(n * len(triangles), segments_mod.capacity_for(
@@ -396,15 +391,17 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         if np.any(lengths <= 0):
             raise ValueError(f"segment walls {np.flatnonzero(lengths <= 0).tolist()} have zero length")
         sp, ep = segment_partners(starts, ends, 1e-9 * max(1.0, float(np.abs(starts).max())))
-        seg_species = np.array([-1 if sg.material == "rigid" else species_names.index(sg.material)
-                                for sg in segments], np.int32)
         seg_kw = dict(segment_start=f(starts), segment_end=f(ends),
-                      segment_on=f([1.0 if sg.on else 0.0 for sg in segments]),
-                      segment_start_partner=jnp.asarray(sp), segment_end_partner=jnp.asarray(ep),
-                      segment_pairs=mix_walls(table, jnp.asarray(seg_species), law.exponent, stiffness_ratio),
-                      segment_reach=f(skin + s_c))
+                      segment_start_partner=jnp.asarray(sp), segment_end_partner=jnp.asarray(ep))
         features = replace(features, segment_capacity=segments_mod.capacity_for(
             lengths, 2.0 * float(radius.min()), capacity_multiplier))
+    finite = tuple(segments) + tuple(triangles)
+    if finite:   # what both kinds of finite wall carry: on/off, their material, the candidates' reach
+        wall_species = np.array([-1 if fw.material == "rigid" else species_names.index(fw.material)
+                                 for fw in finite], np.int32)
+        seg_kw.update(segment_on=f([1.0 if fw.on else 0.0 for fw in finite]),
+                      segment_pairs=mix_walls(table, jnp.asarray(wall_species), law.exponent, stiffness_ratio),
+                      segment_reach=f(skin + s_c))
     if capillary is not None:
         seg_kw.update(gamma_cos=f(capillary.surface_tension * np.cos(capillary.contact_angle)),
                       contact_angle=f(capillary.contact_angle), bridge_share=f(share))
@@ -417,7 +414,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         linear_stiffness=f(linear_stiffness), gravity=f(np.zeros(dim) if gravity is None else gravity),
         thickness=f(thickness), control=strain_rate_control(dim, 0.0, dtype),
         rotation_blocked=f(1.0 if rotation_blocked else 0.0), **seg_kw)
-    if segments or triangles:
+    if finite:
         lst = segments_mod.build(params, f(pos_internal), features.segment_capacity)
         c = features.segment_capacity
         seg_state = dict(segments=lst, segment_history=jnp.zeros((c, dim), dtype),
