@@ -114,8 +114,8 @@ def main(argv=None):
     ap.add_argument("--pairs", type=int, default=0,
                     help="antithetic smoothing pairs (0: none; with one parameter its directions are ±1 and it "
                          "is the FD h column)")
-    ap.add_argument("--alpha", type=float, nargs="+", default=[0.5, 0.2, 0.0],
-                    help="truncations of the pathwise derivative, one column each")
+    ap.add_argument("--alpha", type=float, nargs="*", default=[0.5, 0.2, 0.0],
+                    help="truncations of the pathwise derivative, one column each (none: differences only)")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/calibration/validate_gradients")
     ap.add_argument("--rescore", action="store_true", help="rewrite the outputs from the stored JSON's rows")
@@ -164,11 +164,14 @@ def main(argv=None):
                              "ci95": [lo, hi]}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
-              "config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
-              "alpha": args.alpha, "preparation_s": prep, "rows": rows,
-              "command": "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])}
-    write(result, out)
+            # the outputs are rewritten after every friction, so that a run stopped early leaves the
+            # frictions it finished (``complete`` says whether every asked friction is in)
+            result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
+                      "config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
+                      "alpha": args.alpha, "preparation_s": prep, "rows": sorted(rows, key=lambda r: r["mu"]),
+                      "complete": len(rows) == len(args.mu),
+                      "command": "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])}
+            write(result, out)
 
 
 if __name__ == "__main__":
