@@ -210,9 +210,10 @@ def readme_results() -> str:
              "its summary JSON, printed on stdout (not a committed result)", "—",
              "`jaxdem run configs/quickstart.toml`", "—"]]
     rows += [overview_lab_row(n, summary(n)) for n in LAB]
-    for name in ("friction_sweep_2d", "friction_sweep_3d_free"):
-        if (RESULTS / f"{name}.h5").exists():
-            rows.append(sweep_overview_row(name))
+    for names in (("friction_sweep_2d",), ("friction_sweep_3d_free", "friction_sweep_3d_blocked")):
+        names = tuple(n for n in names if (RESULTS / f"{n}.h5").exists())
+        if names:
+            rows.append(sweep_overview_row(names))
     if (RESULTS / "true_triaxial_3d.h5").exists():
         rows.append(true_triaxial_overview_row("true_triaxial_3d"))
     if any((RESULTS / f"{silo_name(b, w)}.h5").exists() for b, w in SILO_CASES):
@@ -824,15 +825,36 @@ def sweep_table(name: str, by: str = "friction") -> str:
     records and the largest peak of each point, and its source line."""
     s = summary(name)
     share, top = sweep_unbalanced(name, by)
-    extra = {k: [f"{100 * share[k]:.1f} %", fmt(top[k], 1)] for k in share}
+    low = sweep_confinement(name, by)
+    extra = {k: [f"{100 * share[k]:.1f} %", fmt(top[k], 1), f"{min(low[k]):.2f} ({sum(v < 0.5 for v in low[k])})"]
+             for k in share}
     wall = s.get("stages_wall_time_s", s["wall_time_s"])
-    return (sweep_points(s, by, extra, ["UFI > 2 % (share)", "largest φ_peak (°)"])
+    return (sweep_points(s, by, extra, ["UFI > 2 % (share)", "largest φ_peak (°)", "lowest σ_lat / σ_lat,0 (seeds < ½)"])
             + f"\n\n{s['n_members']} members of {s['n_particles']} particles in one batched program, "
             f"{wall / 3600:.1f} h of wall time over its stages (niced, beside other work on the 2 cores"
             f"{', resumed from checkpoints' if 'resumed_in_stage' in s else ''}). UFI after the first 1 % of axial strain; \"UFI > 2 %\": the share of "
             "those shear records above the paper's 2 % bound, seed mean; \"largest φ_peak\": the largest peak "
-            f"of the point's seeds. Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+            "of the point's seeds; \"lowest σ_lat\": the smallest lateral normal stress of any record of the shear "
+            "over the mean lateral stress of its first record, worst seed, and in brackets the seeds whose lateral "
+            f"stress fell below half of it (confinement lost, if only for a record). Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
             f"{versions_line(s['versions'])}).")
+
+
+def sweep_confinement(name: str, by: str = "friction") -> dict:
+    """Per point of a sweep, one number per seed: the smallest lateral normal stress of any shear record
+    over the mean lateral stress of the shear's first record. Near 1: the servo held the confinement;
+    below ½: the sample lost it, if only for a record (a collapse faster than the servo's bound)."""
+    s, c = summary(name), config(name)
+    shear = next(k for k, st in enumerate(c["stages"]) if st["kind"] == "shear")
+    axis = c["stages"][shear].get("axis", c["dim"] - 1)
+    lateral = [a for a in range(c["dim"]) if a != axis]
+    h = history(name, "member", "stage", "stress")
+    out = {}
+    for m in s["members"]:
+        st = h["stress"][(h["member"] == m["member"]) & (h["stage"] == shear)]
+        lat = np.stack([st[:, a, a] for a in lateral], axis=1)
+        out.setdefault((m[by], bool(m["rotation_blocked"])), []).append(float(lat.min() / lat[0].mean()))
+    return out
 
 
 def sweep_unbalanced(name: str, by: str = "friction") -> tuple[dict, dict]:
@@ -871,35 +893,49 @@ def sweep_points(s: dict, by: str = "friction", extra: dict | None = None, extra
     return table(head + ["seeds"], rows)
 
 
-def sweep_overview_row(name: str) -> list[str]:
-    """The README results row of a friction sweep: the ranges of the seed-mean angles over μ."""
-    s = summary(name)
+def sweep_overview_row(names: tuple[str, ...]) -> list[str]:
+    """The README results row of a friction sweep run as one or more result files (the 3D sweep's two
+    halves): the ranges of the seed-mean angles over μ, and where the tests were not valid."""
+    sums = [summary(n) for n in names]
+    points = [p for s in sums for p in s["by_point"]]
+    members = [m for s in sums for m in s["members"]]
     text = []
     for blocked in (False, True):
-        pts = sorted([p for p in s["by_point"] if bool(p["rotation_blocked"]) == blocked], key=lambda p: p["friction"])
+        pts = sorted([p for p in points if bool(p["rotation_blocked"]) == blocked], key=lambda p: p["friction"])
         if pts:
             lo, hi = pts[0], pts[-1]
             text.append(f"{'blocked' if blocked else 'free'}: peak φ {fmt(lo['peak_friction_angle_deg'], 1)}° → "
                         f"{fmt(hi['peak_friction_angle_deg'], 1)}°, residual {fmt(lo['residual_friction_angle_deg'], 1)}° "
                         f"→ {fmt(hi['residual_friction_angle_deg'], 1)}° (μ {lo['friction']:g} → {hi['friction']:g})")
-    share, _ = sweep_unbalanced(name)
-    dynamic = sorted({mu for (mu, _), v in share.items() if v > 0.01})
+    dynamic = sorted({mu for n in names for (mu, _), v in sweep_unbalanced(n)[0].items() if v > 0.01})
     if dynamic:
         text.append(f"not quasi-static from μ {dynamic[0]:g} on (more than 1 % of the shear records above the "
                     "2 % unbalanced-force bound)")
-    dim = config(name)["dim"]
-    mus = sorted({m["friction"] for m in s["members"]})
-    modes = sorted({bool(m["rotation_blocked"]) for m in s["members"]})
-    seeds = sorted({m["seed"] for m in s["members"]})
+    lost = {k: sum(v < 0.5 for v in vs) for n in names for k, vs in sweep_confinement(n).items()}
+    lost_at = sorted(k for k, c in lost.items() if c)
+    if lost_at:
+        first = min(mu for mu, _ in lost_at)
+        text.append("confinement lost (lateral stress below half, if only for a record) in "
+                    f"{sum(lost[k] for k in lost_at)} of {len(members)} members, from μ {first:g}")
+    dim = config(names[0])["dim"]
+    mus = sorted({m["friction"] for m in members})
+    modes = sorted({bool(m["rotation_blocked"]) for m in members})
+    seeds = sorted({m["seed"] for m in members})
     rot = "rotations free/blocked" if len(modes) == 2 else f"rotations {'blocked' if modes[0] else 'free'}"
-    return [f"friction study, {dim}D", f"paper §3.2, Figs. 6–7: {s['n_members']} members of {s['n_particles']} "
-            f"{'discs' if dim == 2 else 'spheres'} ({len(mus)} μ × {rot} × {len(seeds)} seeds), one batched program",
+    halves = "" if len(names) == 1 else f" in {len(names)} batched programs"
+    command = f"`jaxdem run configs/friction_sweep_{dim}d.toml`"
+    if len(names) > 1:
+        command += " (in halves: `--set 'ensemble.rotation=[\"free\"]'`, then `[\"blocked\"]`)"
+    elif len(modes) == 1:
+        command += f" `--set 'ensemble.rotation=[\"{rot[10:]}\"]'`"
+    return [f"friction study, {dim}D", f"paper §3.2, Figs. 6–7: {len(members)} members of {sums[0]['n_particles']} "
+            f"{'discs' if dim == 2 else 'spheres'} ({len(mus)} μ × {rot} × {len(seeds)} seeds), "
+            + (f"one batched program" if len(names) == 1 else halves[1:]),
             "; ".join(text),
             ("" if dim == 2 else "in 2D: ") + "peak rises with μ, non-linearly; residual angles come together; "
             "blocking rotations raises both",
-            f"`jaxdem run configs/friction_sweep_{dim}d.toml`" + ("" if len(modes) == 2 else
-                                                                 f" `--set 'ensemble.rotation=[\"{rot[10:]}\"]'`"),
-            f"[trends]({RES}/{name}_trends.png)"]
+            command, ", ".join(f"[trends{'' if len(names) == 1 else ' (' + n.rsplit('_', 1)[1] + ')'}]({RES}/{n}_trends.png)"
+                               for n in names)]
 
 
 def perf_ensemble() -> str:
