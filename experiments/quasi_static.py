@@ -49,9 +49,10 @@ VARIANTS = {
 }
 
 #: variants that are Table runs of experiments/reproduce_tables.py (the same config at the same rate):
-#: read from there, not run again. The 2D Table runs at 20 and 10 1/s (before the shipped 2D rate became
-#: 5 1/s) are kept as quasi_static/2d_rate20.h5 and 2d_rate10.h5.
-TABLE_RUNS = {"3d_rate10": "triaxial_3d_dense.h5", "3d_rate5": "triaxial_3d_dense_half_rate.h5"}
+#: read from there, not run again. The Table runs made before the shipped rates became 5 1/s (2D) and
+#: 2.5 1/s (3D) are kept under quasi_static/: 2d_rate20.h5 and 2d_rate10.h5, 3d_rate10.h5 and 3d_rate5.h5
+#: (the 3D dense Table II run and its half-rate run at 10 and 5 1/s).
+TABLE_RUNS: dict[str, str] = {}
 
 _CORES: "queue.Queue[int]" = queue.Queue()
 
