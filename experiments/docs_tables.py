@@ -986,15 +986,20 @@ def sweep_rate_check(base: str = "friction_sweep_2d", slow: tuple = SWEEP_SLOW) 
     by_base = {key(p): p for p in sb["by_point"]}
     same_prep = {(m["seed"], m["friction"], bool(m["rotation_blocked"])): m["initial_void_ratio"] for m in sb["members"]}
     rows, equal_e0, sources = [], [], []
+    member = lambda m: (m["seed"], m["friction"], bool(m["rotation_blocked"]))
+    base_members = {member(m): m for m in sb["members"]}
     for name in slow:
         ss = summary(name)
         share_s, _ = sweep_unbalanced(name)
         for p in sorted(ss["by_point"], key=lambda p: (bool(p["rotation_blocked"]), p["friction"])):
             q = by_base[key(p)]
             cells = [f"{p['friction']:g}", "blocked" if p["rotation_blocked"] else "free"]
+            pairs = [(m, base_members[member(m)]) for m in ss["members"] if key(m) == key(p)]
             for k in ("peak_friction_angle_deg", "residual_friction_angle_deg"):
                 d, se = p[k] - q[k], math.hypot(p[f"{k}_se"], q[f"{k}_se"])
-                cells += [f"{fmt(q[k], 1)} / {fmt(p[k], 1)}", f"{d:+.1f} ± {se:.1f}"]
+                dk = np.array([a[k] - b[k] for a, b in pairs])
+                paired = float(np.std(dk, ddof=1) / math.sqrt(len(dk))) if len(dk) > 1 else math.nan
+                cells += [f"{fmt(q[k], 1)} / {fmt(p[k], 1)}", f"{d:+.1f} ± {se:.1f} (paired ± {paired:.1f})"]
             cells += [f"{100 * q['mean_unbalanced_force_index']:.2f} / {100 * p['mean_unbalanced_force_index']:.2f} %",
                       f"{100 * share_b[key(p)]:.1f} / {100 * share_s[key(p)]:.1f} %"]
             rows.append(cells)
@@ -1009,7 +1014,8 @@ def sweep_rate_check(base: str = "friction_sweep_2d", slow: tuple = SWEEP_SLOW) 
             "change ± SE", "mean UFI", "UFI > 2 % (share)"]
     return table(head, rows) + (
         f"\n\nSeed means over {len(sb['by_point'][0]['seeds'])} seeds; SE of a change: the two runs' standard errors "
-        f"in quadrature. The members' initial void ratios equal those of `{base}` exactly in "
+        f"in quadrature, and in brackets that of the seed-by-seed changes (each seed's packing is the same at both "
+        f"rates). The members' initial void ratios equal those of `{base}` exactly in "
         f"{sum(equal_e0)} of {len(equal_e0)} (the same preparations). Sources: {', '.join(sources)}, against "
         f"`{RES}/{base}.h5`.")
 
@@ -1225,16 +1231,18 @@ def calibration_overview_row() -> list[str]:
                             else f"off by {abs(s['calibrated'][k] - v) / v:.0%}")
         got = ", ".join(f"{short(k)} {s['calibrated'][k]:.3f} (not told: {v:g}; {off(k, v)})" for k, v in truth.items())
         tests = "".join(f" + {t}" for t in (s.get("tests") or {}))
-        parts.append(f"{got}: {len(s['seeds'])} packings{' per test, dense' + tests if tests else ''}, "
+        parts.append(f"{s['dim']}D: {got}: {len(s['seeds'])} packings{' per test, dense' + tests if tests else ''}, "
                      f"{s['iterations']} iterations, {s['forward_equivalents']:g} "
                      f"forward runs, {s['wall_time_s'] / 60:.0f} min{'' if s['converged'] else ', not converged'}")
         files.append(r["name"])
-        labels.append("iterates" + ("" if len(s["calibrated"]) == 1 else " (two)")
-                      + "".join(f" + {t}" for t in (s.get("tests") or {})))
-    return ["calibration, 2D", "recovers contact frictions from target angles measured by `--evaluate` at "
-            "values it is not told (packings of 400 discs, Gauss–Newton on CRN differences)", "; ".join(parts),
+        labels.append(f"iterates ({s['dim']}D" + ("" if len(s["calibrated"]) == 1 else ", two")
+                      + "".join(f" + {t}" for t in (s.get("tests") or {})) + ")")
+    dims = sorted({r["summary"]["dim"] for r in recoveries()})
+    return [f"calibration, {' and '.join(f'{d}D' for d in dims)}", "recovers contact frictions from target angles "
+            "measured by `--evaluate` at values it is not told (packings of 400 discs in 2D, 500 spheres in 3D, "
+            "Gauss–Newton on CRN differences)", "; ".join(parts),
             "target: μ within ±0.02 (one parameter), μ within ±0.03 and μ_r within ±30 % (two)",
-            "`jaxdem calibrate configs/calibrate_friction_2d.toml`; two parameters: "
+            "`jaxdem calibrate configs/calibrate_friction_2d.toml` (or `_3d`); two parameters: "
             "`jaxdem calibrate configs/calibrate_friction_rolling_2d.toml`",
             ", ".join(f"[{label}]({RES}/calibration/{f}_iterates.png)" for label, f in zip(labels, files))]
 
@@ -1442,6 +1450,12 @@ if (RESULTS / "friction_sweep_3d_free.h5").exists():
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
 if SWEEP_SLOW:
     BLOCKS["lab_friction_2d_half_rate"] = ("docs/laboratory.md", sweep_rate_check)
+if (RESULTS / "friction_sweep_2d_mu0.5_free_half_rate.h5").exists():
+    BLOCKS["lab_rate_seeds_2d"] = ("docs/laboratory.md", lambda: sweep_rate_check(
+        "friction_sweep_2d", ("friction_sweep_2d_mu0.5_free_half_rate",)))
+if (RESULTS / "friction_sweep_3d_mu0.5_free_half_rate.h5").exists():
+    BLOCKS["lab_rate_seeds_3d"] = ("docs/laboratory.md", lambda: sweep_rate_check(
+        "friction_sweep_3d_free", ("friction_sweep_3d_mu0.5_free_half_rate",)))
 if (RESULTS / "induced_anisotropy_3d.h5").exists():
     BLOCKS["lab_induced"] = ("docs/laboratory.md", lab_induced)
 if (RESULTS / "rolling_sweep_2d.h5").exists():
