@@ -835,15 +835,16 @@ def sweep_table(name: str, by: str = "friction") -> str:
             f"{', resumed from checkpoints' if 'resumed_in_stage' in s else ''}). UFI after the first 1 % of axial strain; \"UFI > 2 %\": the share of "
             "those shear records above the paper's 2 % bound, seed mean; \"largest φ_peak\": the largest peak "
             "of the point's seeds; \"lowest σ_lat\": the smallest lateral normal stress of any record of the shear "
-            "over the mean lateral stress of its first record, worst seed, and in brackets the seeds whose lateral "
-            f"stress fell below half of it (confinement lost, if only for a record). Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
+            "over the confining stress, worst seed, and in brackets the seeds whose lateral stress fell below half "
+            f"of it (confinement lost, if only for a record). Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
             f"{versions_line(s['versions'])}).")
 
 
 def sweep_confinement(name: str, by: str = "friction") -> dict:
     """Per point of a sweep, one number per seed: the smallest lateral normal stress of any shear record
-    over the mean lateral stress of the shear's first record. Near 1: the servo held the confinement;
-    below ½: the sample lost it, if only for a record (a collapse faster than the servo's bound)."""
+    over the confining stress (the member's isotropic stress at the end of its preparation), as the
+    summary's ``lateral_stress_min_ratio`` of later runs. Near 1: the servo held the confinement; below
+    ½ (:data:`jaxdem.lab.report.CONFINEMENT_LOST`): the sample lost it, if only for a record."""
     s, c = summary(name), config(name)
     shear = next(k for k, st in enumerate(c["stages"]) if st["kind"] == "shear")
     axis = c["stages"][shear].get("axis", c["dim"] - 1)
@@ -853,7 +854,7 @@ def sweep_confinement(name: str, by: str = "friction") -> dict:
     for m in s["members"]:
         st = h["stress"][(h["member"] == m["member"]) & (h["stage"] == shear)]
         lat = np.stack([st[:, a, a] for a in lateral], axis=1)
-        out.setdefault((m[by], bool(m["rotation_blocked"])), []).append(float(lat.min() / lat[0].mean()))
+        out.setdefault((m[by], bool(m["rotation_blocked"])), []).append(float(lat.min() / m["isotropic_stress_pa"]))
     return out
 
 
@@ -922,7 +923,7 @@ def sweep_overview_row(names: tuple[str, ...]) -> list[str]:
     modes = sorted({bool(m["rotation_blocked"]) for m in members})
     seeds = sorted({m["seed"] for m in members})
     rot = "rotations free/blocked" if len(modes) == 2 else f"rotations {'blocked' if modes[0] else 'free'}"
-    halves = "" if len(names) == 1 else f" in {len(names)} batched programs"
+    programs = "one batched program" if len(names) == 1 else f"in {len(names)} batched programs"
     command = f"`jaxdem run configs/friction_sweep_{dim}d.toml`"
     if len(names) > 1:
         command += " (in halves: `--set 'ensemble.rotation=[\"free\"]'`, then `[\"blocked\"]`)"
@@ -930,7 +931,7 @@ def sweep_overview_row(names: tuple[str, ...]) -> list[str]:
         command += f" `--set 'ensemble.rotation=[\"{rot[10:]}\"]'`"
     return [f"friction study, {dim}D", f"paper §3.2, Figs. 6–7: {len(members)} members of {sums[0]['n_particles']} "
             f"{'discs' if dim == 2 else 'spheres'} ({len(mus)} μ × {rot} × {len(seeds)} seeds), "
-            + (f"one batched program" if len(names) == 1 else halves[1:]),
+            + programs,
             "; ".join(text),
             ("" if dim == 2 else "in 2D: ") + "peak rises with μ, non-linearly; residual angles come together; "
             "blocking rotations raises both",

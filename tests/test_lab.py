@@ -77,3 +77,37 @@ def test_shear_stage_reaches_axial_strain_and_reports_summary():
     st = h["stress"][shear][-1]
     assert st[0, 0] > st[1, 1] > 0
     assert set(p.roses) == {"after_compaction", "end_of_loading"}
+    # the confinement the servo held: the smallest lateral stress of the shear over the confining one
+    lateral = h["stress"][shear][:, 1, 1]
+    assert s["lateral_stress_min_ratio"] == pytest.approx(lateral.min() / s["isotropic_stress_pa"], rel=0.02)
+    assert s["confinement_lost"] is False and s["lateral_stress_min_ratio"] > 0.5
+
+
+def test_a_shear_whose_lateral_stress_collapses_reports_its_confinement_lost():
+    """One record with the lateral stress at a fifth of the confining stress flags the shear; the same
+    history without that record does not (report.summary on a made-up history: the rule, not a run)."""
+    from jaxdem.lab.report import CONFINEMENT_LOST, summary
+    n, p0 = 60, 100e3
+    eps = np.linspace(0.0, 0.05, n)
+    stress = np.zeros((n + 1, 2, 2))
+    stress[:, 1, 1] = p0
+    stress[0, 0, 0] = p0
+    stress[1:, 0, 0] = p0 * (1.0 + 2.0 * np.sqrt(eps / 0.05))
+    strain = np.zeros((n + 1, 2, 2))
+    strain[1:, 0, 0] = eps
+    h = {"stage": np.array([0] + [1] * n), "strain": strain, "stress": stress,
+         "mobilised_friction_angle_deg": np.degrees(np.arcsin((stress[:, 0, 0] - stress[:, 1, 1])
+                                                              / (stress[:, 0, 0] + stress[:, 1, 1]))),
+         "volumetric_strain": np.concatenate([[0.0], -0.2 * eps]), "void_ratio": np.full(n + 1, 0.2),
+         "coordination_number": np.full(n + 1, 3.8), "coordination_number_no_rattlers": np.full(n + 1, 3.9),
+         "unbalanced_force_index": np.full(n + 1, 0.003)}
+    cfg = {"experiment": "biaxial", "dim": 2, "precision": "float64", "output": {"residual_fraction": 0.2},
+           "stages": [{"kind": "compaction"}, {"kind": "shear", "axis": 0}]}
+    kw = dict(n_particles=10, dt=1e-7, steps=n, iso_stress=p0)
+    info = [{"index": 0, "kind": "compaction"}, {"index": 1, "kind": "shear"}]
+    held = summary(cfg, info, h, **kw)
+    assert held["lateral_stress_min_ratio"] == pytest.approx(1.0) and held["confinement_lost"] is False
+    h["stress"][40, 1, 1] = 0.2 * p0
+    lost = summary(cfg, info, h, **kw)
+    assert lost["lateral_stress_min_ratio"] == pytest.approx(0.2) and lost["confinement_lost"] is True
+    assert 0.2 < CONFINEMENT_LOST < 1.0

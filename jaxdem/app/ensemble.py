@@ -27,11 +27,11 @@ from jaxdem.measure.criteria import fit_criteria
 #: Measures of a member's test averaged over seeds in ``by_point``.
 POINT_MEASURES = ("peak_friction_angle_deg", "residual_friction_angle_deg", "dilatancy_angle_deg",
                   "critical_void_ratio", "initial_void_ratio", "axial_strain_at_peak",
-                  "mean_unbalanced_force_index", "max_unbalanced_force_index")
+                  "mean_unbalanced_force_index", "max_unbalanced_force_index", "lateral_stress_min_ratio")
 
 #: Per-member summary keys copied into ``members``.
 MEMBER_KEYS = POINT_MEASURES + ("isotropic_stress_pa", "initial_coordination_number", "final_void_ratio",
-                                "steps")
+                                "steps", "confinement_lost")
 
 
 def by_point(entries: list[dict], value_keys: list[str]) -> list[dict]:
@@ -47,6 +47,8 @@ def by_point(entries: list[dict], value_keys: list[str]) -> list[dict]:
         point = dict(key)
         point["seeds"] = [e["seed"] for e in es]
         point["n"] = len(es)
+        if any("confinement_lost" in e for e in es):
+            point["confinement_lost_seeds"] = [e["seed"] for e in es if e.get("confinement_lost")]
         for m in POINT_MEASURES:
             x = np.asarray([e.get(m, np.nan) for e in es], float)
             x = x[np.isfinite(x)]

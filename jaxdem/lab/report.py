@@ -138,6 +138,13 @@ def path_summary(cfg: dict, h: dict, k: int, iso_stress: float | None = None) ->
     }
 
 
+#: A shear whose lateral stress falls below this fraction of the confining stress, if only for one
+#: record, has lost its confinement (``confinement_lost`` in the summary): a collapse faster than the
+#: servo's bound (``servo.max_strain_rate``) can follow, after which the mobilised friction angle
+#: climbs towards 90° and measures the servo, not the material.
+CONFINEMENT_LOST = 0.5
+
+
 def summary(cfg: dict, stage_info: list[dict], h: dict, *, n_particles: int, dt: float, steps: int,
             iso_stress: float | None) -> dict:
     """The summary of a protocol: its stages and, when it sheared, the measures of the first shear stage
@@ -166,6 +173,8 @@ def summary(cfg: dict, stage_info: list[dict], h: dict, *, n_particles: int, dt:
     lat = [d for d in range(dim) if d != axis]
     ipk = int(np.argmax(phi))
     ufi = h["unbalanced_force_index"][rows][after1]
+    lateral = np.diagonal(h["stress"][rows], axis1=1, axis2=2)[:, lat]
+    confining = iso_stress if iso_stress else float(np.mean(lateral[0]))
     s.update({
         "isotropic_stress_pa": float(np.mean(np.diagonal(h["stress"][at0]))),
         "initial_void_ratio": float(h["void_ratio"][at0]),
@@ -179,9 +188,10 @@ def summary(cfg: dict, stage_info: list[dict], h: dict, *, n_particles: int, dt:
         "final_coordination_number": float(h["coordination_number"][rows][-1]),
         "final_axial_strain": float(strain[-1]),
         "final_volumetric_strain": float(ev[-1]),
-        "lateral_stress_mean_deviation": float(np.mean(np.abs(
-            np.diagonal(h["stress"][rows], axis1=1, axis2=2)[:, lat] / iso_stress - 1.0))
-            if iso_stress else float("nan")),
+        "lateral_stress_mean_deviation": float(np.mean(np.abs(lateral / iso_stress - 1.0))
+                                               if iso_stress else float("nan")),
+        "lateral_stress_min_ratio": float(np.min(lateral) / confining),
+        "confinement_lost": bool(np.min(lateral) < CONFINEMENT_LOST * confining),
         "dilatancy_angle_deg": dilatancy_angle_deg(strain, ev),
         "critical_void_ratio": float(np.mean(h["void_ratio"][rows][late])),
         "max_unbalanced_force_index": float(np.max(ufi)) if ufi.size else float("nan"),
