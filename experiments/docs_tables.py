@@ -1301,16 +1301,19 @@ SILO_PAPER = {
 }
 
 
-def cal_gradients() -> str:
-    """The gradient-validation table (experiments/validate_gradients.py), with its source line."""
-    d = load_json("calibration/validate_gradients.json")
+def cal_gradients(name: str = "validate_gradients") -> str:
+    """A gradient-validation table (experiments/validate_gradients.py), with its source line."""
+    d = load_json(f"calibration/{name}.json")
     v = d["versions"]
-    table_md = (RESULTS / "calibration" / "validate_gradients.md").read_text().strip()
+    table_md = (RESULTS / "calibration" / f"{name}.md").read_text().strip()
     alphas = ", ".join(f"{a:g}" for a in (d["alpha"] if isinstance(d["alpha"], list) else [d["alpha"]]))
     pairs = f"{d['pairs']} antithetic pairs, " if d["pairs"] else ""
+    pathwise = f"α = {alphas}" if alphas else "no pathwise column"
+    done = "" if d.get("complete", True) else (f"; stopped after {len(d['rows'])} of the frictions asked, "
+                                               "the rows it finished")
     return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {pairs}"
-            f"α = {alphas}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
-            f"its value). Command: `{d['command']}`. Source: `{RES}/calibration/validate_gradients.json` "
+            f"{pathwise}{done}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
+            f"its value). Command: `{d['command']}`. Source: `{RES}/calibration/{name}.json` "
             f"({d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
             f"{versions_line(v)}).")
 
@@ -1444,6 +1447,8 @@ if (RESULTS / "friction_sweep_3d_blocked.h5").exists():
     BLOCKS["lab_friction_3d_blocked"] = ("docs/laboratory.md", lambda: sweep_table("friction_sweep_3d_blocked"))
 if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
+if (RESULTS / "calibration" / "validate_gradients_m32.json").exists():
+    BLOCKS["cal_gradients_m32"] = ("docs/calibration.md", lambda: cal_gradients("validate_gradients_m32"))
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
 if (RESULTS / "friction_sweep_3d_free.h5").exists():
