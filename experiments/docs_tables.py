@@ -1311,9 +1311,10 @@ def cal_gradients(name: str = "validate_gradients") -> str:
     pathwise = f"α = {alphas}" if alphas else "no pathwise column"
     done = "" if d.get("complete", True) else (f"; stopped after {len(d['rows'])} of the frictions asked, "
                                                "the rows it finished")
+    command = re.sub(r"--out \S+", f"--out {RES}/calibration/{name}", d["command"])
     return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {pairs}"
             f"{pathwise}{done}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
-            f"its value). Command: `{d['command']}`. Source: `{RES}/calibration/{name}.json` "
+            f"its value). Command: `{command}`. Source: `{RES}/calibration/{name}.json` "
             f"({d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
             f"{versions_line(v)}).")
 
