@@ -1452,6 +1452,9 @@ if (RESULTS / "calibration" / "validate_gradients_m32.json").exists():
     BLOCKS["cal_gradients_m32"] = ("docs/calibration.md", lambda: cal_gradients("validate_gradients_m32"))
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
+if (RESULTS / "friction_sweep_3d_blocked_servo40.h5").exists():
+    BLOCKS["lab_friction_3d_blocked_servo40"] = ("docs/laboratory.md",
+                                                 lambda: sweep_table("friction_sweep_3d_blocked_servo40"))
 if (RESULTS / "friction_sweep_3d_free.h5").exists():
     BLOCKS["lab_friction_3d"] = ("docs/laboratory.md", lambda: sweep_table("friction_sweep_3d_free"))
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
