@@ -826,7 +826,7 @@ def sweep_table(name: str, by: str = "friction") -> str:
     s = summary(name)
     share, top = sweep_unbalanced(name, by)
     low = sweep_confinement(name, by)
-    extra = {k: [f"{100 * share[k]:.1f} %", fmt(top[k], 1), f"{min(low[k]):.2f} ({sum(v < 0.5 for v in low[k])})"]
+    extra = {k: [f"{100 * share[k]:.1f} %", fmt(top[k], 1), f"{min(low[k]):.2f} ({sum(v < CONFINEMENT_LOST for v in low[k])})"]
              for k in share}
     wall = s.get("stages_wall_time_s", s["wall_time_s"])
     return (sweep_points(s, by, extra, ["UFI > 2 % (share)", "largest φ_peak (°)", "lowest σ_lat / σ_lat,0 (seeds < ½)"])
@@ -838,6 +838,11 @@ def sweep_table(name: str, by: str = "friction") -> str:
             "over the confining stress, worst seed, and in brackets the seeds whose lateral stress fell below half "
             f"of it (confinement lost, if only for a record). Source: `{RES}/{name}.h5` (commit {str(s['versions'].get('commit'))[:10]}, "
             f"{versions_line(s['versions'])}).")
+
+
+#: The summary's rule (jaxdem.lab.report.CONFINEMENT_LOST, not imported: these tables read result files only):
+#: a lateral stress below this fraction of the confining stress is a lost confinement.
+CONFINEMENT_LOST = 0.5
 
 
 def sweep_confinement(name: str, by: str = "friction") -> dict:
@@ -912,7 +917,7 @@ def sweep_overview_row(names: tuple[str, ...]) -> list[str]:
     if dynamic:
         text.append(f"not quasi-static from μ {dynamic[0]:g} on (more than 1 % of the shear records above the "
                     "2 % unbalanced-force bound)")
-    lost = {k: sum(v < 0.5 for v in vs) for n in names for k, vs in sweep_confinement(n).items()}
+    lost = {k: sum(v < CONFINEMENT_LOST for v in vs) for n in names for k, vs in sweep_confinement(n).items()}
     lost_at = sorted(k for k, c in lost.items() if c)
     if lost_at:
         first = min(mu for mu, _ in lost_at)

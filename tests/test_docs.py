@@ -217,3 +217,8 @@ def test_generated_block_is_current(block):
     assert docs_tables.block(block) in text, (
         f"{path.name}: block {block} differs from the result files; paste the output of "
         f"`.venv/bin/python experiments/docs_tables.py {block}`")
+
+
+def test_the_tables_count_lost_confinement_by_the_summarys_rule():
+    from jaxdem.lab.report import CONFINEMENT_LOST
+    assert docs_tables.CONFINEMENT_LOST == CONFINEMENT_LOST
