@@ -77,24 +77,62 @@ SHEARED_3D = pytest.mark.xdist_group("sheared_cell_3d")
 
 @SHEARED_3D
 def test_allocation_prunes_as_the_traced_update_does():
-    """The allocation's compiled prune and slot map (one program each) give bitwise the lists of the
-    prune that the traced update runs (radii and skin constants there, arguments here), at the
-    allocation's own capacity and at a tighter one."""
+    """The allocation's prune (the distances compiled, the packing on the host) and its host slot
+    map give bitwise the lists of the prune and slot map that the traced update runs (radii and
+    skin constants there, arguments here), at the allocation's own capacity and width and at
+    tighter ones (which drop pairs, and slots)."""
     import jaxdem.space.neighbors as nb
     _, r, sc = sheared_cell_scene(3)
     fns, st = sc.neighbor_fns, sc.state
     grid, cap = st.neighbors.grid, st.neighbors.idx.shape[1]
     radius = jnp.asarray(fns.radius, st.position.dtype)
+    n = len(r)
+    keep = np.asarray(nb._in_reach_jit(fns.displacement, grid.idx, st.position, st.box, radius, fns.skin))
     for capacity in (cap, cap // 2):
         traced = jax.jit(lambda g, x, b: fns._prune(g, x, b, capacity))(grid.idx, st.position, st.box)
-        compiled = nb._prune_jit(fns.displacement, grid.idx, st.position, st.box, radius, fns.skin, capacity)
-        for a, b in zip(traced, compiled):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    n = len(r)
+        np.testing.assert_array_equal(np.asarray(traced[0]), nb.pack_kept(np.asarray(grid.idx), keep, n, capacity))
+        assert int(traced[1]) == int(keep.sum())
     assert int(traced[1]) > cap // 2  # the tighter capacity dropped pairs: both paths drop the same ones
     width = st.neighbors.slots.shape[1]
-    for a, b in zip(nb.slot_map(st.neighbors.idx, n, width), nb._slot_map_jit(st.neighbors.idx, n, width)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for w in (width, width // 2):
+        traced = jax.jit(lambda i: nb.slot_map(i, n, w))(st.neighbors.idx)
+        host = nb.slot_map_host(np.asarray(st.neighbors.idx), n, w)
+        np.testing.assert_array_equal(np.asarray(traced[0]), host[0])
+        assert bool(traced[1]) == host[1] == (w < nb.max_degree(np.asarray(st.neighbors.idx), n))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_compiled_allocation_is_jax_mds_allocation(dim):
+    """jax-md's ``allocate`` (eager, some 75 small programs) and ours (sizes counted on the host,
+    the list built by jax-md's ``update`` in one program) give the same list: the same pairs in
+    the same order, capacities, cell size and error bits. In periodic cells (sheared, and
+    compressed by 20 % with extra capacity), in free space with and without cells, and in cells
+    too small for a cell list."""
+    rng = np.random.default_rng(3 + dim)
+    scenes = []
+    for n in (40, N[dim]):          # below 64 spheres no cell list; the sheared cell is 3 cells across
+        rows, x, r = relaxed_packing(n, dim, 0.5, seed=20 + dim, iters=0, box_rows=SHEARED[dim])
+        scenes.append((make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
+                                  species_names=["glass"], box_rows=rows), True))
+    n = 1500                        # a loose cloud in free space: cells
+    x, r = rng.uniform(0, 0.2, (n, dim)), rng.uniform(0.002, 0.003, n)
+    scenes.append((make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
+                              species_names=["glass"], domain=[0.2] * dim), False))
+    cells = 0
+    for sc, periodic in scenes:
+        fns, st = sc.neighbor_fns, sc.state
+        for box, extra in ((st.box, 0), (st.box * 0.8, 2)) if periodic else ((None, 0), (None, 3)):
+            kw = {} if box is None else {"box": box}
+            ref = fns.grid_fns.allocate(st.position, extra_capacity=extra, **kw)
+            ours = fns._allocate_grid(st.position, box, extra)
+            np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(ref.idx))
+            assert (ours.max_occupancy, ours.cell_list_capacity) == (ref.max_occupancy, ref.cell_list_capacity)
+            assert int(ours.error.code) == int(ref.error.code)
+            assert (ref.cell_size is None) == (ours.cell_size is None)
+            if ref.cell_size is not None:
+                np.testing.assert_array_equal(np.asarray(ours.cell_size), np.asarray(ref.cell_size))
+            cells += ref.cell_list_capacity is not None
+    assert cells >= 2   # cell lists were compared, not only all-pairs lists
 
 
 def _pair_set(pairs, n):
@@ -310,7 +348,10 @@ def test_slot_map_is_the_stable_grouping_of_slot_ends(x64):
             np.testing.assert_array_equal(np.asarray(s), owner[np.argsort(owner, kind="stable")])
         slots, too_many = slot_map(jnp.asarray(idx), n, width)
         slots = np.asarray(slots)
-    assert not bool(too_many)
+    from jaxdem.space.neighbors import slot_map_host
+    host = slot_map_host(idx, n, width)
+    np.testing.assert_array_equal(host[0], slots)   # the allocation's NumPy slot map: the same codes
+    assert not bool(too_many) and not host[1]
     for p in range(n):
         ends = [k for k in range(2 * c) if owner[k] == p]  # ends i (k < C) then ends j, in slot order
         codes = [k if k < c else -(k - c) - 1 for k in ends]  # end j of slot s is ~s

@@ -1,9 +1,11 @@
 """What a scene can hold: its critical time step and its energy budget (the blow-up guard's limit)."""
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import replace
 
+import jax
 import numpy as np
 
 from jaxdem.app.scenes import materials_from_config
@@ -17,6 +19,17 @@ from jaxdem.physics.contact import NormalLaw, normal_stiffness
 KE_LIMIT_FACTOR = 1.0e3
 #: Overlap (fraction of the mean radius) of the contact whose elastic energy sets the energy floor.
 ELASTIC_SCALE_OVERLAP = 0.01
+
+
+# the budget is taken on the host once per run: each piece one compiled program, not its
+# operations compiled one by one (see docs/performance.md, "Start-up")
+_stiffness_jit = jax.jit(normal_stiffness, static_argnums=0)
+_kinetic_energy_jit = jax.jit(kinetic_energy)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _overlaps_jit(displacement, position, box, radius, i, j):
+    return sphere_pairs(displacement, position, box, radius, i, j).overlap
 
 
 def critical_time_step_of(cfg: dict, scene) -> float:
@@ -54,7 +67,7 @@ def energy_budget(cfg: dict, scene, steps: int) -> dict:
     n = scene.n
 
     def stiffness(e_star, r_star):
-        return np.asarray(normal_stiffness(law, e_star, r_star, lin))
+        return np.asarray(_stiffness_jit(law, e_star, r_star, lin))
 
     # elastic energy of the initial overlaps, over the neighbor-list pairs
     radius = np.asarray(params.radius)
@@ -63,7 +76,7 @@ def energy_budget(cfg: dict, scene, steps: int) -> dict:
     i, j = idx[0], idx[1]
     valid = (i < n) & (j < n)
     i, j = i[valid], j[valid]
-    overlap = sphere_pairs(scene.space.displacement, state.position, state.box, params.radius, i, j).overlap
+    overlap = _overlaps_jit(scene.space.displacement, state.position, state.box, params.radius, i, j)
     delta = np.maximum(np.asarray(overlap), 0.0)
     ri, rj = radius[i], radius[j]
     e_pair = np.asarray(params.pairs.effective_young)[species[i], species[j]]
@@ -74,7 +87,7 @@ def energy_budget(cfg: dict, scene, steps: int) -> dict:
                                      np.asarray(params.wall_normal)).overlap, 0.0)
         kw = stiffness(np.asarray(params.walls.effective_young)[species], np.broadcast_to(radius[:, None], dw.shape))
         u0 += float(np.sum(kw * dw ** (p + 1) / (p + 1)))
-    ke0 = float(kinetic_energy(scene.params, scene.state))
+    ke0 = float(_kinetic_energy_jit(scene.params, scene.state))
     duration = steps * float(params.dt)
     g = float(np.linalg.norm(np.asarray(params.gravity))) if scene.features.gravity else 0.0
     mass = np.asarray(params.mass)

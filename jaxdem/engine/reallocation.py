@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -15,6 +16,10 @@ from jaxdem.space.neighbors import (PAIR_LIST_OVERFLOW, allocate, error_bits, la
                                     remap_pair_history, resize, sizes)
 
 _PEC = partition.PartitionErrorCode
+# a reallocation runs on the host between chunks: each piece one compiled program (kept by the
+# persistent compilation cache), not its operations compiled and run one by one
+_remap_jit = jax.jit(remap_pair_history, static_argnums=3)
+_refresh_jit = jax.jit(segments.refresh, static_argnums=(0, 1))
 
 
 def _grown(nb, code: int) -> dict:
@@ -68,12 +73,12 @@ def reallocate(scene: Scene, state: State, code: int) -> tuple[Scene, State]:
         if not more:
             break
         new = resize(fns, new, state.position, now, **_grown(new, more))
-    remap = lambda h: None if h is None else remap_pair_history(nb.idx, h, new.idx, scene.n)
+    remap = lambda h: None if h is None else _remap_jit(nb.idx, h, new.idx, scene.n)
     state = replace(state, neighbors=new, pair_history=remap(state.pair_history),
                     pair_rolling=remap(state.pair_rolling), pair_bridge=remap(state.pair_bridge),
                     reference_position=state.position, reference_box=state.box)
     if scene.features.n_segments:   # the candidate list too is valid only around the reference positions
-        state = segments.refresh(scene.features, scene.space, scene.params, state)
+        state = _refresh_jit(scene.features, scene.space, scene.params, state)
     info, got = dict(scene.info), sizes(new)
     info["neighbor_alloc"] = {"position": np.asarray(state.position), "box": np.asarray(alloc_box),
                               "extra_capacity": int(extra), "count_box": np.asarray(state.box),

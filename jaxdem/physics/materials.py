@@ -17,6 +17,9 @@ differentiated and swept without recompiling.
 """
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 from jaxdem.jaxmd import dataclasses
 
@@ -62,6 +65,7 @@ def _compliances(mat: MaterialTable):
     return (1.0 - mat.poisson_ratio**2) / mat.young_modulus, (2.0 - mat.poisson_ratio) / mat.shear_modulus
 
 
+@functools.partial(jax.jit, static_argnames=("exponent", "stiffness_ratio"))   # one program at scene set-up
 def mix_pairs(mat: MaterialTable, exponent: float, stiffness_ratio=None) -> PairTable:
     """Sphere–sphere pair table for every pair of species.
 
@@ -82,6 +86,7 @@ def mix_pairs(mat: MaterialTable, exponent: float, stiffness_ratio=None) -> Pair
     return PairTable(e_star, g_star, mu, damping_ratio_from_restitution(rest, exponent), ratio, mu_r)
 
 
+@functools.partial(jax.jit, static_argnames=("exponent", "stiffness_ratio"))
 def mix_walls(mat: MaterialTable, wall_material: jnp.ndarray, exponent: float, stiffness_ratio=None) -> PairTable:
     """Sphere–wall pair table, shape ``(n_species, n_walls)``.
 

@@ -98,7 +98,9 @@ class NeighborSetup:
             return BinnedPairListFns(space.displacement, np.asarray(radius, float), self.skin, self.r_list,
                                      self.capacity_multiplier, self.periodic, extent)
         return PairListFns(self.make(space.jax_md_displacement, box), space.displacement,
-                           np.asarray(radius, float), self.skin, self.capacity_multiplier, self.periodic)
+                           np.asarray(radius, float), self.skin, self.capacity_multiplier, self.periodic,
+                           grid_setup=_GridSetup(self.r_list, None if self.periodic else np.asarray(box, np.float32),
+                                                 self.use_cell_list))
 
 
 @dataclasses.dataclass
@@ -165,16 +167,35 @@ class _ValueArray(np.ndarray):
         return hash((self.shape, np.asarray(self).tobytes()))
 
 
-def prune_candidates(displacement, grid_idx, position, box, radius, skin, capacity: int):
-    """The candidate pairs ``grid_idx`` (jax-md's list) within ``radius_i + radius_j + skin``,
-    packed into ``(2, capacity)`` slots (padding ``n``), and their count."""
+def candidates_in_reach(displacement, grid_idx, position, box, radius, skin):
+    """Which candidate pairs ``grid_idx`` (jax-md's list, padding ``n``) are closer than
+    ``radius_i + radius_j + skin``."""
     n = position.shape[0]
     i, j = grid_idx[0], grid_idx[1]
     valid = i < n
     ic, jc = jnp.where(valid, i, 0), jnp.where(valid, j, 0)
     d = jax.vmap(displacement, (0, 0, None))(position[jc], position[ic], box)
     reach = radius[ic] + radius[jc] + skin
-    keep = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
+    return valid & (jnp.sum(d * d, axis=-1) < reach * reach)
+
+
+_in_reach_jit = jax.jit(candidates_in_reach, static_argnames=("displacement",))
+
+
+def pack_kept(grid_idx: np.ndarray, keep: np.ndarray, n: int, capacity: int) -> np.ndarray:
+    """:func:`prune_candidates`' packing on the host: the kept pairs in order in the first
+    ``capacity − 1`` slots (the rest dropped), padding ``n`` after them."""
+    kept = np.flatnonzero(keep)[:capacity - 1]
+    idx = np.full((2, capacity), n, np.int32)
+    idx[:, :len(kept)] = grid_idx[:, kept]
+    return idx
+
+
+def prune_candidates(displacement, grid_idx, position, box, radius, skin, capacity: int):
+    """The candidate pairs ``grid_idx`` (jax-md's list) within ``radius_i + radius_j + skin``,
+    packed into ``(2, capacity)`` slots (padding ``n``), and their count."""
+    n = position.shape[0]
+    keep = candidates_in_reach(displacement, grid_idx, position, box, radius, skin)
     slot = jnp.cumsum(keep) - 1
     # slot `capacity` = dropped; the last slot stays padding even on overflow (see slot_map)
     slot = jnp.where(keep & (slot < capacity - 1), slot, capacity)
@@ -183,17 +204,49 @@ def prune_candidates(displacement, grid_idx, position, box, radius, skin, capaci
     return idx, count
 
 
-_prune_jit = jax.jit(prune_candidates, static_argnames=("displacement", "capacity"))
-
-
-@functools.partial(jax.jit, static_argnums=1)
-def _max_degree(idx, n: int):
-    return jnp.max(jnp.bincount(idx.reshape(-1), length=n + 1)[:n])
+def max_degree(idx: np.ndarray, n: int) -> int:
+    """The most slots one particle takes part in (host side)."""
+    return int(np.bincount(np.asarray(idx).reshape(-1), minlength=n + 1)[:n].max()) if n else 0
 
 
 #: (space, cell size, multiplier) → (the functions that made it, jax-md's cell-list functions); see
 #: :meth:`PairListFns._shared_cell_list_fn`
 _CELL_LIST_FNS: dict = {}
+
+
+@dataclass(frozen=True)
+class _GridSetup:
+    """What jax-md's list functions were made with: the cutoff (r_list), the box in free space
+    (float32, as jax-md keeps it) and whether it uses cells."""
+
+    cutoff: float
+    box: np.ndarray | None
+    use_cell_list: bool
+
+
+_fractional_cell_size_jit = jax.jit(partition._fractional_cell_size, static_argnums=1)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _grid_update_jit(update, position, template, **kw):
+    return update(position, template, **kw)
+
+
+def _max_cell_filling(position: np.ndarray, box_size, cell_size) -> int:
+    """The most particles in one cell, as ``partition.count_cell_filling`` counts them for
+    ``partition.cell_list(box_size, cell_size)``, in NumPy."""
+    dim = position.shape[1]
+    if isinstance(box_size, np.ndarray):   # as cell_list converts its arguments
+        box_size = box_size.reshape(1, -1) if box_size.ndim == 1 else box_size
+    _, size, per_side, count = partition._cell_dimensions(dim, box_size, cell_size)
+    per_side = np.asarray(per_side, np.int32)
+    index = np.mod(np.asarray(position / size).astype(np.int32), per_side)
+    if per_side.size == 1:
+        mult = np.asarray([[int(per_side) ** d for d in range(dim)]], np.int32)
+    else:
+        mult = np.cumprod(np.concatenate(([1], per_side.reshape(-1)[:-1]))).astype(np.int32)
+    hashes = np.sum(index * mult, axis=1)
+    return int(np.bincount(hashes, minlength=count).max()) if len(hashes) else 0
 
 
 class PairListFns:
@@ -203,13 +256,16 @@ class PairListFns:
     """
 
     def __init__(self, grid_fns, displacement, radius, skin: float, capacity_multiplier: float,
-                 periodic: bool = False):
+                 periodic: bool = False, grid_setup: "_GridSetup | None" = None):
         self.grid_fns = grid_fns
         self.displacement = displacement
         self.radius = radius
         self.skin = skin
         self.capacity_multiplier = capacity_multiplier
         self.periodic = periodic
+        # what ``grid_fns`` were made with: the list is then allocated by one compiled program
+        # (``None``: by jax-md's own allocate, op by op)
+        self.grid_setup = grid_setup
 
     def _prune(self, grid_idx, position, box, capacity: int, radius=None):
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
@@ -227,6 +283,56 @@ class PairListFns:
         key = (space, cells, self.capacity_multiplier)
         return _CELL_LIST_FNS.setdefault(key, (self.grid_fns, grid.cell_list_fn))[1]
 
+    def _allocate_grid(self, position, box, extra_capacity: int):
+        """jax-md's list as its ``allocate`` makes it, with its sizes found on the host and the
+        list built by one compiled program: its ``update`` on a list of those sizes.
+
+        jax-md's ``allocate`` runs eagerly, about 75 small XLA programs compiled one by one (some
+        5 s of a small scene's start); here it is the cell size (one small program), the cell
+        capacity (counted with NumPy as ``partition.count_cell_filling`` counts), and ``update``,
+        which the persistent compilation cache keeps. The list is the same list
+        (``tests/test_physics_neighbors.py`` compares the two)."""
+        g = self.grid_setup
+        n, dim = position.shape
+        cm = self.capacity_multiplier
+        cell_size, cell_fn, cell_capacity = None, None, None
+        if g.use_cell_list:
+            if self.periodic:
+                cell_size = np.asarray(_fractional_cell_size_jit(jnp.asarray(box), g.cutoff))
+                unit = 1.0
+            else:   # jax-md's cutoff is an array: a 0-d float64 array here too (the same rounding)
+                cell_size, unit = np.asarray(g.cutoff), g.box
+            if np.all(cell_size < np.asarray(unit) / 3.0):
+                cell_capacity = int(_max_cell_filling(np.asarray(position), unit, cell_size) * cm) + int(extra_capacity)
+                cell_fn = self._cell_list_fn_for(unit, cell_size)
+        # the candidates at full width (every slot of the cells around each particle, or every
+        # particle), then cut to jax-md's capacity
+        per_row = 3 ** dim * cell_capacity if cell_fn is not None else n
+        full = max(1, min(n * per_row, n * (n - 1) // 2))
+        template = partition.NeighborList(jnp.zeros((2, full), jnp.int32), position,
+                                          partition.PartitionError(jnp.zeros((), jnp.uint8)), cell_capacity, full,
+                                          partition.OrderedSparse, cell_size, cell_fn, self.grid_fns.update)
+        kw = {} if box is None else {"box": box}
+        with quiet_scatter_warning():
+            grid = _grid_update_jit(self.grid_fns.update, position, template, **kw)
+        idx = np.asarray(grid.idx)
+        occupancy = int(np.sum(idx[0] < n))
+        max_occupancy = min(int(occupancy * cm + n * int(extra_capacity)), idx.shape[1], n * (n - 1) // 2)
+        over = occupancy > max_occupancy
+        return std_dataclasses.replace(grid, idx=jnp.asarray(idx[:, :max_occupancy]), max_occupancy=max_occupancy,
+                                       error=grid.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW,
+                                                               jnp.asarray(over)))
+
+    def _cell_list_fn_for(self, unit, cell_size):
+        """jax-md's cell-list functions for cells of ``cell_size`` dividing ``unit``, shared as
+        :meth:`_shared_cell_list_fn` shares them."""
+        cells = tuple(float(c) for c in np.ravel(np.asarray(cell_size)))
+        space = "periodic" if self.periodic else ("free", id(self.grid_fns))
+        key = (space, cells, self.capacity_multiplier)
+        if key not in _CELL_LIST_FNS:
+            _CELL_LIST_FNS[key] = (self.grid_fns, partition.cell_list(unit, cell_size, self.capacity_multiplier))
+        return _CELL_LIST_FNS[key][1]
+
     def allocate(self, position, box=None, extra_capacity: int = 0, count_box=None, min_capacity: int = 0,
                  min_width: int = 0) -> PairList:
         """A new list. ``box`` sizes jax-md's cells (and grid capacity, ``extra_capacity``
@@ -234,7 +340,10 @@ class PairListFns:
         ``capacity_multiplier`` times the pairs and the largest particle degree counted in
         ``count_box`` (default ``box``), and at least ``min_capacity``/``min_width``."""
         kw = {} if box is None else {"box": box}
-        grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
+        if self.grid_setup is None:
+            grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
+        else:
+            grid = self._allocate_grid(position, box, extra_capacity)
         if grid.cell_size is not None:
             # jax-md keeps the cell size, static metadata of the list, as a jax array; jax then
             # cannot compare the tree structures of two scenes with equal shapes in one process
@@ -242,20 +351,21 @@ class PairListFns:
             grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
         if grid.cell_list_fn is not None:
             grid = std_dataclasses.replace(grid, cell_list_fn=self._shared_cell_list_fn(grid))
-        box_now = jnp.eye(position.shape[1], dtype=position.dtype) if box is None else box
+        box_now = jnp.asarray(np.eye(position.shape[1]), position.dtype) if box is None else box
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
-        # host side: each piece one compiled program, not dozens of op-by-op dispatches
-        _, count = _prune_jit(self.displacement, grid.idx, position, count_at, radius, self.skin, 1)
+        # host side: the distances in one compiled program, the packing and the slot map in NumPy
+        keep = np.asarray(_in_reach_jit(self.displacement, grid.idx, position, count_at, radius, self.skin))
+        count = int(keep.sum())
         n = position.shape[0]
         # one slot more than the pairs, always: the last slot stays padding (see slot_map)
-        capacity = max(min(max(int(int(count) * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]),
-                       int(count) + 1)
-        idx, _ = _prune_jit(self.displacement, grid.idx, position, count_at, radius, self.skin, capacity)
-        degree = int(_max_degree(idx, n)) if n else 0
+        capacity = max(min(max(int(count * self.capacity_multiplier), int(min_capacity)), grid.idx.shape[1]),
+                       count + 1)
+        idx = pack_kept(np.asarray(grid.idx), keep, n, capacity)
+        degree = max_degree(idx, n)
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
-        slots, _ = _slot_map_jit(idx, n, width)
-        return PairList(idx, slots, grid, jnp.asarray(False))
+        slots, _ = slot_map_host(idx, n, width)
+        return PairList(jnp.asarray(idx), jnp.asarray(slots), grid, jnp.asarray(False))
 
     def update(self, position, pairs: PairList, box=None, radius=None) -> PairList:
         """The list rebuilt at ``position`` with ``pairs``' shapes. ``radius`` (traced, default the
@@ -378,9 +488,9 @@ class BinnedPairListFns:
             # each chunk's block holds its particles' rows at the longest row: no spill, and a small block
             idx, _, _, _, _ = self._build(position, count_at, radius, cells, cell_size, run_capacity, capacity,
                                           row_capacity=max(1, int(row_max)))
-        degree = int(np.bincount(np.asarray(idx).reshape(-1), minlength=n + 1)[:n].max()) if n else 0
+        degree = max_degree(idx, n)
         width = max(1, min(max(math.ceil(degree * self.capacity_multiplier), int(min_width)), 2 * capacity))
-        slots, _ = _slot_map_jit(idx, n, width)
+        slots = jnp.asarray(slot_map_host(np.asarray(idx), n, width)[0])
         grid = binned.BinnedGrid(partition.PartitionError(jnp.zeros((), jnp.uint8)), cells, run_capacity,
                                  _ValueArray(np.asarray(cell_size, float)), None, partition.OrderedSparse)
         return PairList(idx, slots, grid, jnp.asarray(False))
@@ -437,7 +547,21 @@ def slot_map(idx, n: int, width: int):
     return slots[:n], jnp.max(degree, initial=0) > width
 
 
-_slot_map_jit = jax.jit(slot_map, static_argnums=(1, 2))
+def slot_map_host(idx: np.ndarray, n: int, width: int):
+    """:func:`slot_map` in NumPy (the same codes: a stable sort of the slot ends by particle),
+    for allocations on the host."""
+    c = idx.shape[1]
+    owner = np.asarray(idx, np.int32).reshape(-1)
+    order = np.argsort(owner, kind="stable").astype(np.int32)
+    sorted_owner = owner[order]
+    start = np.searchsorted(sorted_owner, np.arange(n + 1, dtype=np.int32), side="left").astype(np.int32)
+    rank = np.arange(2 * c, dtype=np.int32) - start[sorted_owner]
+    code = np.where(order < c, order, ~(order - c)).astype(np.int32)
+    slots = np.full((n + 1, width), c - 1, np.int32)
+    fits = rank < width
+    slots[sorted_owner[fits], rank[fits]] = code[fits]
+    degree = start[1:] - start[:-1]
+    return slots[:n], bool(degree.max(initial=0) > width)
 
 
 @contextlib.contextmanager
@@ -505,8 +629,13 @@ def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
     n = position.shape[0]
     shell = PairList(jnp.full((2, want["capacity"]), n, jnp.int32), jnp.zeros((n, want["width"]), jnp.int32),
                      std_dataclasses.replace(pairs.grid, **fields), jnp.asarray(False))
-    with quiet_scatter_warning():
-        return fns.update(position, shell, **({} if box is None else {"box": jnp.asarray(box)}))
+    with quiet_scatter_warning():   # one compiled program, not the update's ops one by one
+        return _update_jit(fns.update, position, shell, **({} if box is None else {"box": jnp.asarray(box)}))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _update_jit(update, position, pairs, **kw):
+    return update(position, pairs, **kw)
 
 
 def on_ladder_sizes(sizes_: dict) -> dict:
