@@ -19,6 +19,7 @@ the above).
 
     .venv/bin/python experiments/bench_startup.py                 # 3 rounds
     .venv/bin/python experiments/bench_startup.py --rounds 1 --steps 600
+    .venv/bin/python experiments/bench_startup.py --compiles      # XLA compiles of one run, by module
 
 Prints a table and writes experiments/results/startup.json and .png.
 """
@@ -92,13 +93,55 @@ def one(case: str, work: Path, steps: int, numba_dir: Path, xla_dir: Path) -> di
             "n_particles": summary["n_particles"]}
 
 
+def count_compiles(steps: int) -> None:
+    """Run the scene in this process, the compilation cache off, and print every XLA compilation
+    by the jaxdem function that asked for it (the innermost jaxdem frame), with its seconds."""
+    import collections
+    import logging
+    import traceback
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "lattice.toml"
+        cfg.write_text(_scene_toml(steps))
+        os.environ["JAXDEM_CACHE_DIR"] = "off"
+        import jax
+        count, secs = collections.Counter(), collections.Counter()
+
+        class Compiles(logging.Handler):
+            def emit(self, record):
+                msg = record.getMessage()
+                if not msg.startswith("Finished XLA compilation"):
+                    return
+                frames = [f for f in traceback.extract_stack() if f"{os.sep}jaxdem{os.sep}" in f.filename]
+                key = f"{Path(frames[-1].filename).name}:{frames[-1].name}" if frames else "(outside jaxdem)"
+                count[key] += 1
+                secs[key] += float(msg.rsplit(" in ", 1)[-1].split(" sec")[0])
+
+        log = logging.getLogger("jax")
+        log.addHandler(Compiles())
+        log.setLevel(logging.DEBUG)
+        log.propagate = False
+        jax.config.update("jax_log_compiles", True)
+        from jaxdem.cli import main as cli
+        sys.argv = ["jaxdem", "run", str(cfg), "--out", str(Path(d) / "out.h5")]
+        try:
+            cli()
+        except SystemExit:
+            pass
+    print(f"\n{sum(count.values())} XLA compilations, {sum(secs.values()):.1f} s:")
+    for key, c in sorted(count.items(), key=lambda kv: -secs[kv[0]]):
+        print(f"{c:5d} {secs[key]:6.2f} s  {key}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--out", default=str(HERE / "results" / "startup"))
+    ap.add_argument("--compiles", action="store_true", help="count the XLA compilations of one run and stop")
     a = ap.parse_args()
     sys.path.insert(0, str(ROOT))
+    if a.compiles:
+        return count_compiles(a.steps)
     from jaxdem.app.run import source_revision
     revision = source_revision()
     rows = []
