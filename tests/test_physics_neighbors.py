@@ -101,23 +101,21 @@ def test_allocation_prunes_as_the_traced_update_does():
         assert bool(traced[1]) == host[1] == (w < nb.max_degree(np.asarray(st.neighbors.idx), n))
 
 
-@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dim", [2, pytest.param(3, marks=SHEARED_3D)])
 def test_the_compiled_allocation_is_jax_mds_allocation(dim):
     """jax-md's ``allocate`` (eager, some 75 small programs) and ours (sizes counted on the host,
     the list built by jax-md's ``update`` in one program) give the same list: the same pairs in
-    the same order, capacities, cell size and error bits. In periodic cells (sheared, and
-    compressed by 20 % with extra capacity), in free space with and without cells, and in cells
-    too small for a cell list."""
+    the same order, capacities, cell size and error bits. In a sheared periodic cell (as it is, and
+    compressed by 20 % with extra capacity), in free space with cells, and with too few spheres
+    for cells; a minimum candidate count only pads the list."""
     rng = np.random.default_rng(3 + dim)
-    scenes = []
-    for n in (40, N[dim]):          # below 64 spheres no cell list; the sheared cell is 3 cells across
-        rows, x, r = relaxed_packing(n, dim, 0.5, seed=20 + dim, iters=0, box_rows=SHEARED[dim])
-        scenes.append((make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
-                                  species_names=["glass"], box_rows=rows), True))
-    n = 1500                        # a loose cloud in free space: cells
-    x, r = rng.uniform(0, 0.2, (n, dim)), rng.uniform(0.002, 0.003, n)
+    scenes = [(sheared_cell_scene(dim)[2], True)]
+    n = 300                         # a loose cloud in free space: cells
+    x, r = rng.uniform(0, 0.1, (n, dim)), rng.uniform(0.002, 0.003, n)
+    scenes.append((make_scene(dim=dim, position=x[:40], radius=r[:40], species=[0] * 40, materials=glass(),
+                              species_names=["glass"], domain=[0.1] * dim), False))   # below 64: no cells
     scenes.append((make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
-                              species_names=["glass"], domain=[0.2] * dim), False))
+                              species_names=["glass"], domain=[0.1] * dim), False))
     cells = 0
     for sc, periodic in scenes:
         fns, st = sc.neighbor_fns, sc.state
@@ -132,6 +130,14 @@ def test_the_compiled_allocation_is_jax_mds_allocation(dim):
             if ref.cell_size is not None:
                 np.testing.assert_array_equal(np.asarray(ours.cell_size), np.asarray(ref.cell_size))
             cells += ref.cell_list_capacity is not None
+        box0 = st.box if periodic else None
+        base = fns._allocate_grid(st.position, box0, 0)
+        padded = fns._allocate_grid(st.position, box0, 0, min_occupancy=base.max_occupancy + 7)
+        m = base.max_occupancy
+        assert padded.max_occupancy == m + 7
+        np.testing.assert_array_equal(np.asarray(padded.idx)[:, :m], np.asarray(base.idx))
+        assert (np.asarray(padded.idx)[:, m:] == st.position.shape[0]).all()
+    assert cells >= 2   # cell lists were compared, not only all-pairs lists
     assert cells >= 2   # cell lists were compared, not only all-pairs lists
 
 

@@ -283,7 +283,7 @@ class PairListFns:
         key = (space, cells, self.capacity_multiplier)
         return _CELL_LIST_FNS.setdefault(key, (self.grid_fns, grid.cell_list_fn))[1]
 
-    def _allocate_grid(self, position, box, extra_capacity: int):
+    def _allocate_grid(self, position, box, extra_capacity: int, min_occupancy: int = 0):
         """jax-md's list as its ``allocate`` makes it, with its sizes found on the host and the
         list built by one compiled program: its ``update`` on a list of those sizes.
 
@@ -291,7 +291,9 @@ class PairListFns:
         5 s of a small scene's start); here it is the cell size (one small program), the cell
         capacity (counted with NumPy as ``partition.count_cell_filling`` counts), and ``update``,
         which the persistent compilation cache keeps. The list is the same list
-        (``tests/test_physics_neighbors.py`` compares the two)."""
+        (``tests/test_physics_neighbors.py`` compares the two), but holds at least
+        ``min_occupancy`` candidates (padding): the pruned list's ``min_capacity`` is then not
+        capped by a candidate list sized for a looser state than the one expected."""
         g = self.grid_setup
         n, dim = position.shape
         cm = self.capacity_multiplier
@@ -317,7 +319,8 @@ class PairListFns:
             grid = _grid_update_jit(self.grid_fns.update, position, template, **kw)
         idx = np.asarray(grid.idx)
         occupancy = int(np.sum(idx[0] < n))
-        max_occupancy = min(int(occupancy * cm + n * int(extra_capacity)), idx.shape[1], n * (n - 1) // 2)
+        max_occupancy = min(max(int(occupancy * cm + n * int(extra_capacity)), int(min_occupancy)), idx.shape[1],
+                            n * (n - 1) // 2)
         over = occupancy > max_occupancy
         return std_dataclasses.replace(grid, idx=jnp.asarray(idx[:, :max_occupancy]), max_occupancy=max_occupancy,
                                        error=grid.error.update(partition.PartitionErrorCode.NEIGHBOR_LIST_OVERFLOW,
@@ -343,7 +346,7 @@ class PairListFns:
         if self.grid_setup is None:
             grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
         else:
-            grid = self._allocate_grid(position, box, extra_capacity)
+            grid = self._allocate_grid(position, box, extra_capacity, min_occupancy=min_capacity)
         if grid.cell_size is not None:
             # jax-md keeps the cell size, static metadata of the list, as a jax array; jax then
             # cannot compare the tree structures of two scenes with equal shapes in one process
