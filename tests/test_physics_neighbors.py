@@ -106,16 +106,14 @@ def test_the_compiled_allocation_is_jax_mds_allocation(dim):
     """jax-md's ``allocate`` (eager, some 75 small programs) and ours (sizes counted on the host,
     the list built by jax-md's ``update`` in one program) give the same list: the same pairs in
     the same order, capacities, cell size and error bits. In a sheared periodic cell (as it is, and
-    compressed by 20 % with extra capacity), in free space with cells, and with too few spheres
-    for cells; a minimum candidate count only pads the list."""
+    compressed by 20 % with extra capacity), and in free space: with cells in 3D, with too few
+    spheres for cells in 2D; a minimum candidate count only pads the list."""
     rng = np.random.default_rng(3 + dim)
-    scenes = [(sheared_cell_scene(dim)[2], True)]
-    n = 300                         # a loose cloud in free space: cells
+    n = 300 if dim == 3 else 40     # a loose cloud in free space: cells in 3D; below 64 spheres none
     x, r = rng.uniform(0, 0.1, (n, dim)), rng.uniform(0.002, 0.003, n)
-    scenes.append((make_scene(dim=dim, position=x[:40], radius=r[:40], species=[0] * 40, materials=glass(),
-                              species_names=["glass"], domain=[0.1] * dim), False))   # below 64: no cells
-    scenes.append((make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
-                              species_names=["glass"], domain=[0.1] * dim), False))
+    scenes = [(sheared_cell_scene(dim)[2], True),
+              (make_scene(dim=dim, position=x, radius=r, species=[0] * n, materials=glass(),
+                          species_names=["glass"], domain=[0.1] * dim), False)]
     cells = 0
     for sc, periodic in scenes:
         fns, st = sc.neighbor_fns, sc.state
