@@ -1,6 +1,8 @@
 """An explicit scene (``[particles]``) from its config to its result: guards, checkpoints, resume."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from jaxdem.app.budget import check_time_step, default_ke_limit, energy_budget
@@ -35,14 +37,14 @@ def run_explicit(cfg: dict, *, checkpoint_path=None, resume=None) -> tuple[dict,
     steps = r["steps"] if "steps" in r else max(1, int(round(r["duration"] / dt)))
     budget = energy_budget(cfg, scene, steps)
     ke_limit = default_ke_limit(cfg, budget)
-    config_text = dump_toml(cfg)
+    config_text = functools.cache(lambda: dump_toml(cfg))   # written with the first checkpoint, if any
     snap = None
     if resume is not None:
         data = read_checkpoint(resume)
         check_resume_config(data["config"], cfg, resume)
         snap = load_checkpoint(resume, scene, data)
     on_checkpoint = None if checkpoint_path is None else (
-        lambda s: save_checkpoint(checkpoint_path, s, config_text))
+        lambda s: save_checkpoint(checkpoint_path, s, config_text()))
 
     base = {"experiment": "explicit", "dim": cfg["dim"], "n_particles": scene.n, "precision": cfg["precision"],
             "dt_s": dt, "critical_dt_s": crit, "ke_limit_j": ke_limit, "energy_budget_j": budget["total"],
