@@ -256,16 +256,14 @@ class PairListFns:
     """
 
     def __init__(self, grid_fns, displacement, radius, skin: float, capacity_multiplier: float,
-                 periodic: bool = False, grid_setup: "_GridSetup | None" = None):
+                 periodic: bool, grid_setup: _GridSetup):
         self.grid_fns = grid_fns
         self.displacement = displacement
         self.radius = radius
         self.skin = skin
         self.capacity_multiplier = capacity_multiplier
         self.periodic = periodic
-        # what ``grid_fns`` were made with: the list is then allocated by one compiled program
-        # (``None``: by jax-md's own allocate, op by op)
-        self.grid_setup = grid_setup
+        self.grid_setup = grid_setup   # what ``grid_fns`` were made with (see :meth:`_allocate_grid`)
 
     def _prune(self, grid_idx, position, box, capacity: int, radius=None):
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
@@ -278,10 +276,12 @@ class PairListFns:
         closures depend only on the cell size and the box the cells divide, which is the unit
         cell in a periodic space (fractional coordinates) and the box these functions were made
         with in free space, so one per cell size (per these functions in free space) serves."""
-        cells = tuple(float(c) for c in np.ravel(np.asarray(grid.cell_size)))
+        return _CELL_LIST_FNS.setdefault(self._cells_key(grid.cell_size), (self.grid_fns, grid.cell_list_fn))[1]
+
+    def _cells_key(self, cell_size):
+        cells = tuple(float(c) for c in np.ravel(np.asarray(cell_size)))
         space = "periodic" if self.periodic else ("free", id(self.grid_fns))
-        key = (space, cells, self.capacity_multiplier)
-        return _CELL_LIST_FNS.setdefault(key, (self.grid_fns, grid.cell_list_fn))[1]
+        return space, cells, self.capacity_multiplier
 
     def _allocate_grid(self, position, box, extra_capacity: int, min_occupancy: int = 0):
         """jax-md's list as its ``allocate`` makes it, with its sizes found on the host and the
@@ -329,9 +329,7 @@ class PairListFns:
     def _cell_list_fn_for(self, unit, cell_size):
         """jax-md's cell-list functions for cells of ``cell_size`` dividing ``unit``, shared as
         :meth:`_shared_cell_list_fn` shares them."""
-        cells = tuple(float(c) for c in np.ravel(np.asarray(cell_size)))
-        space = "periodic" if self.periodic else ("free", id(self.grid_fns))
-        key = (space, cells, self.capacity_multiplier)
+        key = self._cells_key(cell_size)
         if key not in _CELL_LIST_FNS:
             _CELL_LIST_FNS[key] = (self.grid_fns, partition.cell_list(unit, cell_size, self.capacity_multiplier))
         return _CELL_LIST_FNS[key][1]
@@ -342,11 +340,7 @@ class PairListFns:
         per particle and per cell); the pair capacity and the slot-map width are
         ``capacity_multiplier`` times the pairs and the largest particle degree counted in
         ``count_box`` (default ``box``), and at least ``min_capacity``/``min_width``."""
-        kw = {} if box is None else {"box": box}
-        if self.grid_setup is None:
-            grid = self.grid_fns.allocate(position, extra_capacity=extra_capacity, **kw)
-        else:
-            grid = self._allocate_grid(position, box, extra_capacity, min_occupancy=min_capacity)
+        grid = self._allocate_grid(position, box, extra_capacity, min_occupancy=min_capacity)
         if grid.cell_size is not None:
             # jax-md keeps the cell size, static metadata of the list, as a jax array; jax then
             # cannot compare the tree structures of two scenes with equal shapes in one process
