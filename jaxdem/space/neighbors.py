@@ -210,7 +210,7 @@ def max_degree(idx: np.ndarray, n: int) -> int:
 
 
 #: (space, cell size, multiplier) → (the functions that made it, jax-md's cell-list functions); see
-#: :meth:`PairListFns._shared_cell_list_fn`
+#: :meth:`PairListFns._cell_list_fn_for`
 _CELL_LIST_FNS: dict = {}
 
 
@@ -228,8 +228,9 @@ _fractional_cell_size_jit = jax.jit(partition._fractional_cell_size, static_argn
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _grid_update_jit(update, position, template, **kw):
-    return update(position, template, **kw)
+def _update_jit(update, position, pairs, **kw):
+    """A list's ``update`` as one compiled program (allocation and resizing run on the host)."""
+    return update(position, pairs, **kw)
 
 
 def _max_cell_filling(position: np.ndarray, box_size, cell_size) -> int:
@@ -269,15 +270,6 @@ class PairListFns:
         radius = jnp.asarray(self.radius if radius is None else radius, position.dtype)
         return prune_candidates(self.displacement, grid_idx, position, box, radius, self.skin, capacity)
 
-    def _shared_cell_list_fn(self, grid):
-        """One cell-list function per cell size. jax-md makes new closures at every allocation
-        and keeps them in the list's static fields, which compiled programs are keyed on: a
-        reallocated list, even with the same shapes and cells, compiled every program anew. The
-        closures depend only on the cell size and the box the cells divide, which is the unit
-        cell in a periodic space (fractional coordinates) and the box these functions were made
-        with in free space, so one per cell size (per these functions in free space) serves."""
-        return _CELL_LIST_FNS.setdefault(self._cells_key(grid.cell_size), (self.grid_fns, grid.cell_list_fn))[1]
-
     def _cells_key(self, cell_size):
         cells = tuple(float(c) for c in np.ravel(np.asarray(cell_size)))
         space = "periodic" if self.periodic else ("free", id(self.grid_fns))
@@ -311,12 +303,17 @@ class PairListFns:
         # particle), then cut to jax-md's capacity
         per_row = 3 ** dim * cell_capacity if cell_fn is not None else n
         full = max(1, min(n * per_row, n * (n - 1) // 2))
+        # the cell size is static metadata of the list: compared by value (jax-md keeps a jax
+        # array, and jax then cannot compare the tree structures of two scenes with equal shapes
+        # in one process, a parameter sweep: "exception raised while checking equality of
+        # metadata fields")
+        cell_size = None if cell_size is None else _ValueArray(np.asarray(cell_size))
         template = partition.NeighborList(jnp.zeros((2, full), jnp.int32), position,
                                           partition.PartitionError(jnp.zeros((), jnp.uint8)), cell_capacity, full,
                                           partition.OrderedSparse, cell_size, cell_fn, self.grid_fns.update)
         kw = {} if box is None else {"box": box}
         with quiet_scatter_warning():
-            grid = _grid_update_jit(self.grid_fns.update, position, template, **kw)
+            grid = _update_jit(self.grid_fns.update, position, template, **kw)
         idx = np.asarray(grid.idx)
         occupancy = int(np.sum(idx[0] < n))
         max_occupancy = min(max(int(occupancy * cm + n * int(extra_capacity)), int(min_occupancy)), idx.shape[1],
@@ -327,8 +324,13 @@ class PairListFns:
                                                                jnp.asarray(over)))
 
     def _cell_list_fn_for(self, unit, cell_size):
-        """jax-md's cell-list functions for cells of ``cell_size`` dividing ``unit``, shared as
-        :meth:`_shared_cell_list_fn` shares them."""
+        """jax-md's cell-list functions for cells of ``cell_size`` dividing ``unit``, one per cell
+        size. jax-md makes new closures at every allocation and keeps them in the list's static
+        fields, which compiled programs are keyed on: a reallocated list, even with the same
+        shapes and cells, compiled every program anew. The closures depend only on the cell size
+        and the box the cells divide, which is the unit cell in a periodic space (fractional
+        coordinates) and the box these functions were made with in free space, so one per cell
+        size (per these functions in free space) serves."""
         key = self._cells_key(cell_size)
         if key not in _CELL_LIST_FNS:
             _CELL_LIST_FNS[key] = (self.grid_fns, partition.cell_list(unit, cell_size, self.capacity_multiplier))
@@ -341,13 +343,6 @@ class PairListFns:
         ``capacity_multiplier`` times the pairs and the largest particle degree counted in
         ``count_box`` (default ``box``), and at least ``min_capacity``/``min_width``."""
         grid = self._allocate_grid(position, box, extra_capacity, min_occupancy=min_capacity)
-        if grid.cell_size is not None:
-            # jax-md keeps the cell size, static metadata of the list, as a jax array; jax then
-            # cannot compare the tree structures of two scenes with equal shapes in one process
-            # (a parameter sweep): "exception raised while checking equality of metadata fields".
-            grid = std_dataclasses.replace(grid, cell_size=_ValueArray(np.asarray(grid.cell_size)))
-        if grid.cell_list_fn is not None:
-            grid = std_dataclasses.replace(grid, cell_list_fn=self._shared_cell_list_fn(grid))
         box_now = jnp.asarray(np.eye(position.shape[1]), position.dtype) if box is None else box
         count_at = box_now if count_box is None else jnp.asarray(count_box, position.dtype)
         radius = jnp.asarray(self.radius, position.dtype)
@@ -629,10 +624,6 @@ def resize(fns, pairs: PairList, position, box=None, **new) -> PairList:
     with quiet_scatter_warning():   # one compiled program, not the update's ops one by one
         return _update_jit(fns.update, position, shell, **({} if box is None else {"box": jnp.asarray(box)}))
 
-
-@functools.partial(jax.jit, static_argnums=0)
-def _update_jit(update, position, pairs, **kw):
-    return update(position, pairs, **kw)
 
 
 def on_ladder_sizes(sizes_: dict) -> dict:
