@@ -13,7 +13,9 @@ d(peak angle)/dμ gets a bootstrap 95 % interval over the packings. An estimator
 |estimate − reference| ≤ 15 % of |reference| + 2 standard errors (of both) and its own standard
 error is at most half of |reference| (:func:`agrees`: an estimate too noisy to tell the slope from
 zero agrees with nothing; with a reference that noisy the comparison is undecided, "?"). Writes ``experiments/results/calibration/validate_gradients.{json,md,png}``
-and prints the table; ``--rescore`` rewrites them from the stored rows with the current rule.
+and prints the table; ``--rescore`` rewrites them from the stored rows with the current rule;
+``--resume`` keeps the rows of the stored JSON (same config, packings, h and columns) and runs only the
+frictions it lacks, each row naming the commit that measured it.
 """
 from __future__ import annotations
 
@@ -119,11 +121,31 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--out", default="experiments/results/calibration/validate_gradients")
     ap.add_argument("--rescore", action="store_true", help="rewrite the outputs from the stored JSON's rows")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the stored JSON's rows and run only the frictions it lacks")
     args = ap.parse_args(argv)
     out = ROOT / args.out
     if args.rescore:
         write(json.loads(out.with_suffix(".json").read_text()), out)
         return
+    kept, runs = [], []
+    if args.resume:
+        old = json.loads(out.with_suffix(".json").read_text())
+        same = {"config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
+                "alpha": args.alpha}
+        wrong = {k: (old[k], v) for k, v in same.items() if old[k] != v}
+        if wrong:
+            sys.exit(f"--resume: the stored run differs in {wrong} (stored, asked)")
+        kept = old["rows"]
+        for r in kept:
+            r.setdefault("commit", old["versions"].get("commit"))
+        runs = old.get("runs", [{"commit": old["versions"].get("commit"), "date": old["date"],
+                                 "preparation_s": old["preparation_s"], "command": old["command"]}])
+        done = {round(r["mu"], 9) for r in kept}
+        args.mu = [mu for mu in args.mu if round(mu, 9) not in done]
+        print(f"resuming: {len(kept)} frictions kept, {len(args.mu)} to run: {args.mu}", flush=True)
+        if not args.mu:
+            return
 
     import jax
     from jaxdem.app.calibrate import packings
@@ -133,7 +155,7 @@ def main(argv=None):
     cfg = load_config(ROOT / args.config, [f"calibration.seeds={list(range(1, args.packings + 1))}",
                                            "run.progress=false", *args.set])
     stack = versions()
-    rows = []
+    rows = list(kept)
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
         t0 = time.perf_counter()
@@ -152,7 +174,8 @@ def main(argv=None):
             estimates = {"fd_h": fd_h, "fd_h2": fd_h2}
             if k:
                 estimates["smoothing"] = np.einsum("km,k->m", (resp[4:4 + k] - resp[4 + k:]) / 2.0, eps / h) / k
-            row = {"mu": mu, "peak_deg": float(np.mean(resp[:4])), "eval_s": t_eval, "jvp_s": {}}
+            row = {"mu": mu, "peak_deg": float(np.mean(resp[:4])), "eval_s": t_eval, "jvp_s": {},
+                   "commit": stack.get("commit")}
             for alpha in args.alpha:
                 t0 = time.perf_counter()
                 _, tangent = model.jvp(np.array([mu]), np.array([1.0]), alpha=alpha)
@@ -166,11 +189,14 @@ def main(argv=None):
             print(json.dumps(row), flush=True)
             # the outputs are rewritten after every friction, so that a run stopped early leaves the
             # frictions it finished (``complete`` says whether every asked friction is in)
+            command = "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])
+            this = {"commit": stack.get("commit"), "date": datetime.date.today().isoformat(),
+                    "preparation_s": prep, "command": command}
             result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
                       "config": args.config, "packings": args.packings, "h": args.h, "pairs": args.pairs,
                       "alpha": args.alpha, "preparation_s": prep, "rows": sorted(rows, key=lambda r: r["mu"]),
-                      "complete": len(rows) == len(args.mu),
-                      "command": "python experiments/validate_gradients.py " + " ".join(argv or sys.argv[1:])}
+                      "complete": len(rows) == len(kept) + len(args.mu), "runs": [*runs, this],
+                      "command": command.replace(" --resume", "")}
             write(result, out)
 
 
