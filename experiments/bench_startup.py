@@ -6,7 +6,9 @@ configs/bench/periodic_3d.toml), 100 steps. Three cases, each a fresh process, i
 rounds:
 
 * ``cold``: nothing cached (a fresh Numba cache and a fresh compilation cache): the first run on a
-  machine;
+  machine; and ``cold_serial``, the same with the fused pass's driver compiled in the process itself
+  (``JAXDEM_COMPILE_ASIDE=0``) instead of by a helper process on the other core, the two taking turns
+  in each round;
 * ``first``: the fused pass's Numba kernels cached, the compilation cache empty: the first run of
   this kind of scene;
 * ``second``: both caches warm: every later run.
@@ -39,7 +41,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-CASES = ("cold", "first", "second")
+CASES = ("cold", "cold_serial", "first", "second")
 PARTS = ("imports_s", "config_s", "setup_s", "compile_s", "run_s", "rest_s")
 
 
@@ -70,6 +72,8 @@ def _env(numba_dir: Path, xla_dir: Path) -> dict:
 
 def one(case: str, work: Path, steps: int, numba_dir: Path, xla_dir: Path) -> dict:
     env = _env(numba_dir, xla_dir)
+    if case == "cold_serial":
+        env["JAXDEM_COMPILE_ASIDE"] = "0"
     cfg = work / "lattice.toml"
     cfg.write_text(_scene_toml(steps))
     jaxdem = [sys.executable, "-m", "jaxdem"]
@@ -149,22 +153,26 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as d:
             d = Path(d)
             numba_dir, xla_dir = d / "numba", d / "xla"
-            for case in CASES:
+            colds = ["cold", "cold_serial"] if r % 2 == 0 else ["cold_serial", "cold"]
+            for case in colds + ["first", "second"]:
                 if case == "first":   # Numba's kernels stay, the compilation cache goes
                     import shutil
                     shutil.rmtree(xla_dir, ignore_errors=True)
-                row = one(case, d, a.steps, numba_dir, xla_dir)
+                if case == "cold_serial":   # caches of its own, left aside
+                    row = one(case, d, a.steps, d / "numba_serial", d / "xla_serial")
+                else:
+                    row = one(case, d, a.steps, numba_dir, xla_dir)
                 row["round"] = r
                 rows.append(row)
-                print(f"round {r} {case:>6}: {row['wall_s']:5.1f} s = imports {row['imports_s']:.1f} + config "
+                print(f"round {r} {case:>11}: {row['wall_s']:5.1f} s = imports {row['imports_s']:.1f} + config "
                       f"{row['config_s']:.1f} + set-up "
                       f"{row['setup_s']:.1f} + compile {row['compile_s']:.1f} + run {row['run_s']:.1f} + rest "
                       f"{row['rest_s']:.1f}", flush=True)
     med = {c: {k: statistics.median(r[k] for r in rows if r["case"] == c) for k in ("wall_s",) + PARTS}
            for c in CASES}
-    print(f"\n{'case':>7} {'wall (s)':>9} " + " ".join(f"{p[:-2]:>9}" for p in PARTS) + "   (medians)")
+    print(f"\n{'case':>11} {'wall (s)':>9} " + " ".join(f"{p[:-2]:>9}" for p in PARTS) + "   (medians)")
     for c in CASES:
-        print(f"{c:>7} {med[c]['wall_s']:>9.1f} " + " ".join(f"{med[c][p]:>9.1f}" for p in PARTS))
+        print(f"{c:>11} {med[c]['wall_s']:>9.1f} " + " ".join(f"{med[c][p]:>9.1f}" for p in PARTS))
     import jax
     import numpy as np
     from bench_throughput import _cpu_model

@@ -538,11 +538,12 @@ def perf_startup() -> str:
     """Start-up of a whole `jaxdem run` process (bench_startup.py): medians per case and part."""
     d = load_json("startup.json")
     m, git = d["meta"], d["meta"].get("git", {})
-    names = {"cold": "first run on the machine (no cache)", "first": "first run of this scene (Numba's cache warm)",
-             "second": "every later run (both caches warm)"}
+    names = {"cold": "first run on the machine (no cache)",
+             "cold_serial": "the same, the fused pass's driver compiled in the process (no helper)",
+             "first": "first run of this scene (Numba's cache warm)", "second": "every later run (both caches warm)"}
     parts = ("imports_s", "config_s", "setup_s", "compile_s", "run_s", "rest_s")
     rows = []
-    for case in ("cold", "first", "second"):
+    for case in [c for c in names if c in d["medians"]]:
         med = d["medians"][case]
         walls = [r["wall_s"] for r in d["rows"] if r["case"] == case]
         rows.append([names[case], f"{med['wall_s']:.1f}", span(walls, 1)] + [f"{med[p]:.1f}" for p in parts])

@@ -88,3 +88,27 @@ def test_writing_a_large_config_is_linear_and_reads_back(n):
     assert validate_config(tomllib.loads(text)) == cfg
     # 4x the lists: a linear writer takes about 4x the time, a quadratic one 16x
     assert big_s < 10 * max(small_s, 1e-3), (big_s, small_s)
+
+
+@pytest.mark.skipif(not __import__("jaxdem.engine.fused", fromlist=["x"]).available(), reason="needs numba")
+def test_the_driver_compiles_aside_only_where_it_is_not_known_cached(monkeypatch, tmp_path):
+    """compile_driver_aside starts one helper process per floating type, none where the driver's
+    marker says it was compiled on this machine or where it is turned off; the helper compiles (or
+    loads) the driver and writes that marker where this process's handlers live."""
+    from jaxdem.engine import fused
+    real_folder = fused._handler_folder()
+    real = np.float64
+    file_name, _ = fused._driver_file(real)
+    monkeypatch.setattr(fused, "_handler_folder", lambda: tmp_path)
+    monkeypatch.setattr(fused, "_drivers", {})
+    monkeypatch.setattr(fused, "_aside", {})
+    monkeypatch.setenv("JAXDEM_COMPILE_ASIDE", "0")
+    assert not fused.compile_driver_aside(real) and not fused._aside
+    monkeypatch.delenv("JAXDEM_COMPILE_ASIDE")
+    (tmp_path / file_name).with_suffix(".ready").touch()
+    assert not fused.compile_driver_aside(real) and not fused._aside
+    (tmp_path / file_name).with_suffix(".ready").unlink()
+    assert fused.compile_driver_aside(real)
+    assert not fused.compile_driver_aside(real)          # one helper per floating type
+    assert fused._aside[real].wait(timeout=300) == 0
+    assert (real_folder / file_name).with_suffix(".ready").exists()

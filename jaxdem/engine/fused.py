@@ -950,6 +950,59 @@ if HAVE_NUMBA:
         return getattr(module, attr)
 
     _drivers: dict = {}
+    _driver_names: dict = {}
+    _aside: dict = {}
+
+    def _driver_file(real) -> tuple[str, str]:
+        """The driver's module file name and source for ``real`` (computed once a process)."""
+        real = np.dtype(real).type
+        if real not in _driver_names:
+            src = driver_module_source(real)
+            _driver_names[real] = (driver_module_name(real, src), src)
+        return _driver_names[real]
+
+    def _ready_marker(file_name: str) -> Path:
+        """The file that says a handler module was compiled (or loaded) on this machine once."""
+        return (_handler_folder() / file_name).with_suffix(".ready")
+
+    def compile_driver_aside(real) -> bool:
+        """Start compiling the driver for ``real`` in a helper process, unless it is known to be
+        in Numba's cache (its :func:`_ready_marker`) or a helper was started already. Returns
+        whether one was started.
+
+        On a machine that has never compiled it, the driver costs about 6 s of Numba compiling
+        and the feature set's piece about 4 s, one after the other, on one core. The scene's
+        set-up calls this as soon as it knows that the fused pass will run: the driver then
+        compiles on another core while this process builds the scene, compiles the piece
+        itself (:func:`_make_handler` takes the piece first), and loads the driver from the
+        cache. The helper holds the driver's lock (:func:`_one_process_at_a_time`), so this
+        process waits for it rather than compiling the driver a second time; if the helper fails,
+        the lock is released and this process compiles the driver as before.
+        ``JAXDEM_COMPILE_ASIDE=0`` turns it off."""
+        real = np.dtype(real).type
+        if os.environ.get("JAXDEM_COMPILE_ASIDE", "1") == "0" or real in _aside or real in _drivers:
+            return False
+        file_name, _ = _driver_file(real)
+        if _ready_marker(file_name).exists():
+            return False
+        import subprocess
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])]))
+        code = f"from jaxdem.engine import fused; fused._load_driver(fused.np.{np.dtype(real).name})"
+        _aside[real] = subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return True
+
+    def _load_driver(real):
+        """The compiled driver for ``real``: from this process's table, else compiled or loaded
+        from Numba's cache (and its :func:`_ready_marker` written)."""
+        real = np.dtype(real).type
+        if real not in _drivers:
+            numba.get_num_threads()
+            file_name, src = _driver_file(real)
+            _drivers[real] = _compiled(file_name, src, "driver")
+            _ready_marker(file_name).touch()
+        return _drivers[real]
 
     def _make_handler(real, flags):
         """The typed FFI handler for the floating type ``real`` and the feature ``flags``, in three
@@ -962,12 +1015,13 @@ if HAVE_NUMBA:
         (which must stay alive as long as it)."""
         real = np.dtype(real).type
         numba.get_num_threads()   # starts Numba's threading layer, whose symbols a cached parallel loop links to
-        if real not in _drivers:
-            src = driver_module_source(real)
-            _drivers[real] = _compiled(driver_module_name(real, src), src, "driver")
-        driver = _drivers[real]
+        # the piece first: a driver compiling aside (compile_driver_aside) goes on meanwhile
         src = piece_module_source(real, flags)
         piece = _compiled(piece_module_name(real, flags, src), src, "piece")
+        driver = _load_driver(real)
+        helper = _aside.get(real)
+        if helper is not None:
+            helper.poll()                    # reaped if done; a helper still running is left to finish
         driver_address, piece_address = driver.address, piece.address
 
         @cfunc(types.voidptr(types.CPointer(types.int64)))

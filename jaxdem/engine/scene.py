@@ -265,6 +265,9 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
             CPU and numba is installed (see :func:`use_fused_pairs`).
     """
     dtype = _dtype(precision)
+    fused_pairs = use_fused_pairs(pair_kernel)
+    if fused_pairs:
+        fused.compile_driver_aside(dtype)   # on a machine that has not compiled it yet: on another core
     law = NormalLaw(model)
     position = np.asarray(position, float).reshape(-1, dim)
     n = position.shape[0]
@@ -326,7 +329,7 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         dim=dim, law=law, rotation=rotates, tangential=bool(tangential),
         normal_damping=bool(dashpot), n_walls=len(walls), gravity=gravity is not None,
         periodic=periodic, deforming=bool(deforming), global_damping=True, local_damping=True,
-        fused_pairs=use_fused_pairs(pair_kernel), rolling=bool(rolling),
+        fused_pairs=fused_pairs, rolling=bool(rolling),
         n_segments=len(segments) + len(triangles), capillary="" if capillary is None else capillary.law,
         discharge=exit_level is not None)
 
