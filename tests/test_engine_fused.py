@@ -146,6 +146,26 @@ def test_fused_step_sums_match_reference(case, virial):
         assert got.virial is None
 
 
+@pytest.mark.parametrize("case", ["3d_hertz", "2d_hertz_damped", "3d_float32", "2d_deforming", "3d_rolling",
+                                  "2d_linear_rolling"])
+def test_a_call_with_the_contact_set_sums_what_a_step_sums_bitwise(case):
+    """A call that writes the contact set forms loop 2's terms from it (no packed rows): its
+    forces, moments and new histories are bitwise those of the time step's call."""
+    kw = {"3d_rolling": dict(dim=3, rolling=True), "2d_linear_rolling": dict(dim=2, model="linear", rolling=True,
+                                                                             restitution=0.8)}.get(case, CASES.get(case))
+    sc, st = _scene(**kw)
+    f = sc.with_features(fused_pairs=True).features
+    with_set = jax.jit(functools.partial(evaluate, f, sc.space))(sc.params, st)
+    step = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=False))(sc.params, st)
+    assert with_set.pairs is not None and step.pairs is None
+    assert np.count_nonzero(np.asarray(with_set.torque)) > sc.n // 2
+    for name in ("force", "torque", "pair_history", "pair_rolling"):
+        a, b = getattr(with_set, name, None), getattr(step, name, None)
+        if a is None:
+            continue
+        assert np.array_equal(np.asarray(a), np.asarray(b)), name
+
+
 def test_fused_results_do_not_depend_on_the_thread_count():
     """The loops are cut into pieces per thread, but every sum is taken in one fixed order
     (particle sums in slot-map order, the virial over whole blocks of slots in block order):
@@ -383,11 +403,14 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     from numba import njit
     options = {k: v for k, v in fused.slot_pass.targetoptions.items() if k != "nopython"}
     loop = njit(**{**options, "cache": False})(fused.slot_pass.py_func)   # compiled (and typed) here
-    outs = {}
+    outs, packs = {}, {}
     for real in (np.float32, np.float64):
         ops = _one_pair_operands(real)
-        loop(flags, True, True, 0, fused.BLOCK, *ops)
+        loop(flags, True, True, 0, fused.BLOCK, *ops)        # with the contact set
         outs[real] = ops
+        ops = _one_pair_operands(real)
+        loop(flags, False, True, 0, fused.BLOCK, *ops)       # a time step's call: the packed rows
+        packs[real] = ops
     sig = next(s for s in loop.signatures if s[6].dtype == fused.types.float32)
     typemap = loop.overloads[sig].type_annotation.typemap
     names = ("dist", "inv", "depth", "root", "k", "fn", "kt_el", "rate", "keep", "ktdt", "scale", "tx", "limit",
@@ -395,9 +418,12 @@ def test_a_float32_scene_computes_loop_one_in_float32():
     kinds = {name: {str(t) for v, t in typemap.items() if v.split(".")[0] == name} for name in names}
     assert all(kinds[name] == {"float32"} for name in names), kinds
     f32, f64 = outs[np.float32], outs[np.float64]
-    for k in (22, 23, 24, 25, 27, 28, 29):   # ft_out, mr_out, bridge_out, packed, branch, normal, fn_out
+    for k in (22, 23, 24, 27, 28, 29):   # ft_out, mr_out, bridge_out, branch, normal, fn_out
         assert np.any(f64[k][0] != 0)
         np.testing.assert_allclose(f32[k][0], f64[k][0], rtol=2e-6, atol=1e-6 * np.max(np.abs(f64[k][0])))
+    p32, p64 = packs[np.float32][25][0], packs[np.float64][25][0]          # packed
+    assert np.any(p64 != 0) and np.all(outs[np.float64][25] == 0)          # written only without the contact set
+    np.testing.assert_allclose(p32, p64, rtol=2e-6, atol=1e-6 * np.max(np.abs(p64)))
 
 
 @pytest.mark.skipif(not fused.available(), reason="numba not installed")

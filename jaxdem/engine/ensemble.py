@@ -42,6 +42,7 @@ from jax import lax
 
 from jaxdem.engine import reallocation
 from jaxdem.engine.guards import SimulationError, check_memory_maps, first_failure, guard_fields
+from jaxdem.engine.memory import return_free_memory
 from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.runner import RunOutput
@@ -257,6 +258,7 @@ def _compiled_chunk(batch: Batch, capacity, record_every, stop_fn, args, devices
     with quiet_scatter_warning():
         # the members' states are a copy taken for this chunk (the running ones): updated in place
         _CACHE[key] = jax.jit(chunk, donate_argnums=(1,)).lower(*args).compile()
+        return_free_memory()
     return _CACHE[key], _time.perf_counter() - t0
 
 

@@ -15,7 +15,9 @@ neighbor slots and the particles, the way LIGGGHTS or YADE write a pair style:
    no input overlaps, so it gathers the particle data into SIMD lanes (AVX2/AVX-512 on
    x86, at the CPU's full width: :func:`_wide_vectors`); a second loop copies the block
    out: the new tangential force, and a packed row per slot of what loop 2 sums (the
-   force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`), and
+   force on i, n × F_t and δ/2: one cache line in 3D float64, :func:`packed_width`; a call
+   that writes the contact set has no packed rows: its loop 2 forms the same terms from the
+   contact set, :func:`particle_pass_contacts`, so that a record's call does not hold both), and
    with rolling resistance (:data:`FLAG_ROLLING`) the new rolling moment of the slot, with
    liquid bridges (:data:`FLAG_CAPILLARY`) whether its bridge holds (its pull is in the
    slot's normal force, across a gap too).
@@ -182,7 +184,7 @@ OUTPUTS = (
     Operand("ft_out", "real", ("capacity", "dim")),   # the new tangential forces (history)
     Operand("force", "real", ("n", "dim")),
     Operand("torque", "real", ("n", "angular")),
-    Operand("packed", "real", ("capacity", "packed")),   # loop 1 → loop 2 (scratch)
+    Operand("packed", "real", ("packed_rows", "packed")),   # loop 1 → loop 2 (scratch; one row with the contact set)
     Operand("virial", "real", ("dim2",)),
     Operand("mr_out", "real", ("rolling", "angular")),   # the new rolling moments (one row without rolling)
     Operand("bridge_out", "real", ("bridges", 1)),       # the new liquid bridges (one row when dry)
@@ -203,12 +205,14 @@ ALIASES = {[op.name for op in INPUTS].index(a): [op.name for op in OUTPUTS].inde
 
 
 def _sizes(n: int, dim: int, capacity: int, width: int, n_species: int, rolling: bool = False,
-           capillary: bool = False) -> dict:
+           capillary: bool = False, contact_set: bool = False) -> dict:
     """The sizes operand shapes are written in (``rolling``: rows of the rolling history, the
     capacity with rolling resistance, else 1, a placeholder the loops never read; ``bridges`` and
-    ``wet`` alike: the capacity and n with liquid bridges, else 1)."""
+    ``wet`` alike: the capacity and n with liquid bridges, else 1; ``packed_rows``: the capacity,
+    or 1 for a call that writes the contact set, whose loop 2 reads that instead)."""
     return dict(n=n, dim=dim, angular=1 if dim == 2 else 3, capacity=capacity, width=width,
                 species2=n_species * n_species, packed=packed_width(dim), dim2=dim * dim,
+                packed_rows=1 if contact_set else capacity,
                 rolling=capacity if rolling else 1, bridges=capacity if capillary else 1, wet=n if capillary else 1)
 
 
@@ -467,11 +471,8 @@ if HAVE_NUMBA:
                     out[_HALF * BLOCK + b] = half * depth
             for b in range(m):
                 s = first - lo + b
-                fx, fy = out[_FX * BLOCK + b], out[_FY * BLOCK + b]
-                packed[s, 0], packed[s, 1] = fx, fy
                 ft_out[s, 0], ft_out[s, 1] = out[_TX * BLOCK + b], out[_TY * BLOCK + b]
                 if three:
-                    packed[s, 2] = out[_FZ * BLOCK + b]
                     ft_out[s, 2] = out[_TZ * BLOCK + b]
                 if rolling:
                     if three:
@@ -481,13 +482,19 @@ if HAVE_NUMBA:
                         mr_out[s, 0] = out[_RZ * BLOCK + b]
                 if capillary:
                     bridge_out[s, 0] = out[_BRIDGE * BLOCK + b]
-                if moments:
+            if not contacts:    # what loop 2 sums; with the contact set it reads that instead
+                for b in range(m):
+                    s = first - lo + b
+                    packed[s, 0], packed[s, 1] = out[_FX * BLOCK + b], out[_FY * BLOCK + b]
                     if three:
-                        packed[s, mcol], packed[s, mcol + 1] = out[_MX * BLOCK + b], out[_MY * BLOCK + b]
-                        packed[s, mcol + 2] = out[_MZ * BLOCK + b]
-                    else:
-                        packed[s, mcol] = out[_MZ * BLOCK + b]
-                    packed[s, hcol] = out[_HALF * BLOCK + b]
+                        packed[s, 2] = out[_FZ * BLOCK + b]
+                    if moments:
+                        if three:
+                            packed[s, mcol], packed[s, mcol + 1] = out[_MX * BLOCK + b], out[_MY * BLOCK + b]
+                            packed[s, mcol + 2] = out[_MZ * BLOCK + b]
+                        else:
+                            packed[s, mcol] = out[_MZ * BLOCK + b]
+                        packed[s, hcol] = out[_HALF * BLOCK + b]
             if contacts:
                 for b in range(m):
                     s = first - lo + b
@@ -585,6 +592,64 @@ if HAVE_NUMBA:
                 torque[q, 0] = mz
 
     @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
+    def particle_pass_contacts(lo, hi, n_slots, moments, rolling, slots, radius, ft, normal, fn, over, mr, force,
+                               torque):
+        """Loop 2 of a call that writes the contact set (:data:`FLAG_CONTACTS`): the sums of
+        :func:`particle_pass`, each slot's terms formed from its contact set and new tangential
+        force (``ft``) instead of a packed row. They are the numbers loop 1 packs (the force on i
+        F_t − F_n n, n × F_t and δ/2, δ the overlap where positive), by the same operations, so the
+        sums are bitwise those of :func:`particle_pass`; the call needs no packed buffer beside the
+        contact set (`tests/test_engine_fused.py`)."""
+        d = force.shape[1]
+        a = torque.shape[1]
+        width = slots.shape[1]
+        last = n_slots - 1
+        zero, one, half = _real(0.0, ft), _real(1.0, ft), _real(0.5, ft)
+        for p in range(lo, hi):
+            q = p - lo
+            fx, fy, fz = zero, zero, zero
+            mx, my, mz = zero, zero, zero
+            gx, gy, gz = zero, zero, zero
+            rp = radius[p]
+            for c in range(width):
+                code = slots[p, c]
+                if code == last:
+                    break
+                on_j = code < 0
+                s = ~code if on_j else code
+                sign = -one if on_j else one
+                net = fn[s]
+                fx += sign * (ft[s, 0] - net * normal[s, 0])
+                fy += sign * (ft[s, 1] - net * normal[s, 1])
+                if d == 3:
+                    fz += sign * (ft[s, 2] - net * normal[s, 2])
+                if moments:
+                    depth = over[s] if over[s] > zero else zero
+                    lever = rp - half * depth
+                    if a == 3:
+                        mx += lever * (normal[s, 1] * ft[s, 2] - normal[s, 2] * ft[s, 1])
+                        my += lever * (normal[s, 2] * ft[s, 0] - normal[s, 0] * ft[s, 2])
+                        mz += lever * (normal[s, 0] * ft[s, 1] - normal[s, 1] * ft[s, 0])
+                    else:
+                        mz += lever * (normal[s, 0] * ft[s, 1] - normal[s, 1] * ft[s, 0])
+                if rolling:
+                    if a == 3:
+                        gx += sign * mr[s, 0]
+                        gy += sign * mr[s, 1]
+                        gz += sign * mr[s, 2]
+                    else:
+                        gz += sign * mr[s, 0]
+            if rolling:
+                mx, my, mz = mx + gx, my + gy, mz + gz
+            force[q, 0], force[q, 1] = fx, fy
+            if d == 3:
+                force[q, 2] = fz
+            if a == 3:
+                torque[q, 0], torque[q, 1], torque[q, 2] = mx, my, mz
+            else:
+                torque[q, 0] = mz
+
+    @njit(boundscheck=False, error_model="numpy", cache=True, nogil=True)
     def slot_piece(flags, k, blocks_address, block_rows, operands):
         """Piece k of loop 1's ``control[0]`` pieces: the pieces share out the real pairs (the
         head of the list) in whole blocks, so the virial's block sums (into the ``block_rows``
@@ -631,7 +696,7 @@ if HAVE_NUMBA:
         (control, idx, pos, vel, omega, box, lgrad, radius, mass, species, e_star, damping, friction, kratio,
          rolling_mu, share, scalars, history, roll_hist, bridge_hist, slots, ft_out, force, torque, packed, virial,
          mr_out, bridge_out, branch, normal, fn_out, over_out) = operands
-        pieces, want_virial, flags = control[0], control[2] != 0, control[3]
+        pieces, contacts, want_virial, flags = control[0], control[1] != 0, control[2] != 0, control[3]
         n = pos.shape[0]
         d = pos.shape[1]
         n_blocks = (np.searchsorted(idx[0], n) + BLOCK - 1) // BLOCK
@@ -644,8 +709,12 @@ if HAVE_NUMBA:
         for k in prange(pieces):   # loop 2
             lo = (k * n) // pieces
             hi = ((k + 1) * n) // pieces
-            particle_pass(lo, hi, idx.shape[1], moments, rolling, slots, radius, packed, mr_out, force[lo:hi],
-                          torque[lo:hi])
+            if contacts:
+                particle_pass_contacts(lo, hi, idx.shape[1], moments, rolling, slots, radius, ft_out, normal, fn_out,
+                                       over_out, mr_out, force[lo:hi], torque[lo:hi])
+            else:
+                particle_pass(lo, hi, idx.shape[1], moments, rolling, slots, radius, packed, mr_out, force[lo:hi],
+                              torque[lo:hi])
         for c in range(d * d):
             virial[c] = 0.0
         if want_virial:
@@ -1130,7 +1199,7 @@ def fused_pair_sums(features, params, state, contact_set: bool = True, virial: b
     chunks = max(1, min(numba.get_num_threads() * CHUNKS_PER_THREAD, capacity // 512))
     flags = flags_of(features) | (FLAG_ONE_SPECIES if pt.effective_young.size == 1 else 0)
     wet = bool(features.capillary)
-    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling, wet)
+    sizes = _sizes(n, dim, capacity, width, pt.effective_young.shape[0], features.rolling, wet, contact_set)
     flat = lambda t: jnp.asarray(t).reshape(-1)
     values = dict(
         control=np.array([chunks, contact_set, virial, flags & ~ASKED], np.int32), idx=idx, pos=state.position, vel=state.velocity,

@@ -49,6 +49,7 @@ from jax import lax
 
 from jaxdem.engine import reallocation
 from jaxdem.engine.guards import SimulationError, check_memory_maps, checks, first_failure, guard_fields
+from jaxdem.engine.memory import return_free_memory
 from jaxdem.engine.progress import Progress
 from jaxdem.engine.record import measure
 from jaxdem.engine.scene import Scene
@@ -173,6 +174,7 @@ def _compiled_chunk(scene: Scene, capacity, record_every, trajectory, stop_fn, a
     fn = _chunk_fn(scene, capacity, record_every, trajectory, stop_fn)
     with quiet_scatter_warning():
         _CACHE[key] = fn.lower(*args).compile()
+    return_free_memory()   # what the compiler freed, before the chunk's working set comes on top
     return _CACHE[key], _time.perf_counter() - t0
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from jaxdem.engine import fused
 from jaxdem.engine import segments as segments_mod
+from jaxdem.engine.memory import return_free_memory
 from jaxdem.engine.servo import strain_rate_control
 from jaxdem.engine.state import Features, Params, State
 from jaxdem.engine.step import make_step
@@ -437,5 +438,6 @@ def make_scene(*, dim: int, position, radius, species, materials: dict[str, Mate
         info["neighbor_alloc"] = {"position": np.asarray(pos_internal), "box": np.asarray(box_j * alloc_box_factor),
                                   "extra_capacity": 0, "count_box": np.asarray(box_j),
                                   "min_capacity": int(min_pair_capacity), "min_width": int(min_pair_width)}
+    return_free_memory()   # the set-up's temporaries, freed into the C heap
     return Scene(features, space, setup, fns, params, state, tuple(species_names), dtype, alloc_box_factor,
                  info=info, order=perm)
