@@ -111,3 +111,25 @@ def test_a_shear_whose_lateral_stress_collapses_reports_its_confinement_lost():
     lost = summary(cfg, info, h, **kw)
     assert lost["lateral_stress_min_ratio"] == pytest.approx(0.2) and lost["confinement_lost"] is True
     assert 0.2 < CONFINEMENT_LOST < 1.0
+
+
+@pytest.mark.parametrize("kind", ["shear", "unload", "stress_path", "equilibrate", "compaction"])
+def test_a_stage_sets_its_own_servo_gain_and_held_axes_bound(kind):
+    """``servo_gain`` (every running stage) and ``servo_max_strain_rate`` (the stages that drive
+    one axis and hold the others) are the stage's own, the servo table's where absent, and the
+    held axes' bound is never below 4 × strain_rate."""
+    from jaxdem.lab.stages import STAGE_KINDS, StageContext
+    dim = 3
+    ctx = StageContext(dim, np.float64, 20.0, 10.0, 1e5, np.eye(dim), 0.6)
+    st = {"kind": kind, "strain_rate": 5.0, "axis": 0, "axial_strain": 0.2, "target_stress": 1e5,
+          "unbalanced_force_tol": 0.01, "b": 0.5, "deviatoric_strain": 0.1}
+    held = kind in ("shear", "unload", "stress_path")
+    control, _ = STAGE_KINDS[kind].targets(ctx, st)
+    assert float(control.gain) == 20.0
+    assert float(control.max_strain_rate) == (20.0 if held else 5.0)   # max(10, 4 x 5) where held
+    control, _ = STAGE_KINDS[kind].targets(ctx, {**st, "servo_gain": 5.0, "servo_max_strain_rate": 40.0})
+    assert float(control.gain) == 5.0
+    assert float(control.max_strain_rate) == (40.0 if held else 5.0)
+    if held:
+        control, _ = STAGE_KINDS[kind].targets(ctx, {**st, "servo_max_strain_rate": 12.0})
+        assert float(control.max_strain_rate) == 20.0

@@ -62,11 +62,21 @@ class StageContext:
     box0: np.ndarray             # (dim, dim) cell at the stage start (columns are cell vectors)
     solids: float                # solids volume (3D) / area (2D)
 
-    def control(self, stress_mask, target, rate, max_rate, coupling=None) -> Control:
+    def control(self, stress_mask, target, rate, max_rate, coupling=None, gain=None) -> Control:
+        """The servo's traced settings (``gain``: the stage's ``servo_gain``, absent ``servo.gain``)."""
         f = lambda a: jnp.asarray(np.broadcast_to(np.asarray(a, float), (self.dim,)), self.dtype)
         c = np.zeros((self.dim, self.dim)) if coupling is None else coupling
-        return Control(f(stress_mask), f(target), f(rate), jnp.asarray(self.servo_gain, self.dtype),
+        g = self.servo_gain if gain is None else gain
+        return Control(f(stress_mask), f(target), f(rate), jnp.asarray(g, self.dtype),
                        jnp.asarray(max_rate, self.dtype), jnp.asarray(c, self.dtype))
+
+    def held_axes_bound(self, st: dict) -> float:
+        """The bound of the stress-held axes' rate while another axis is driven at ``strain_rate``
+        (shear, unload, stress path): the stage's ``servo_max_strain_rate``, absent
+        ``servo.max_strain_rate``, and at least 4 × ``strain_rate`` (the held axes must be able
+        to outrun the driven one: dilatancy)."""
+        bound = st.get("servo_max_strain_rate")
+        return max(self.servo_max_rate if bound is None else bound, 4.0 * st["strain_rate"])
 
     def goal(self, kind, *, void_ratio=0.0, stress=0.0, ufi_tol=0.01, axis=0, axial_strain=0.0) -> Goal:
         f = lambda a: jnp.asarray(a, self.dtype)
@@ -126,7 +136,7 @@ def _mean_stress(row) -> float:
 def _compaction_targets(ctx: StageContext, st: dict):
     rate = st["strain_rate"]
     if "target_stress" in st:
-        return (ctx.control(1.0, st["target_stress"], 0.0, rate),
+        return (ctx.control(1.0, st["target_stress"], 0.0, rate, gain=st.get("servo_gain")),
                 ctx.goal(GOAL_STRESS, stress=st["target_stress"], ufi_tol=st["unbalanced_force_tol"]))
     return ctx.control(0.0, 0.0, -rate, rate), ctx.goal(GOAL_VOID_RATIO, void_ratio=st["target_void_ratio"])
 
@@ -149,7 +159,7 @@ def _stress_progress(ctx: StageContext, target: float, st: dict, first, row):
 
 def _equilibrate_targets(ctx: StageContext, st: dict):
     target = ctx.confining(st)
-    return (ctx.control(1.0, target, 0.0, st["strain_rate"]),
+    return (ctx.control(1.0, target, 0.0, st["strain_rate"], gain=st.get("servo_gain")),
             ctx.goal(GOAL_STRESS, stress=target, ufi_tol=st["unbalanced_force_tol"]))
 
 
@@ -167,9 +177,8 @@ def _axial_control(ctx: StageContext, st: dict, sign: float) -> Control:
     rate, axis = st["strain_rate"], st["axis"]
     lateral = np.ones(ctx.dim)
     lateral[axis] = 0.0
-    # the lateral servo must be able to outrun the axial rate (dilatancy)
-    lateral_max = max(ctx.servo_max_rate, 4.0 * rate)
-    return ctx.control(lateral, ctx.confining(st), sign * rate * (1 - lateral), lateral_max)
+    return ctx.control(lateral, ctx.confining(st), sign * rate * (1 - lateral), ctx.held_axes_bound(st),
+                       gain=st.get("servo_gain"))
 
 
 def _shear_targets(ctx: StageContext, st: dict):
@@ -232,9 +241,8 @@ def _path_targets(ctx: StageContext, st: dict):
     rate = st["strain_rate"]
     stress_mask = np.ones(3)
     stress_mask[a] = 0.0
-    # the servo-controlled axes must be able to outrun the driven one (dilatancy)
-    max_rate = max(ctx.servo_max_rate, 4.0 * rate)
-    return (ctx.control(stress_mask, target, sign * rate * (1 - stress_mask), max_rate, coupling),
+    return (ctx.control(stress_mask, target, sign * rate * (1 - stress_mask), ctx.held_axes_bound(st), coupling,
+                        gain=st.get("servo_gain")),
             ctx.goal(GOAL_DEVIATORIC_STRAIN, axis=a, axial_strain=st["deviatoric_strain"]))
 
 

@@ -1092,6 +1092,9 @@ class RunningStage(StageBase):
         "(with a warning in the summary).", 2_000_000)
     record_every: Annotated[int, Int(">= 1")] = key("Steps between history records in this stage.",
                                         default_text="run.record_every")
+    servo_gain: Annotated[float, Real("> 0")] = key(
+        "The servo's gain in this stage (full rate at 1/gain relative stress error); a traced value, so "
+        "that a stage can soften or stiffen the servo without touching the others.", default_text="servo.gain")
 
 
 class Compaction(RunningStage):
@@ -1156,6 +1159,9 @@ class Shear(RunningStage):
     target_stress: Annotated[float, Real("> 0")] = key(_HELD, unit="Pa")
     axis: Annotated[int, Int(lambda dim: f"[0, {dim - 1}]")] = key("Loading axis.", 0)
     axial_strain: Annotated[float, Real("(0, 1)")] = key("Axial (engineering) strain at which the stage ends.", 0.2)
+    servo_max_strain_rate: Annotated[float, Real("> 0")] = key(
+        "Bound of the stress-held axes' strain rate in this stage, at least 4 x strain_rate (the held axes "
+        "must outrun the driven one).", unit="1/s", default_text="servo.max_strain_rate")
 
 
 class Unload(RunningStage):
@@ -1167,6 +1173,9 @@ class Unload(RunningStage):
     kind: Literal["unload"] = key("What the stage does.", required=True)
     target_stress: Annotated[float, Real("> 0")] = key(_HELD, unit="Pa")
     axis: Annotated[int, Int(lambda dim: f"[0, {dim - 1}]")] = key("Loading axis.", 0)
+    servo_max_strain_rate: Annotated[float, Real("> 0")] = key(
+        "Bound of the stress-held axes' strain rate in this stage, at least 4 x strain_rate (the held axes "
+        "must outrun the driven one).", unit="1/s", default_text="servo.max_strain_rate")
 
 
 class StressPath(RunningStage):
@@ -1197,6 +1206,9 @@ class StressPath(RunningStage):
     deviatoric_strain: Annotated[float, Real("(0, 1)")] = key(
         "Deviatoric strain e_II = (e^d_ij e^d_ij)^(1/2) (engineering strains from the stage start) at which "
         "the stage ends.", 0.1)
+    servo_max_strain_rate: Annotated[float, Real("> 0")] = key(
+        "Bound of the stress-held axes' strain rate in this stage, at least 4 x strain_rate (the held axes "
+        "must outrun the driven one).", unit="1/s", default_text="servo.max_strain_rate")
 
     def rules(self, ctx):
         if ctx.get("dim", 3) not in self.dims:
