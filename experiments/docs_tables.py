@@ -1464,6 +1464,9 @@ if (RESULTS / "friction_sweep_3d_blocked_servo40.h5").exists():
 if (RESULTS / "friction_sweep_2d_blocked_mu0.9_servo40.h5").exists():
     BLOCKS["lab_friction_2d_blocked_servo40"] = ("docs/laboratory.md",
                                                  lambda: sweep_table("friction_sweep_2d_blocked_mu0.9_servo40"))
+if (RESULTS / "friction_sweep_2d_blocked_mu0.9_servo80_gain5.h5").exists():
+    BLOCKS["lab_friction_2d_blocked_servo80"] = ("docs/laboratory.md",
+                                                 lambda: sweep_table("friction_sweep_2d_blocked_mu0.9_servo80_gain5"))
 if (RESULTS / "friction_sweep_3d_free.h5").exists():
     BLOCKS["lab_friction_3d"] = ("docs/laboratory.md", lambda: sweep_table("friction_sweep_3d_free"))
     BLOCKS["perf_ensemble"] = ("docs/performance.md", perf_ensemble)
