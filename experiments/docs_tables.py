@@ -1318,11 +1318,19 @@ def cal_gradients(name: str = "validate_gradients") -> str:
     done = "" if d.get("complete", True) else (f"; stopped after {len(d['rows'])} of the frictions asked, "
                                                "the rows it finished")
     command = re.sub(r"--out \S+", f"--out {RES}/calibration/{name}", d["command"])
+    if len(d.get("runs", [])) > 1:   # resumed (--resume): the frictions each run measured
+        by_run = []
+        for run in d["runs"]:
+            mus = [f"{r['mu']:g}" for r in d["rows"] if r.get("commit") == run["commit"]]
+            by_run.append(f"μ = {', '.join(mus)} at commit {str(run['commit'])[:10]} ({run['date']}, its own "
+                          f"preparation of the packings: {run['preparation_s'] / 60:.0f} min)")
+        when = "; ".join(by_run) + f"; {versions_line(v)}"
+    else:
+        when = (f"{d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
+                f"{versions_line(v)}")
     return (table_md + f"\n\n{d['packings']} packings of `{d['config']}`, h = {d['h']}, {pairs}"
             f"{pathwise}{done}; ✗: disagrees, ?: undecided (the reference's standard error exceeds half "
-            f"its value). Command: `{command}`. Source: `{RES}/calibration/{name}.json` "
-            f"({d['date']}, commit {str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, "
-            f"{versions_line(v)}).")
+            f"its value). Command: `{command}`. Source: `{RES}/calibration/{name}.json` ({when}).")
 
 
 def silo_jamming() -> str:
