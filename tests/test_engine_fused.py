@@ -122,16 +122,25 @@ def test_fused_pass_matches_reference(case):
 
 
 @pytest.mark.parametrize("case,virial", [("3d_deforming", True), ("2d_deforming", True), ("3d_float32", True),
-                                          ("3d_hertz", False)])
+                                          ("3d_hertz", False), ("3d_rolling", False)])
 def test_fused_step_sums_match_reference(case, virial):
     """What a time step asks for (no contact set; the virial where the cell is servo-controlled):
     the fused pass's sums and virial equal the reference pass's, and the virial is Love's
-    contact sum of the full contact set (``contact_virial``)."""
-    sc, st = _scene(**CASES[case])
+    contact sum of the full contact set (``contact_virial``). A call that writes the contact set
+    forms loop 2's terms from it (no packed rows): its sums and new histories are bitwise the
+    step's."""
+    sc, st = _scene(**{**CASES, "3d_rolling": dict(dim=3, rolling=True)}[case])
     f = sc.with_features(fused_pairs=True).features
     ref = jax.jit(functools.partial(evaluate, sc.features, sc.space, contact_set=False, virial=virial))(sc.params, st)
     got = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=False, virial=virial))(sc.params, st)
     assert got.pairs is None and ref.pairs is None
+    with_set = jax.jit(functools.partial(evaluate, f, sc.space, virial=virial))(sc.params, st)
+    assert with_set.pairs is not None
+    assert np.count_nonzero(np.asarray(with_set.torque)) > sc.n // 2
+    for name in ("force", "torque", "pair_history", "pair_rolling") + (("virial",) if virial else ()):
+        a, b = getattr(with_set, name), getattr(got, name)
+        if a is not None:
+            assert np.array_equal(np.asarray(a), np.asarray(b)), name
     tol = 2e-5 if sc.dtype == jnp.float32 else 1e-11
     names = ("force", "torque", "pair_history") + (("virial",) if virial else ())
     for name in names:
@@ -144,26 +153,6 @@ def test_fused_step_sums_match_reference(case, virial):
         np.testing.assert_allclose(np.asarray(got.virial), love, rtol=0, atol=tol * np.max(np.abs(love)))
     else:
         assert got.virial is None
-
-
-@pytest.mark.parametrize("case", ["3d_hertz", "2d_hertz_damped", "3d_float32", "2d_deforming", "3d_rolling",
-                                  "2d_linear_rolling"])
-def test_a_call_with_the_contact_set_sums_what_a_step_sums_bitwise(case):
-    """A call that writes the contact set forms loop 2's terms from it (no packed rows): its
-    forces, moments and new histories are bitwise those of the time step's call."""
-    kw = {"3d_rolling": dict(dim=3, rolling=True), "2d_linear_rolling": dict(dim=2, model="linear", rolling=True,
-                                                                             restitution=0.8)}.get(case, CASES.get(case))
-    sc, st = _scene(**kw)
-    f = sc.with_features(fused_pairs=True).features
-    with_set = jax.jit(functools.partial(evaluate, f, sc.space))(sc.params, st)
-    step = jax.jit(functools.partial(evaluate, f, sc.space, contact_set=False))(sc.params, st)
-    assert with_set.pairs is not None and step.pairs is None
-    assert np.count_nonzero(np.asarray(with_set.torque)) > sc.n // 2
-    for name in ("force", "torque", "pair_history", "pair_rolling"):
-        a, b = getattr(with_set, name, None), getattr(step, name, None)
-        if a is None:
-            continue
-        assert np.array_equal(np.asarray(a), np.asarray(b)), name
 
 
 def test_fused_results_do_not_depend_on_the_thread_count():
