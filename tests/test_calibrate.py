@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from jaxdem.calibrate.estimators import antithetic_smoothing, crn_differences, orthogonal_directions, pathwise
-from jaxdem.calibrate.loop import calibrate, converged, estimated_response, nelder_mead, secant, softplus_inverse
+from jaxdem.calibrate.loop import (calibrate, converged, estimated_response, from_unconstrained, nelder_mead, secant,
+                                   softplus_inverse, to_unconstrained)
 from jaxdem.calibrate.objective import peak_bias, residual, soft_peak
 from jaxdem.calibrate.pathwise import run_blocks, truncate_tangent
 
@@ -286,6 +287,116 @@ def test_softplus_inverse():
     np.testing.assert_allclose(np.asarray(jax.nn.softplus(jnp.asarray(softplus_inverse(th)))), th, rtol=1e-12)
 
 
+def test_bounded_parameters_transform_both_ways_and_keep_their_range():
+    """θ = lo + softplus(u) below-bounded, lo + (hi − lo) sigmoid(u) bounded on both sides; the
+    inverse round-trips, and every u maps inside the bounds (the restitution stays in (e_min, 1))."""
+    bounds = [(0.0, None), (0.029, 1.0)]
+    th = np.array([0.3, 0.95])
+    np.testing.assert_allclose(np.asarray(from_unconstrained(to_unconstrained(th, bounds), bounds)), th, rtol=1e-12)
+    for u in ([-40.0, -40.0], [40.0, 40.0], [0.0, 0.0]):
+        t = np.asarray(from_unconstrained(jnp.asarray(u), bounds))
+        assert t[0] >= 0.0 and 0.029 <= t[1] <= 1.0, t
+    # the frictions' transform is the plain softplus it always was
+    np.testing.assert_array_equal(np.asarray(from_unconstrained(jnp.asarray([0.7, -0.2]))),
+                                  np.asarray(jax.nn.softplus(jnp.asarray([0.7, -0.2]))))
+
+
+class Bounded:
+    """One parameter in (0, 1), two measures, M packings: J_m = (20 + 12 θ + c_m θ², 18 + 3 θ),
+    so the ensemble mean's derivative is 12 + 2 θ mean(c) and 3; records every trial point."""
+
+    def __init__(self, m=6):
+        self.c = np.random.default_rng(5).normal(0.0, 1.0, m)
+        self.points = []
+
+    def evaluate(self, thetas):
+        thetas = np.atleast_2d(thetas)
+        self.points += thetas[:, 0].tolist()
+        t = thetas[:, :1]
+        return np.stack([20 + 12 * t + self.c[None] * t**2, 18 + 3 * t + 0 * self.c[None]], axis=-1)
+
+    def forward_equivalents(self, k):
+        return float(k)
+
+
+def test_trial_points_stay_inside_a_bound_and_the_difference_is_over_their_spacing():
+    """Near an upper bound of 1 (restitution) the step beyond it shrinks to half the distance: every
+    trial point stays inside, and the difference over the actual spacing is still the derivative
+    (exact for the linear measure, to O(h) for the quadratic one); far from the bounds the stencil
+    is the plain central difference. The smoothing's σ shrinks the same way."""
+    b = Bounded()
+    box = [(0.029, 1.0)]
+    est = crn_differences(b, [0.99], 0.03, box)
+    assert max(b.points) <= 1.0 and est.extra["step_down"] == [0.03]
+    assert est.extra["step_up"][0] == pytest.approx(0.005, rel=1e-12)
+    np.testing.assert_allclose(est.jacobian[1, 0], 3.0, rtol=1e-12)
+    exact = 12 + 2 * 0.99 * b.c.mean()
+    assert abs(est.jacobian[0, 0] - exact) <= abs(b.c.mean()) * 0.03 + 1e-12
+    b.points = []
+    far = crn_differences(b, [0.5], 0.03, box)
+    assert b.points == [0.53, 0.47] and far.extra["step_up"] == far.extra["step_down"] == [0.03]
+    np.testing.assert_allclose(far.jacobian[0, 0], 12 + 2 * 0.5 * b.c.mean(), rtol=1e-10)
+    b.points = []
+    sm = antithetic_smoothing(b, [0.99], 0.03, 2, np.random.default_rng(0), box)
+    assert max(b.points) <= 1.0 and min(b.points) >= 0.029 and sm.extra["sigma"][0] == pytest.approx(0.005, rel=1e-12)
+    np.testing.assert_allclose(sm.jacobian[1, 0], 3.0, rtol=1e-12)
+
+
+def test_the_loop_calibrates_a_bounded_parameter_without_leaving_its_range():
+    """Gauss–Newton on the sigmoid transform recovers a target set near the upper bound, every
+    iterate and trial point inside (0.029, 1]; the derivative-free baselines keep it inside too."""
+    b = Bounded()
+    names = ["peak_friction_angle_deg", "residual_friction_angle_deg"]
+    truth = 0.93
+    target = {names[0]: float(np.mean(b.evaluate([[truth]])[0, :, 0]))}
+    b.points = []
+    box = [(0.029, 1.0)]
+    res = calibrate(lambda th: crn_differences(b, th, 0.03, box), ["restitution"], [0.4], target,
+                    dict.fromkeys(names, 0.01), names, max_iterations=10, se_factor=0.0, bounds=box)
+    assert res.converged and abs(res.theta[0] - truth) < 0.01 / 10
+    assert all(0.029 < p <= 1.0 for p in b.points) and all(0.029 < e.theta[0] < 1.0 for e in res.iterations)
+
+    def mean_of(th):
+        v = b.evaluate(np.atleast_2d(th))[0]
+        return v.mean(axis=0), v.std(axis=0, ddof=1) / np.sqrt(len(v))
+
+    b.points = []
+    sec = secant(mean_of, ["restitution"], [0.4], target, dict.fromkeys(names, 0.01), names, second=0.99,
+                 se_factor=0.0, bounds=box)
+    assert sec.converged and abs(sec.theta[0] - truth) < 0.01 and all(0.029 < p <= 1.0 for p in b.points)
+    b.points = []
+    nm = nelder_mead(mean_of, ["restitution"], [0.7], target, dict.fromkeys(names, 0.01), names, edge=0.25,
+                     max_iterations=40, se_factor=0.0, bounds=box)
+    assert nm.converged and all(0.029 < p <= 1.0 for p in b.points)
+
+
+def test_pathwise_derivative_in_the_restitution_of_a_short_dem_window_matches_finite_differences():
+    """The restitution acts through the dashpot's β(e) (a piecewise-linear table lookup): the exact
+    forward-mode derivative of a shaken packing's final kinetic energy in e, with e set as a stage
+    or a calibration sets it (:func:`with_contact_parameter`), equals the central difference."""
+    from test_physics_common import glass, relaxed_packing
+    from jaxdem.engine import make_scene
+    from jaxdem.lab.protocol import with_contact_parameter
+    rows, x, r = relaxed_packing(30, 2, 0.80, seed=5, iters=200)
+    rng = np.random.default_rng(3)
+    sc = make_scene(dim=2, position=x, radius=r, species=[0] * len(r),
+                    materials=glass(friction=0.3, restitution=0.8, young_modulus=1e8),
+                    species_names=["glass"], box_rows=rows, velocity=rng.normal(0, 0.05, x.shape), dt_factor=0.2)
+    step = sc.step_fn()
+
+    def energy(e):
+        st, _ = run_blocks(step, with_contact_parameter(sc, "restitution", e).params, sc.state, 4, 50, 1.0,
+                           lambda p, s: 0.0)
+        return 0.5 * jnp.sum(st.velocity**2)
+
+    f = jax.jit(energy)
+    _, d = jax.jit(lambda e: jax.jvp(energy, (e,), (1.0,)))(0.5)
+    h = 1e-6
+    fd = (f(0.5 + h) - f(0.5 - h)) / (2 * h)
+    assert abs(float(fd)) > 1e-3 * float(f(0.5)), "the restitution does not act: the check is void"
+    np.testing.assert_allclose(float(d), float(fd), rtol=1e-5)
+
+
 def test_soft_peak_and_residual():
     eps = np.linspace(0, 0.05, 51)
     phi = 25 * np.exp(-((eps - 0.015) / 0.01) ** 2) + 10
@@ -380,6 +491,10 @@ def test_shipped_calibration_configs_validate():
     (["calibration.initial=[0.1, 0.2]"], "calibration.initial"),
     (["calibration.parameters=[\"rolling_friction\"]"], "calibration.parameters"),     # contact.rolling = false
     (["calibration.parameters=[\"damping\"]"], "calibration.parameters[0]"),
+    (["calibration.parameters=[\"friction\", \"restitution\"]", "calibration.initial=[0.3, 1.0]",
+      "target.residual_friction_angle_deg=18.0"], "calibration.initial[1]"),
+    (["calibration.parameters=[\"tangential_stiffness_ratio\"]", "contact.tangential=false",
+      "stages[2].friction=0.0", "calibration.initial=[0.5]"], "calibration.parameters"),
     (["calibration.initial=[-0.1]"], "calibration.initial[0]"),
     (["calibration.estimator=\"newton\""], "calibration.estimator"),
     (["ensemble.seed=[1]"], "ensemble"),
@@ -407,6 +522,8 @@ def test_a_calibration_needs_a_target():
     (["--evaluate", "mu=0.3"], "--evaluate"),
     (["--evaluate", "friction=abc"], "--evaluate"),
     (["--evaluate", "friction=-0.3"], "must be > 0"),
+    (["--set", 'calibration.parameters=["friction", "restitution"]', "--set", "calibration.initial=[0.3, 0.5]",
+      "--set", "target.residual_friction_angle_deg=18.0", "--evaluate", "restitution=1.5"], "and <= 1"),
     (["--set", "calibration.seeds=[]"], "calibration.seeds"),
 ])
 def test_calibrate_command_rejects_bad_input_before_any_step(tmp_path, args, needle):

@@ -232,9 +232,48 @@ def test_mutation_values_come_from_the_schema():
                     continue
                 if name == "rolling_friction" and not raw.get("contact", {}).get("rolling"):
                     continue   # a stage's rolling friction needs rolling resistance compiled in
+                if name == "restitution":
+                    continue   # its lower bound is the contact model's (test_a_stage_restitution_...)
                 for value in _just_inside(spec, raw["dim"]):
                     ok = {**raw, "stages": [dict(s) for s in raw["stages"]]}
                     ok["stages"][k][name] = value
                     assert validate_config(ok)["stages"][k][name] == value, (path.name, k, name, value)
                     n += 1
     assert n > 100
+
+
+def test_a_stage_restitution_is_bounded_by_the_contact_model_and_needs_the_dashpot():
+    """A stage's (or an ensemble's) restitution is at least the model's smallest (as a material's)
+    and needs contact.dashpot; tangential_stiffness_ratio needs contact.tangential; an ensemble's
+    list of either lands on the first stage after the last compaction."""
+    from jaxdem.io.config import ConfigError, load_config
+    from jaxdem.io.config.core import apply_overrides
+    from jaxdem.io.config.ensemble import members
+    from jaxdem.io.config.schema import MIN_RESTITUTION
+    path = Path(__file__).resolve().parents[1] / "configs" / "calibrate_friction_2d.toml"
+    e_min = MIN_RESTITUTION["hertz_mindlin"]
+    assert load_config(path, [f"stages[2].restitution={e_min!r}"])["stages"][2]["restitution"] == e_min
+    cases = [([f"stages[2].restitution={math.nextafter(e_min, 0)!r}"], "stages[2].restitution"),
+             (["stages[2].restitution=0.5", "contact.dashpot=false", "materials.quartz.restitution=1.0"],
+              "stages[2].restitution"),
+             (["stages[3].tangential_stiffness_ratio=0.5", "contact.tangential=false"],
+              "stages[3].tangential_stiffness_ratio"),
+             (["ensemble.restitution=[0.5]", "contact.dashpot=false", "materials.quartz.restitution=1.0"],
+              "ensemble.restitution"),
+             (["ensemble.restitution=[0.5, 0.01]"], "ensemble.restitution[1]")]
+    for sets, key in cases:
+        raw = tomllib.loads(path.read_text())
+        for table in ("calibration", "target"):
+            raw.pop(table)
+        with pytest.raises(ConfigError) as err:
+            validate_config(apply_overrides(raw, sets))
+        assert err.value.key == key, (sets, str(err.value))
+    raw = tomllib.loads(path.read_text())
+    for table in ("calibration", "target"):
+        raw.pop(table)
+    raw["ensemble"] = {"restitution": [0.2, 0.7], "tangential_stiffness_ratio": [0.5]}
+    got = members(validate_config(raw))
+    assert [(m.values["restitution"], m.values["tangential_stiffness_ratio"]) for m in got] == [(0.2, 0.5), (0.7, 0.5)]
+    for m, e in zip(got, (0.2, 0.7)):
+        assert m.cfg["stages"][2]["restitution"] == e and m.cfg["stages"][2]["tangential_stiffness_ratio"] == 0.5
+        assert all(st.get("restitution") is None for k, st in enumerate(m.cfg["stages"]) if k != 2)

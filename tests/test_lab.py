@@ -133,3 +133,34 @@ def test_a_stage_sets_its_own_servo_gain_and_held_axes_bound(kind):
     if held:
         control, _ = STAGE_KINDS[kind].targets(ctx, {**st, "servo_max_strain_rate": 12.0})
         assert float(control.max_strain_rate) == 20.0
+
+
+@LAB_2D
+def test_a_stage_sets_the_traced_contact_parameters_as_the_materials_would():
+    """A stage's ``restitution`` and ``tangential_stiffness_ratio`` (traced: no recompiling) give the
+    pair and wall tables bitwise what a scene built with those values in ``materials`` and
+    ``contact`` has; the other parameters are untouched. (That the restitution then acts as asked is
+    tests/test_physics_impact.py::test_requested_restitution, which sets it the same way.)"""
+    import jax
+    st = {"kind": "compaction", "strain_rate": 100.0, "target_void_ratio": 0.3, "max_steps": 300}
+    base = _cfg(2, stages=[{**st, "restitution": 0.3, "tangential_stiffness_ratio": 0.6}])
+    raw = dict(base)
+    raw["materials"] = {"q": {**base["materials"]["q"], "restitution": 0.3}}
+    raw["contact"] = {**base["contact"], "tangential_stiffness_ratio": 0.6}
+    raw["stages"] = [st]
+    direct = validate_config(raw)
+    with jax.enable_x64(True):
+        staged = Protocol(base, build_lab_scene(base), progress=False)
+        built = Protocol(direct, build_lab_scene(direct), progress=False)
+        before = staged.scene.params
+        staged.begin_stage(0, base["stages"][0])
+        built.begin_stage(0, direct["stages"][0])
+    for table in ("pairs", "walls"):
+        a, b = getattr(staged.scene.params, table), getattr(built.scene.params, table)
+        old = getattr(before, table)
+        for field in ("damping", "stiffness_ratio") if table == "pairs" else ():   # no walls in the cell
+            assert not np.array_equal(np.asarray(getattr(old, field)), np.asarray(getattr(a, field))), field
+        for field in ("damping", "stiffness_ratio", "friction", "effective_young", "effective_shear",
+                      "rolling_friction"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)),
+                                          err_msg=f"{table}.{field}")

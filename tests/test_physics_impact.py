@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxdem.engine import Wall, make_scene, run
+from jaxdem.lab.protocol import with_contact_parameter
 from jaxdem.physics.restitution import damping_ratio_from_restitution
 
 from test_physics_common import (crossing_times, e_star_pair, e_star_wall, glass, hertz_impact, run_batch,
@@ -147,10 +148,11 @@ def _restitution_batch(model, speeds, dim=3):
     p = 1.0 if model == "linear" else 1.5
     params_list, state_list, cases = [], [], []
     for e in RESTITUTIONS:
+        # as a stage's (or a calibration's) restitution sets it: every pair's and wall's beta(e)
+        params = with_contact_parameter(base, "restitution", e).params
         beta = damping_ratio_from_restitution(jnp.asarray(e, base.dtype), p)
-        pt, wt = base.params.pairs, base.params.walls
-        params = base.params.set(pairs=pt.set(damping=jnp.full_like(pt.damping, beta)),
-                                 walls=wt.set(damping=jnp.full_like(wt.damping, beta)))
+        assert np.all(np.asarray(params.pairs.damping) == np.asarray(beta))
+        assert np.all(np.asarray(params.walls.damping) == np.asarray(beta))
         for v in speeds:
             pos, vel = (jnp.asarray(a) for a in _layout(dim, v, v, dt))
             state_list.append(base.state.set(position=pos, velocity=vel, reference_position=pos))

@@ -36,6 +36,7 @@ from jaxdem.calibrate.packings import PreparedPackings
 from jaxdem.io.config import dump_toml
 from jaxdem.io.config.calibration import check_tests, config_at, targets_of, tests
 from jaxdem.io.config.schema import shearing_stages
+from jaxdem.physics.parameters import bounds as parameter_bounds
 from jaxdem.io.output import write_result
 
 
@@ -56,6 +57,11 @@ def packings(cfg: dict, seeds=None, *, progress: bool | None = None) -> Prepared
                             residual_fraction=cfg["output"]["residual_fraction"],
                             progress=cfg["run"]["progress"] if progress is None else progress,
                             tests=[name for name, _ in tests(cfg)])
+
+
+def bounds_of(cfg: dict) -> list[tuple[float, float | None]]:
+    """``(lower, upper)`` of each calibrated parameter under the config's contact model."""
+    return [parameter_bounds(name, cfg["contact"]["model"]) for name in cfg["calibration"]["parameters"]]
 
 
 def peak_memory_mb() -> float:
@@ -146,8 +152,9 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         names = model.measure_names
         tolerances = {m: c["tolerance_deg"] for m in names}
         sel = [(names.index(m), m) for m in names if m in targets]
+        box = bounds_of(cfg)
         est = estimator(c["estimator"], step=c["step"], sigma=c["sigma"], pairs=c["pairs"], seed=cfg["seed"],
-                        alpha=c["alpha"])
+                        alpha=c["alpha"], bounds=box)
 
         def on_iterate(entry):
             if show:
@@ -159,16 +166,16 @@ def calibrate(cfg: dict, out: str | Path | None = None, *, verify: bool = True) 
         if c["optimizer"] == "nelder_mead":
             result = nelder_mead(mean_of, c["parameters"], c["initial"], targets, tolerances, names,
                                  edge=c["secant_step"], max_iterations=c["max_iterations"],
-                                 se_factor=c["se_factor"], on_iterate=on_iterate)
+                                 se_factor=c["se_factor"], on_iterate=on_iterate, bounds=box)
         elif c["optimizer"] == "secant":
             result = secant(mean_of, c["parameters"], c["initial"], targets, tolerances, names,
                             second=c["initial"][0] + c["secant_step"], max_iterations=c["max_iterations"],
-                            se_factor=c["se_factor"], on_iterate=on_iterate)
+                            se_factor=c["se_factor"], on_iterate=on_iterate, bounds=box)
         else:
             result = calibrate_loop(lambda th: est(model, th), c["parameters"], c["initial"], targets, tolerances,
                                     names, optimizer=c["optimizer"], learning_rate=c["learning_rate"],
                                     max_step=c["max_step"], max_iterations=c["max_iterations"],
-                                    se_factor=c["se_factor"], on_iterate=on_iterate)
+                                    se_factor=c["se_factor"], on_iterate=on_iterate, bounds=box)
         verification = None
         if verify:
             fresh = [int(max(c["seeds"])) + 1 + k for k in range(len(c["seeds"]))]

@@ -5,7 +5,8 @@ The result file follows the single-run layout with a member axis:
 * ``/history/*``: every member's rows one after the other, with a ``member`` column;
 * ``/final/*``: stacked, ``position`` (M, N, d), ``cell`` (M, d, d), ...;
 * the ``summary`` attribute: ``members`` (one entry per member: its values ``friction``,
-  ``rolling_friction``, ``rotation_blocked``, ``seed`` and every ``set`` key, and its test's
+  ``rolling_friction``, ``rotation_blocked``, ``seed``, ``restitution`` and
+  ``tangential_stiffness_ratio`` where the ensemble lists them, and every ``set`` key, and its test's
   measures: ``peak_friction_angle_deg``, ``residual_friction_angle_deg``,
   ``dilatancy_angle_deg``, ``critical_void_ratio``, ...), ``by_point`` (members that differ
   only in their seed: the mean and the standard error of the mean of each measure over the
@@ -151,7 +152,9 @@ def run_ensemble(cfg: dict, *, devices=None, checkpoint_path=None, resume=None):
         if checkpoint_path is not None:
             err.checkpoint = str(checkpoint_path)
         raise
-    value_keys = ["friction", "rolling_friction", "rotation_blocked", "seed"] + list((cfg["ensemble"].get("set") or {}))
+    varied = [k for k in ("restitution", "tangential_stiffness_ratio") if cfg["ensemble"].get(k) is not None]
+    value_keys = (["friction", "rolling_friction", *varied, "rotation_blocked", "seed"]
+                  + list((cfg["ensemble"].get("set") or {})))
     entries, rows, finals = [], [], []
     for m, proto in zip(members, ens.members):
         h = proto.history()

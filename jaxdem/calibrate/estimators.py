@@ -50,21 +50,34 @@ def mean_se(x, axis=0):
     return np.mean(x, axis=axis), se
 
 
-def crn_differences(model, theta, step) -> Estimate:
+def _room(theta, bounds):
+    """Per parameter, the distance from θ to its lower and to its upper bound (inf: none)."""
+    d = theta.size
+    bounds = [(0.0, None)] * d if bounds is None else bounds
+    below = np.array([t - lo for t, (lo, _) in zip(theta, bounds)])
+    above = np.array([np.inf if hi is None else hi - t for t, (_, hi) in zip(theta, bounds)])
+    return below, above
+
+
+def crn_differences(model, theta, step, bounds=None) -> Estimate:
     """Central differences with step ``step`` (a number or one per parameter) on the model's
     packings: per packing m, (J_m(θ + h eᵢ) − J_m(θ − h eᵢ)) / 2h; the mean and standard
-    error over the packings."""
+    error over the packings. Where a step would reach a bound (``bounds``: ``(lower, upper)`` per
+    parameter, default positive) that side's step is half the distance to it, and the difference
+    is taken over the points' actual spacing (first-order accurate there, second-order elsewhere)."""
     theta = np.asarray(theta, float)
     d = theta.size
     h = np.broadcast_to(np.asarray(step, float), (d,))
-    points = np.concatenate([theta + np.diag(h), theta - np.diag(h)])        # (2d, d)
+    below, above = _room(theta, bounds)
+    up, down = np.where(h < above, h, above / 2), np.where(h < below, h, below / 2)
+    points = np.concatenate([theta + np.diag(up), theta - np.diag(down)])      # (2d, d)
     out = np.asarray(model.evaluate(points), float)                           # (2d, M, n)
     plus, minus = out[:d], out[d:]
-    per_packing = np.moveaxis((plus - minus) / (2 * h[:, None, None]), 0, -1)  # (M, n, d)
+    per_packing = np.moveaxis((plus - minus) / (up + down)[:, None, None], 0, -1)  # (M, n, d)
     jac, jac_se = mean_se(per_packing)
     value, value_se = mean_se(out.mean(axis=0))
     return Estimate(theta, value, value_se, jac, jac_se, model.forward_equivalents(2 * d), "crn_differences",
-                    {"step": h.tolist()})
+                    {"step": h.tolist(), "step_up": up.tolist(), "step_down": down.tolist()})
 
 
 def orthogonal_directions(pairs: int, d: int, rng: np.random.Generator) -> np.ndarray:
@@ -80,17 +93,23 @@ def orthogonal_directions(pairs: int, d: int, rng: np.random.Generator) -> np.nd
     return np.concatenate(blocks)[:pairs]
 
 
-def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generator) -> Estimate:
+def antithetic_smoothing(model, theta, sigma, pairs: int, rng: np.random.Generator, bounds=None) -> Estimate:
     """Smoothing with antithetic pairs: directions ε₁ … ε_K (:func:`orthogonal_directions`),
     per packing (1/K) Σₖ (J_m(θ + σ εₖ) − J_m(θ − σ εₖ)) εₖ / 2σ, the gradient of the response
     averaged over the sphere of radius σ√d (which differs from J's by O(σ²)); the mean and
     standard error over the packings. Gaussian directions would add the spread of εεᵀ about the
     identity, which the packings' standard error does not see (with one parameter and two pairs
     they had measured the slope times a mean ε² of 0.03); orthogonal blocks of d directions have
-    none, so the standard error over the packings is the estimate's error, to first order."""
+    none, so the standard error over the packings is the estimate's error, to first order.
+    Where a point could reach a bound (``bounds``, as :func:`crn_differences`; a direction's
+    entries are at most √d) that parameter's σ shrinks to keep every point within half the
+    distance to it."""
     theta = np.asarray(theta, float)
     d = theta.size
+    below, above = _room(theta, bounds)
     s = np.broadcast_to(np.asarray(sigma, float), (d,))
+    room = np.minimum(below, above) / np.sqrt(d)
+    s = np.where(s < room, s, room / 2)
     eps = orthogonal_directions(pairs, d, rng)
     points = np.concatenate([theta + s * eps, theta - s * eps])               # (2K, d)
     out = np.asarray(model.evaluate(points), float)                           # (2K, M, n)
@@ -121,14 +140,16 @@ def pathwise(model, theta, **options) -> Estimate:
 ESTIMATORS = ("crn_differences", "antithetic_smoothing", "pathwise")
 
 
-def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0, alpha: float = 0.5):
+def estimator(name: str, *, step=0.02, sigma=0.02, pairs: int = 2, seed: int = 0, alpha: float = 0.5,
+              bounds=None):
     """``estimate(model, theta) -> Estimate`` of the estimator ``name`` with its settings (the
-    smoothing's directions drawn from one generator seeded by ``seed``)."""
+    smoothing's directions drawn from one generator seeded by ``seed``; ``bounds`` the
+    parameters' ``(lower, upper)``, which the trial points stay inside)."""
     if name == "crn_differences":
-        return lambda model, theta: crn_differences(model, theta, step)
+        return lambda model, theta: crn_differences(model, theta, step, bounds)
     if name == "antithetic_smoothing":
         rng = np.random.default_rng(seed)
-        return lambda model, theta: antithetic_smoothing(model, theta, sigma, pairs, rng)
+        return lambda model, theta: antithetic_smoothing(model, theta, sigma, pairs, rng, bounds)
     if name == "pathwise":
         return lambda model, theta: pathwise(model, theta, alpha=alpha)
     raise ValueError(f"unknown estimator {name!r}; one of {', '.join(ESTIMATORS)}")

@@ -1,6 +1,8 @@
 r"""The calibration loop: optax over unconstrained parameters, estimated gradients, a stopping rule.
 
-The parameters θ (friction coefficients: positive) are optimised as u = softplus⁻¹(θ). The
+The parameters θ are optimised as unconstrained u (:func:`to_unconstrained`): θ = lo + softplus(u)
+for a parameter bounded below only (the frictions, lo = 0), θ = lo + (hi − lo) sigmoid(u) for one
+bounded on both sides (the restitution, in (e_min, 1)). The
 response J(θ) (the ensemble-mean peak and residual angles) is a JAX function with a custom
 JVP (:func:`estimated_response`): its value and its Jacobian come from an estimator
 (:mod:`jaxdem.calibrate.estimators`), run on the host through ``jax.pure_callback``, so
@@ -36,6 +38,46 @@ from jaxdem.calibrate.estimators import Estimate
 def softplus_inverse(theta):
     theta = np.asarray(theta, float)
     return np.where(theta > 30.0, theta, np.log(np.expm1(np.maximum(theta, 1e-12))))
+
+
+#: Bounds of a parameter that is only positive (the frictions): (lower, upper), upper None.
+POSITIVE = (0.0, None)
+
+
+def _bounds(bounds, d: int):
+    return [POSITIVE] * d if bounds is None else [(float(lo), None if hi is None else float(hi)) for lo, hi in bounds]
+
+
+def from_unconstrained(u, bounds=None):
+    """θ of the unconstrained u, per parameter: lo + softplus(u) (upper None) or
+    lo + (hi − lo) sigmoid(u); a JAX function (the loss differentiates through it)."""
+    u = jnp.asarray(u)
+    out = [lo + (jax.nn.softplus(u[i]) if hi is None else (hi - lo) * jax.nn.sigmoid(u[i]))
+           for i, (lo, hi) in enumerate(_bounds(bounds, u.shape[0]))]
+    return jnp.stack(out)
+
+
+def to_unconstrained(theta, bounds=None) -> np.ndarray:
+    """The u of θ (:func:`from_unconstrained`'s inverse); θ must lie strictly inside its bounds."""
+    theta = np.asarray(theta, float)
+    out = []
+    for t, (lo, hi) in zip(theta, _bounds(bounds, theta.size)):
+        if hi is None:
+            out.append(float(softplus_inverse(t - lo)))
+        else:
+            x = np.clip((t - lo) / (hi - lo), 1e-12, 1 - 1e-12)
+            out.append(float(np.log(x) - np.log1p(-x)))
+    return np.array(out)
+
+
+def inside(theta, bounds=None, margin: float = 1e-6) -> np.ndarray:
+    """θ moved into its bounds (``margin`` from an exclusive lower bound; the upper one is inclusive)."""
+    theta = np.asarray(theta, float).copy()
+    for i, (lo, hi) in enumerate(_bounds(bounds, theta.size)):
+        theta[i] = max(theta[i], lo + margin)
+        if hi is not None:
+            theta[i] = min(theta[i], hi)
+    return theta
 
 
 def converged(value, value_se, target, tolerance, se_factor: float = 2.0) -> bool:
@@ -163,9 +205,10 @@ def make_optimizer(name: str, learning_rate: float, max_step: float):
 
 def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
               optimizer: str = "gauss_newton", learning_rate: float = 1.0, max_step: float = 1.0,
-              max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+              max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None, bounds=None) -> CalibrationResult:
     """Calibrate ``parameters`` (starting at ``initial``) until the response's ``measures``
-    named in ``targets`` meet them (:func:`converged`), or ``max_iterations``.
+    named in ``targets`` meet them (:func:`converged`), or ``max_iterations``. ``bounds``: one
+    ``(lower, upper)`` per parameter (:func:`from_unconstrained`; default: positive).
 
     ``estimate_fn(theta) -> Estimate`` gives J and dJ/dθ over ``measures`` (in that order).
     ``on_iterate(Iterate)`` is called after every iteration (progress, logging)."""
@@ -178,12 +221,12 @@ def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolera
     response = estimated_response(estimate_fn, len(measures), log)
 
     def loss_of_u(u):
-        r = (response(jax.nn.softplus(u))[sel] - target) / scale
+        r = (response(from_unconstrained(u, bounds))[sel] - target) / scale
         return 0.5 * jnp.sum(r * r)
 
     value_and_grad = jax.value_and_grad(loss_of_u)
     opt = make_optimizer(optimizer, learning_rate, max_step)
-    u = jnp.asarray(softplus_inverse(initial))
+    u = jnp.asarray(to_unconstrained(initial, bounds))
     state = opt.init(u)
     iterates, cost, done = [], 0.0, False
     for it in range(max_iterations):
@@ -201,7 +244,8 @@ def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolera
             break
         # the residuals and their Jacobian in u, for the Gauss-Newton step (the others use g = Aᵀ r)
         residual = (est.value[sel] - np.asarray(target)) / np.asarray(scale)
-        jac_u = est.jacobian[sel] * np.asarray(jax.nn.sigmoid(u))[None, :] / np.asarray(scale)[:, None]
+        dtheta_du = np.diag(np.asarray(jax.jacfwd(lambda v: from_unconstrained(v, bounds))(u)))
+        jac_u = est.jacobian[sel] * dtheta_du[None, :] / np.asarray(scale)[:, None]
         updates, state = opt.update(g, state, u, value=loss, residual=jnp.asarray(residual),
                                     jacobian=jnp.asarray(jac_u))
         u = optax.apply_updates(u, updates)
@@ -210,7 +254,8 @@ def calibrate(estimate_fn, parameters: list[str], initial, targets: dict, tolera
 
 
 def secant(evaluate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
-           second: float, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+           second: float, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None,
+           bounds=None) -> CalibrationResult:
     """The derivative-free baseline: the secant method on the ensemble-mean response, one
     parameter and one target. ``evaluate_fn(theta) -> (value (n,), value_se (n,))`` is one
     forward run of the ensemble; the first two points are ``initial`` and ``second``; the same
@@ -241,7 +286,7 @@ def secant(evaluate_fn, parameters: list[str], initial, targets: dict, tolerance
         else:
             if slope == 0 or not np.isfinite(slope):
                 break
-            x = max(x - rs[-1] / slope, 1e-6)   # the parameters are positive
+            x = float(inside([x - rs[-1] / slope], bounds)[0])
     return CalibrationResult(list(parameters), np.array([xs[-1]]), done, iterates, float(len(iterates)),
                              time.perf_counter() - started)
 
@@ -252,10 +297,11 @@ class _Met(Exception):
 
 
 def nelder_mead(evaluate_fn, parameters: list[str], initial, targets: dict, tolerances: dict, measures: list[str], *,
-                edge, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None) -> CalibrationResult:
+                edge, max_iterations: int = 20, se_factor: float = 2.0, on_iterate=None,
+                bounds=None) -> CalibrationResult:
     """The derivative-free baseline for several parameters and targets: scipy's Nelder–Mead on
     the loss ½ Σₖ ((Jₖ − Tₖ)/tolₖ)² of the ensemble-mean response, over the parameters
-    themselves (bounded below by 0). The first simplex is ``initial`` and ``initial + edge eᵢ``;
+    themselves (kept in ``bounds``, default positive). The first simplex is ``initial`` and ``initial + edge eᵢ``;
     every point costs one forward run (``evaluate_fn(theta) -> (value (n,), value_se (n,))``), and
     ``max_iterations`` counts points. It stops at the first point that meets the stopping rule of
     :func:`calibrate`, or when the budget is spent; the result is the best point seen."""
@@ -272,7 +318,7 @@ def nelder_mead(evaluate_fn, parameters: list[str], initial, targets: dict, tole
     iterates: list[Iterate] = []
 
     def loss(theta):
-        theta = np.maximum(np.asarray(theta, float), 1e-6)
+        theta = inside(theta, bounds)
         value, se = (np.asarray(a, float) for a in evaluate_fn(theta))
         r = (value[sel] - target) / scale
         done = converged(value[sel], se[sel], target, scale, se_factor)
@@ -288,7 +334,7 @@ def nelder_mead(evaluate_fn, parameters: list[str], initial, targets: dict, tole
         return entry.loss if np.isfinite(entry.loss) else 1e300
 
     try:
-        minimize(loss, x0, method="Nelder-Mead", bounds=[(1e-6, None)] * d,
+        minimize(loss, x0, method="Nelder-Mead", bounds=[(lo + 1e-6, hi) for lo, hi in _bounds(bounds, d)],
                  options={"initial_simplex": simplex, "maxfev": max_iterations, "xatol": 1e-4, "fatol": 1e-6})
     except _Met:
         pass

@@ -25,7 +25,7 @@ from jaxdem.calibrate.objective import MEASURES, measures, peak_bias
 from jaxdem.calibrate.pathwise import run_blocks
 from jaxdem.lab import report
 from jaxdem.lab.ensemble import EnsembleProtocol
-from jaxdem.lab.protocol import with_friction, with_rolling_friction
+from jaxdem.lab.protocol import with_contact_parameter
 
 
 class PreparedPackings:
@@ -136,7 +136,7 @@ class PreparedPackings:
         peak weighs α^(steps/record_every), far below the round-off of the rest. The shear runs
         batched once (its records give each packing's step count), then from the same start as
         one ``lax.scan`` per packing (:func:`~jaxdem.calibrate.pathwise.run_blocks`) under
-        ``jax.jvp``, θ traced in the friction table; the scan's primal is the batched shear's
+        ``jax.jvp``, θ traced in the pair tables; the scan's primal is the batched shear's
         measures to round-off (the sums of one member alone are ordered as in the batch)."""
         import jax
         import jax.numpy as jnp
@@ -177,7 +177,7 @@ class PreparedPackings:
         def response(th, params, state, box0, n_records):
             sc = replace(scene0, params=params)
             for i, name in enumerate(names):
-                sc = with_friction(sc, th[i]) if name == "friction" else with_rolling_friction(sc, th[i])
+                sc = with_contact_parameter(sc, name, th[i])
             _, (stress, boxes) = run_blocks(step, sc.params, state, n_records, every, alpha, record)
             strain = report.stage_strains(boxes, box0, xp=jnp)[:, axis, axis]
             ms = measures(strain, mobilised_friction_angle_deg(stress), temperature=self.temperature,

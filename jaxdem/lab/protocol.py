@@ -2,7 +2,8 @@ r"""A laboratory protocol in the periodic cell: its stages run one after the oth
 
 A protocol is a list of stages (``[[stages]]`` in the config, kinds in
 :mod:`jaxdem.lab.stages`), all run on one compiled step: stages only change traced
-values — the servo ``Control``, the friction table, the damping — and a traced
+values — the servo ``Control``, the contact parameters of the pair tables
+(:data:`~jaxdem.physics.parameters.CONTACT_PARAMETERS`), the damping — and a traced
 :class:`~jaxdem.lab.goals.Goal` that ends the stage.
 
 Every stage records the history of :mod:`jaxdem.engine.record` plus the stage index;
@@ -33,22 +34,36 @@ from jaxdem.lab import report
 from jaxdem.lab.goals import Goal, stage_done, void_ratio_of_box
 from jaxdem.lab.stages import STAGE_KINDS, StageContext
 from jaxdem.measure.contacts import rose_histogram
+from jaxdem.physics.parameters import CONTACT_PARAMETERS
+from jaxdem.physics.restitution import damping_ratio_from_restitution
+
+
+def with_contact_parameter(scene, name: str, value):
+    """Same scene with the traced contact parameter ``name``
+    (:data:`~jaxdem.physics.parameters.CONTACT_PARAMETERS`) set to ``value`` on every pair and
+    wall: no recompiling, and differentiable in ``value`` (the restitution through the dashpot's
+    β(e), :func:`~jaxdem.physics.restitution.damping_ratio_from_restitution`)."""
+    field = CONTACT_PARAMETERS[name].field
+
+    def fill(table):
+        old = getattr(table, field)
+        v = jnp.asarray(value, old.dtype)
+        if name == "restitution":
+            v = damping_ratio_from_restitution(v, scene.features.law.exponent)
+        return dataclasses.replace(table, **{field: jnp.full_like(old, v)})
+
+    p = scene.params
+    return with_params(scene, pairs=fill(p.pairs), walls=fill(p.walls))
 
 
 def with_friction(scene, mu):
     """Same scene, every pair's (and wall's) friction set to ``mu`` (traced: no recompiling)."""
-    p = scene.params
-    pairs = dataclasses.replace(p.pairs, friction=jnp.full_like(p.pairs.friction, mu))
-    walls = dataclasses.replace(p.walls, friction=jnp.full_like(p.walls.friction, mu))
-    return with_params(scene, pairs=pairs, walls=walls)
+    return with_contact_parameter(scene, "friction", mu)
 
 
 def with_rolling_friction(scene, mu_r):
     """Same scene, every pair's (and wall's) rolling friction set to ``mu_r`` (traced)."""
-    p = scene.params
-    pairs = dataclasses.replace(p.pairs, rolling_friction=jnp.full_like(p.pairs.rolling_friction, mu_r))
-    walls = dataclasses.replace(p.walls, rolling_friction=jnp.full_like(p.walls.rolling_friction, mu_r))
-    return with_params(scene, pairs=pairs, walls=walls)
+    return with_contact_parameter(scene, "rolling_friction", mu_r)
 
 
 def with_params(scene, **changes):
@@ -163,12 +178,11 @@ class Protocol:
         kind = STAGE_KINDS[st["kind"]]
         if resume is not None:
             return Goal(**{name: jnp.asarray(a) for name, a in resume.arrays["goal"].items()})
-        if "friction" in st:
-            self.scene = with_friction(self.scene, st["friction"])
+        for name in CONTACT_PARAMETERS:
+            if st.get(name) is not None:
+                self.scene = with_contact_parameter(self.scene, name, st[name])
         if "damping" in st:
             self.scene = with_params(self.scene, damping=jnp.asarray(st["damping"], self.scene.dtype))
-        if st.get("rolling_friction") is not None:
-            self.scene = with_rolling_friction(self.scene, st["rolling_friction"])
         if st.get("rotation_blocked") is not None:
             self.scene = with_params(self.scene, rotation_blocked=jnp.asarray(
                 1.0 if st["rotation_blocked"] else 0.0, self.scene.params.rotation_blocked.dtype))

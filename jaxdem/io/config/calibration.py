@@ -11,8 +11,10 @@ def parse_values(cfg: dict, pairs: list[str]) -> list[float]:
     """``["friction=0.37", ...]`` → the trial point (parameters not named keep ``calibration.initial``).
 
     Raises:
-        ConfigError: a name that is not a calibrated parameter, or a value that is not a positive number.
+        ConfigError: a name that is not a calibrated parameter, or a value outside its range
+            (:func:`jaxdem.physics.parameters.bounds`).
     """
+    from jaxdem.physics.parameters import bounds
     c = cfg["calibration"]
     theta = dict(zip(c["parameters"], map(float, c["initial"])))
     for p in pairs:
@@ -24,8 +26,9 @@ def parse_values(cfg: dict, pairs: list[str]) -> list[float]:
             v = float(text)
         except ValueError:
             raise ConfigError("--evaluate", f"{name}: the value must be a number", text) from None
-        if not math.isfinite(v) or v <= 0:
-            raise ConfigError("--evaluate", f"{name}: must be > 0", v)
+        lo, hi = bounds(name, cfg["contact"]["model"])
+        if not math.isfinite(v) or v <= lo or (hi is not None and v > hi):
+            raise ConfigError("--evaluate", f"{name}: must be > {lo:.6g}" + ("" if hi is None else f" and <= {hi:g}"), v)
         theta[name] = v
     return [theta[k] for k in c["parameters"]]
 

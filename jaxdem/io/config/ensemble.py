@@ -5,7 +5,9 @@ applied as ``--set`` overrides would be, validated like any config:
 
 ``friction``          every stage after the last compaction that sets friction
                       (:func:`.schema.shearing_friction_stages`);
-``rolling_friction``  ``rolling_friction`` of the first stage after the last compaction;
+``rolling_friction``, ``restitution``, ``tangential_stiffness_ratio``
+                      that key of the first stage after the last compaction (the traced contact
+                      parameters, :data:`jaxdem.physics.parameters.CONTACT_PARAMETERS`);
 ``rotation``          ``rotation_blocked`` (``"blocked"`` = true) of the first stage after the
                       last compaction (:func:`.schema.shearing_stages`): the preparation is
                       the same for blocked and free members;
@@ -13,13 +15,16 @@ applied as ``--set`` overrides would be, validated like any config:
 ``set``               each dotted key as given.
 
 Members are enumerated as the product of the lists, the first key varying slowest
-(``friction``, ``rolling_friction``, ``rotation``, ``seed``, then the ``set`` keys in their
-order), or entry by entry with ``zip = true``.
+(:data:`.schema.ENSEMBLE_AXES`: ``friction``, ``rolling_friction``, ``restitution``,
+``tangential_stiffness_ratio``, ``rotation``, ``seed``, then the ``set`` keys in their order),
+or entry by entry with ``zip = true``.
 """
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+
+from jaxdem.physics.parameters import CONTACT_PARAMETERS
 
 from .core import apply_overrides, validate_config
 from .errors import ConfigError
@@ -40,8 +45,8 @@ def _overrides(base: dict, name: str, value) -> list[str]:
     lit = _literal(value)
     if name == "friction":
         return [f"stages[{i}].friction={lit}" for i in shearing_friction_stages(base["stages"])]
-    if name == "rolling_friction":
-        return [f"stages[{shearing_stages(base['stages'])[0]}].rolling_friction={lit}"]
+    if name in CONTACT_PARAMETERS:     # the others: the first stage after the last compaction
+        return [f"stages[{shearing_stages(base['stages'])[0]}].{name}={lit}"]
     if name == "rotation":
         first = shearing_stages(base["stages"])[0]
         return [f"stages[{first}].rotation_blocked={'true' if value == 'blocked' else 'false'}"]

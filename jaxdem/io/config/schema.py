@@ -43,6 +43,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import core_schema
 
+from jaxdem.physics.parameters import CONTACT_PARAMETERS, MIN_RESTITUTION, bounds as parameter_bounds
+
 from .errors import count, did_you_mean, join
 
 __all__ = [
@@ -490,10 +492,16 @@ IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 #: (:attr:`jaxdem.physics.contact.NormalLaw.exponent`).
 CONTACT_EXPONENT = {"linear": 1.0, "hertz_mindlin": 1.5}
 
-#: Smallest restitution the normal dashpot reaches, by contact model:
-#: :func:`jaxdem.physics.restitution.min_restitution` of the model's exponent, computed once
-#: here (tabulating it takes seconds and imports JAX); a test checks that both are equal.
-MIN_RESTITUTION = {"linear": 0.023769513442359672, "hertz_mindlin": 0.028952309996749512}
+
+
+#: Why a contact parameter does nothing without its ``contact`` switch.
+_NOT_COMPILED = {"rolling": "rolling resistance is not compiled in", "dashpot": "no normal dashpot is compiled in",
+                 "tangential": "no tangential spring is compiled in"}
+
+
+def _open_range(lo: float, hi: float | None) -> str:
+    """The open interval a calibration keeps a parameter in, as a message prints it."""
+    return f"({_ceil(lo) if lo else 0}, {'inf' if hi is None else f'{hi:g}'})"
 
 
 def _ceil(x: float, digits: int = 6) -> float:
@@ -878,7 +886,7 @@ class Sweeps(Leaf):
 
 
 #: Ensemble keys that name a member's value, in the order members are enumerated.
-ENSEMBLE_AXES = ("friction", "rolling_friction", "rotation", "seed")
+ENSEMBLE_AXES = ("friction", "rolling_friction", "restitution", "tangential_stiffness_ratio", "rotation", "seed")
 
 
 class Ensemble(Table):
@@ -892,6 +900,12 @@ class Ensemble(Table):
     rolling_friction: Annotated[list, Values(Real(">= 0"))] = key(
         "Rolling friction coefficients mu_r: rolling_friction of the first stage after the last compaction "
         "(the preparation keeps the materials' own; needs contact.rolling = true).")
+    restitution: Annotated[list, Values(Real("(0, 1]"))] = key(
+        "Normal coefficients of restitution: restitution of the first stage after the last compaction "
+        "(needs contact.dashpot = true).")
+    tangential_stiffness_ratio: Annotated[list, Values(Real("> 0"))] = key(
+        "Tangential to normal contact stiffness ratios: tangential_stiffness_ratio of the first stage after "
+        "the last compaction (needs contact.tangential = true).")
     rotation: Annotated[list, Values(Text(choices=("free", "blocked")))] = key(
         "Particle rotations per member, 'free' or 'blocked': rotation_blocked of the first stage after the "
         "last compaction (the preparation is shared).")
@@ -923,9 +937,10 @@ class Ensemble(Table):
 MAX_MEMBERS = 4096
 
 
-#: Parameters a calibration may name: traced contact parameters set on the stage that switches
-#: to the shearing values (as the ensemble's keys of the same names).
-CALIBRATION_PARAMETERS = ("friction", "rolling_friction")
+#: Parameters a calibration may name: the traced contact parameters
+#: (:data:`jaxdem.physics.parameters.CONTACT_PARAMETERS`), set on the stages after the last
+#: compaction as the ensemble's keys of the same names are.
+CALIBRATION_PARAMETERS = tuple(CONTACT_PARAMETERS)
 
 
 class Calibration(Table):
@@ -938,7 +953,7 @@ class Calibration(Table):
         "Calibrated parameters, set like the ensemble's keys of the same name on the stages after the last "
         "compaction (the preparation keeps its own).", required=True)
     initial: Annotated[list, Values(Real("> 0"))] = key(
-        "Starting values, one per parameter.", required=True)
+        "Starting values, one per parameter, inside the parameter's range (restitution below 1).", required=True)
     seeds: Annotated[list, Values(Int(">= 0"))] = key(
         "Seeds of the independently prepared packings the response is averaged over (each prepared once).",
         [1, 2, 3, 4, 5, 6, 7, 8])
@@ -1067,6 +1082,13 @@ class StageBase(Table):
     rolling_friction: Annotated[float, Real(">= 0")] = key(
         "Rolling friction coefficient mu_r of every material (and wall) from this stage on (needs "
         "contact.rolling = true); absent: unchanged.")
+    restitution: Annotated[float, Real("(0, 1]")] = key(
+        "Normal coefficient of restitution of every material (and wall) from this stage on, through the "
+        "normal dashpot (needs contact.dashpot = true; at least the model's smallest, as "
+        "materials.NAME.restitution); absent: unchanged.")
+    tangential_stiffness_ratio: Annotated[float, Real("> 0")] = key(
+        "Tangential to normal contact stiffness k_t / k_n of every material (and wall) from this stage on "
+        "(needs contact.tangential = true); absent: unchanged.")
     rotation_blocked: BOOL = key(
         "Block (true) or free (false) particle rotations from this stage on (a traced value, as "
         "contact.rotation_blocked, which holds at the start); absent: unchanged. Needs contact.rotation "
@@ -1462,8 +1484,16 @@ class Config(Table):
         if "friction" in c.parameters and not shearing_friction_stages(self.stages):
             raise Invalid("calibration.parameters", "friction: no stage after the last compaction sets friction "
                           "(add friction to the stage that switches to the shearing friction)")
-        if "rolling_friction" in c.parameters and not self.contact.rolling:
-            raise Invalid("calibration.parameters", "rolling_friction needs contact.rolling = true")
+        for i, name in enumerate(c.parameters):
+            needs = CONTACT_PARAMETERS[name].needs
+            if not getattr(self.contact, needs):
+                raise Invalid("calibration.parameters", f"{name} needs contact.{needs} = true "
+                              f"({_NOT_COMPILED[needs]})")
+            if i < len(c.initial):
+                lo, hi = parameter_bounds(name, self.contact.model)
+                if not (c.initial[i] > lo and (hi is None or c.initial[i] < hi)):
+                    raise Invalid(f"calibration.initial[{i}]", f"{name}: must be in {_open_range(lo, hi)}",
+                                  c.initial[i])
         n_targets = 0 if self.target is None else sum(
             getattr(t, m) is not None for t in [self.target, *self.target.tests] for m in TARGET_MEASURES)
         if n_targets == 0:
@@ -1488,13 +1518,28 @@ class Config(Table):
             raise Invalid("ensemble.friction", "no stage after the last compaction sets friction: add "
                           "friction to the stage that switches to the shearing friction (e.g. an equilibrate "
                           "or set_friction stage before the shear)")
-        if self.ensemble.rolling_friction is not None and not self.contact.rolling:
-            raise Invalid("ensemble.rolling_friction", "needs contact.rolling = true (rolling resistance is "
-                          "compiled in only then)")
-        for name in ("rotation", "rolling_friction"):
+        for name in ("rolling_friction", "restitution", "tangential_stiffness_ratio"):
+            values = getattr(self.ensemble, name)
+            if values is not None:
+                self._parameter_rule(f"ensemble.{name}", name, None)
+                for i, value in enumerate(values):
+                    self._parameter_rule(f"ensemble.{name}[{i}]", name, value)
+        for name in ("rotation", "rolling_friction", "restitution", "tangential_stiffness_ratio"):
             if getattr(self.ensemble, name) is not None and not shearing_stages(self.stages):
                 raise Invalid(f"ensemble.{name}", "no stage follows the last compaction: the members' value is "
                               "set on the first stage after it")
+
+    def _parameter_rule(self, where: str, name: str, value):
+        """A contact parameter set on a stage (or by an ensemble): what it needs compiled in, and the
+        restitution's lower bound (``value`` None: only the first)."""
+        needs = CONTACT_PARAMETERS[name].needs
+        if not getattr(self.contact, needs):
+            raise Invalid(where, f"needs contact.{needs} = true ({_NOT_COMPILED[needs]})",
+                          *(() if value is None else (value,)))
+        if name == "restitution" and value is not None and value < MIN_RESTITUTION[self.contact.model]:
+            bound = MIN_RESTITUTION[self.contact.model]
+            raise Invalid(where, f"must be in [{_ceil(bound)}, 1] with contact.model = \"{self.contact.model}\" "
+                          f"(the smallest restitution its normal dashpot reaches is {bound:.6g})", value)
 
     def _material_rules(self):
         model = self.contact.model
@@ -1537,9 +1582,10 @@ class Config(Table):
         """Fills the defaults that come from other tables and checks the stages as a sequence."""
         held = None  # target_stress of the last compaction to a stress so far
         for k, st in enumerate(self.stages):
-            if st.rolling_friction is not None and not self.contact.rolling:
-                raise Invalid(f"stages[{k}].rolling_friction", "needs contact.rolling = true (rolling resistance "
-                              "is not compiled in)", st.rolling_friction)
+            for name in ("rolling_friction", "restitution", "tangential_stiffness_ratio"):
+                value = getattr(st, name)
+                if value is not None:
+                    self._parameter_rule(f"stages[{k}].{name}", name, value)
             if st.rotation_blocked is not None and not (self.contact.rotation and self.contact.tangential):
                 raise Invalid(f"stages[{k}].rotation_blocked", "needs contact.rotation and contact.tangential = "
                               "true (without them there are no moments to block)", st.rotation_blocked)
