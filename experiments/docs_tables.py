@@ -1333,6 +1333,30 @@ def cal_gradients(name: str = "validate_gradients") -> str:
             f"its value). Command: `{command}`. Source: `{RES}/calibration/{name}.json` ({when}).")
 
 
+def cal_sensitivity(name: str = "contact_sensitivity_2d") -> str:
+    """The sensitivity of the angles to each contact parameter (experiments/contact_sensitivity.py)."""
+    d = load_json(f"calibration/{name}.json")
+    v = d["versions"]
+    rows = []
+    for r in d["rows"]:
+        lo, hi = r["range"]
+        z = abs(r["peak"]["mean"]) / r["peak"]["se"] if r["peak"]["se"] > 0 else float("inf")
+        rows.append([f"`{r['parameter']}`", f"{r['at']:g}", f"{r['h']:g}",
+                     f"{fmt(r['peak']['mean'], 2)} ± {fmt(r['peak']['se'], 2)}",
+                     f"{fmt(r['residual']['mean'], 2)} ± {fmt(r['residual']['se'], 2)}", f"{z:.1f}",
+                     f"{lo:g}–{hi:g}", f"{fmt(r['peak']['mean'] * (hi - lo), 2)} ± {fmt(r['peak']['se'] * (hi - lo), 2)}"])
+    head = ["parameter", "at", "h", "d φ_peak / dθ (° per unit)", "d φ_res / dθ (° per unit)",
+            "|slope| / SE (peak)", "range", "φ_peak change over the range (°)"]
+    point = ", ".join(f"{k} = {x:g}" for k, x in d["point"].items())
+    return (table(head, rows)
+            + f"\n\nAt {point}: peak {d['value'][0]:.2f} ± {d['value_se'][0]:.2f}°, residual "
+            f"{d['value'][1]:.2f} ± {d['value_se'][1]:.2f}° ({d['packings']} packings of `{d['config']}`). "
+            f"Central differences on the same packings, {d['members']} members in one batch, "
+            f"{d['wall_time_s'] / 60:.0f} min ({d['preparation_s'] / 60:.0f} of them preparing). "
+            f"Command: `{d['command'].strip()}`. Source: `{RES}/calibration/{name}.json` ({d['date']}, commit "
+            f"{str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+
+
 def silo_jamming() -> str:
     """The jamming series (experiments/silo_series.py jamming): per opening, jams, grains out and the
     mean avalanche, with the fit ln s̄ = a + c (b/D0)² and the source line."""
@@ -1464,6 +1488,8 @@ if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "calibration" / "validate_gradients_m32.json").exists():
     BLOCKS["cal_gradients_m32"] = ("docs/calibration.md", lambda: cal_gradients("validate_gradients_m32"))
+if (RESULTS / "calibration" / "contact_sensitivity_2d.json").exists():
+    BLOCKS["cal_sensitivity"] = ("docs/calibration.md", cal_sensitivity)
 if (RESULTS / "friction_sweep_2d.h5").exists():
     BLOCKS["lab_friction_2d"] = ("docs/laboratory.md", lab_friction_2d)
 if (RESULTS / "friction_sweep_3d_blocked_servo40.h5").exists():
