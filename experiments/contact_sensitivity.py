@@ -5,12 +5,11 @@
 The Jacobian d(peak, residual)/d(parameter) at one point, by central differences on the same
 packings (common random numbers: the estimator ``crn_differences`` of the calibration), for every
 parameter a calibration may name (:data:`jaxdem.physics.parameters.CONTACT_PARAMETERS`), each with
-its standard error over the packings, and the change each parameter makes over a step of its own
-typical range (``--span``). A calibration against angles alone can determine only parameters
+its standard error over the packings. A calibration against angles alone can determine only parameters
 whose column stands out of its standard error. The packings are those of ``--config`` (prepared
 once, then every trial point forks them, as a calibration does); all 2d trial points run as one
-batched ensemble. Writes ``experiments/results/calibration/contact_sensitivity_2d.{json,md}`` and
-prints the table.
+batched ensemble. Writes ``experiments/results/calibration/contact_sensitivity_2d.json`` and prints
+the table (``experiments/docs_tables.py cal_sensitivity`` prints it for the docs).
 """
 from __future__ import annotations
 
@@ -27,21 +26,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-#: (value at which the derivative is taken, step h, a typical range of the parameter for the table's
-#: "change over the range" column). The stiffness ratio's 0.889 is Mindlin's 2(1 − ν)/(2 − ν) at ν = 0.2,
-#: the configs' own value.
-POINT = {"friction": (0.3, 0.03, (0.1, 0.9)), "rolling_friction": (0.05, 0.03, (0.0, 0.2)),
-         "restitution": (0.5, 0.1, (0.1, 0.9)), "tangential_stiffness_ratio": (0.889, 0.1, (0.5, 1.0))}
+#: (value at which the derivative is taken, step h). The stiffness ratio's 0.889 is Mindlin's
+#: 2(1 − ν)/(2 − ν) at ν = 0.2, the configs' own value.
+POINT = {"friction": (0.3, 0.03), "rolling_friction": (0.05, 0.03), "restitution": (0.5, 0.1),
+         "tangential_stiffness_ratio": (0.889, 0.1)}
 
 
 def table(result: dict) -> str:
-    lines = ["| parameter | at | h | d peak / d θ (° per unit) | d residual / d θ (° per unit) | peak change over the range (°) | range |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| parameter | at | h | d peak / d θ (° per unit) | d residual / d θ (° per unit) |", "|---|---|---|---|---|"]
     for row in result["rows"]:
-        lo, hi = row["range"]
-        lines.append(f"| {row['parameter']} | {row['at']:g} | {row['h']:g} | {row['peak']['mean']:.3g} ± {row['peak']['se']:.2g} "
-                     f"| {row['residual']['mean']:.3g} ± {row['residual']['se']:.2g} "
-                     f"| {row['peak']['mean'] * (hi - lo):.2g} ± {row['peak']['se'] * (hi - lo):.2g} | {lo:g}–{hi:g} |")
+        lines.append(f"| {row['parameter']} | {row['at']:g} | {row['h']:g} | {row['peak']['mean']:.3g} ± "
+                     f"{row['peak']['se']:.2g} | {row['residual']['mean']:.3g} ± {row['residual']['se']:.2g} |")
     return "\n".join(lines)
 
 
@@ -78,7 +73,7 @@ def main(argv=None):
     wall = time.perf_counter() - started
     rows = []
     for i, n in enumerate(names):
-        rows.append({"parameter": n, "at": float(theta[i]), "h": float(steps[i]), "range": list(POINT[n][2]),
+        rows.append({"parameter": n, "at": float(theta[i]), "h": float(steps[i]),
                      "peak": {"mean": float(est.jacobian[0, i]), "se": float(est.jacobian_se[0, i])},
                      "residual": {"mean": float(est.jacobian[1, i]), "se": float(est.jacobian_se[1, i])}})
     result = {"date": datetime.date.today().isoformat(), "machine": platform.node(), "versions": stack,
@@ -96,7 +91,6 @@ def main(argv=None):
               f"{result['value_se'][1]:.2f}°. {args.packings} packings of `{args.config}`, {result['members']} members "
               f"in one batch, {wall / 60:.1f} min ({model.preparation_s / 60:.1f} preparing). Source: "
               f"`{args.out}.json` (commit {stack.get('commit')}, {result['date']}).")
-    out.with_suffix(".md").write_text(text + source + "\n")
     print(text + source)
 
 

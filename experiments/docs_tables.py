@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import re
+import statistics
 import sys
 import tomllib
 from pathlib import Path
@@ -1333,20 +1334,40 @@ def cal_gradients(name: str = "validate_gradients") -> str:
             f"its value). Command: `{command}`. Source: `{RES}/calibration/{name}.json` ({when}).")
 
 
+def perf_renumber() -> str:
+    """The step on tiled sheared lab states, kept numbering against renumbered (experiments/bench_renumber.py)."""
+    rows, notes = [], []
+    for name in ("bench_renumber", "bench_renumber_2d"):
+        if not (RESULTS / f"{name}.json").exists():
+            continue
+        d = load_json(f"{name}.json")
+        v, lo, r = d["versions"], d["locality"], sorted(d["kept_over_renumbered"])
+        q = lambda f: r[min(len(r) - 1, int(f * len(r)))]
+        rows.append([f"`{d['case']}` tiled {d['tile']}×", f"{d['particles']:,}",
+                     f"{lo['kept']['median']:.0f} / {lo['renumbered']['median']:.0f}",
+                     f"{100 * lo['kept']['within_64']:.0f} / {100 * lo['renumbered']['within_64']:.0f} %",
+                     f"{d['ms_per_step']['kept']:.2f} / {d['ms_per_step']['renumbered']:.2f}",
+                     f"{statistics.median(r):.3f} ({q(0.25):.2f}–{q(0.75):.2f})", f"{d['rounds']} × {d['steps']}"])
+        notes.append(f"`{RES}/{name}.json` ({d['date'].replace('T', ' ')}, commit {str(v.get('commit'))[:10]}"
+                     f"{' (dirty)' if v.get('dirty') else ''}; command `{d['command'].strip()}`)")
+    head = ["final state", "particles", "partners' id gap, median: kept / renumbered",
+            "pairs within 64 ids: kept / renumbered", "ms per step (medians): kept / renumbered",
+            "kept / renumbered, paired median (quartiles)", "rounds × steps"]
+    return table(head, rows) + "\n\nSources: " + "; ".join(notes) + f". {versions_line(v)}."
+
+
 def cal_sensitivity(name: str = "contact_sensitivity_2d") -> str:
     """The sensitivity of the angles to each contact parameter (experiments/contact_sensitivity.py)."""
     d = load_json(f"calibration/{name}.json")
     v = d["versions"]
     rows = []
+    z = lambda e: f"{abs(e['mean']) / e['se']:.1f}" if e["se"] > 0 else "–"
     for r in d["rows"]:
-        lo, hi = r["range"]
-        z = abs(r["peak"]["mean"]) / r["peak"]["se"] if r["peak"]["se"] > 0 else float("inf")
         rows.append([f"`{r['parameter']}`", f"{r['at']:g}", f"{r['h']:g}",
-                     f"{fmt(r['peak']['mean'], 2)} ± {fmt(r['peak']['se'], 2)}",
-                     f"{fmt(r['residual']['mean'], 2)} ± {fmt(r['residual']['se'], 2)}", f"{z:.1f}",
-                     f"{lo:g}–{hi:g}", f"{fmt(r['peak']['mean'] * (hi - lo), 2)} ± {fmt(r['peak']['se'] * (hi - lo), 2)}"])
-    head = ["parameter", "at", "h", "d φ_peak / dθ (° per unit)", "d φ_res / dθ (° per unit)",
-            "|slope| / SE (peak)", "range", "φ_peak change over the range (°)"]
+                     f"{fmt(r['peak']['mean'], 2)} ± {fmt(r['peak']['se'], 2)}", z(r["peak"]),
+                     f"{fmt(r['residual']['mean'], 2)} ± {fmt(r['residual']['se'], 2)}", z(r["residual"])])
+    head = ["parameter", "at", "h", "d φ_peak / dθ (° per unit)", "\\|slope\\| / SE", "d φ_res / dθ (° per unit)",
+            "\\|slope\\| / SE"]
     point = ", ".join(f"{k} = {x:g}" for k, x in d["point"].items())
     return (table(head, rows)
             + f"\n\nAt {point}: peak {d['value'][0]:.2f} ± {d['value_se'][0]:.2f}°, residual "
@@ -1488,6 +1509,8 @@ if (RESULTS / "calibration" / "validate_gradients.json").exists():
     BLOCKS["cal_gradients"] = ("docs/calibration.md", lambda: cal_gradients())
 if (RESULTS / "calibration" / "validate_gradients_m32.json").exists():
     BLOCKS["cal_gradients_m32"] = ("docs/calibration.md", lambda: cal_gradients("validate_gradients_m32"))
+if (RESULTS / "bench_renumber.json").exists():
+    BLOCKS["perf_renumber"] = ("docs/performance.md", perf_renumber)
 if (RESULTS / "calibration" / "contact_sensitivity_2d.json").exists():
     BLOCKS["cal_sensitivity"] = ("docs/calibration.md", cal_sensitivity)
 if (RESULTS / "friction_sweep_2d.h5").exists():
