@@ -1356,6 +1356,27 @@ def perf_renumber() -> str:
     return table(head, rows) + "\n\nSources: " + "; ".join(notes) + f". {versions_line(v)}."
 
 
+def cal_smoothing(name: str = "validate_smoothing_2d") -> str:
+    """The antithetic smoothing in two parameters against central differences (experiments/validate_smoothing.py)."""
+    d = load_json(f"calibration/{name}.json")
+    v = d["versions"]
+    se = lambda e: f"{fmt(e['mean'], 1)} ± {fmt(e['se'], 1)}"
+    mark = lambda a: "?" if a is None else ("✓" if a else "✗")
+    rows = [[f"`{r['parameter']}`", se(r["reference_h2"]), f"{se(r['fd_h'])} {mark(r['fd_h_agrees'])}",
+             f"{se(r['smoothing'])} {mark(r['smoothing_agrees'])}"] for r in d["rows"]]
+    runs = d["runs"]
+    head = ["d φ_peak / d", f"reference: central differences at h/2 ({runs['reference_h2']} runs)",
+            f"central differences at h ({runs['central_differences_h']} runs)",
+            f"smoothing, {d['pairs']} antithetic pairs, σ = h ({runs['smoothing']} runs)"]
+    at = ", ".join(f"{k} = {x:g}" for k, x in d["theta"].items())
+    return (table(head, rows)
+            + f"\n\nAt {at} (peak {d['peak_deg']:.2f}°), h = {d['h']:g}, {d['packings']} packings of "
+            f"`{d['config']}` sheared to {100 * d['axial_strain']:g} %, {d['members']} members in one batch, "
+            f"{d['wall_time_s'] / 60:.0f} min. ✓: agrees by the rule of `validate_gradients.py`. Command: "
+            f"`{d['command'].strip()}`. Source: `{RES}/calibration/{name}.json` ({d['date']}, commit "
+            f"{str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+
+
 def cal_sensitivity(name: str = "contact_sensitivity_2d") -> str:
     """The sensitivity of the angles to each contact parameter (experiments/contact_sensitivity.py)."""
     d = load_json(f"calibration/{name}.json")
@@ -1511,6 +1532,8 @@ if (RESULTS / "calibration" / "validate_gradients_m32.json").exists():
     BLOCKS["cal_gradients_m32"] = ("docs/calibration.md", lambda: cal_gradients("validate_gradients_m32"))
 if (RESULTS / "bench_renumber.json").exists():
     BLOCKS["perf_renumber"] = ("docs/performance.md", perf_renumber)
+if (RESULTS / "calibration" / "validate_smoothing_2d.json").exists():
+    BLOCKS["cal_smoothing"] = ("docs/calibration.md", cal_smoothing)
 if (RESULTS / "calibration" / "contact_sensitivity_2d.json").exists():
     BLOCKS["cal_sensitivity"] = ("docs/calibration.md", cal_sensitivity)
 if (RESULTS / "friction_sweep_2d.h5").exists():

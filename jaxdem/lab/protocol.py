@@ -56,16 +56,6 @@ def with_contact_parameter(scene, name: str, value):
     return with_params(scene, pairs=fill(p.pairs), walls=fill(p.walls))
 
 
-def with_friction(scene, mu):
-    """Same scene, every pair's (and wall's) friction set to ``mu`` (traced: no recompiling)."""
-    return with_contact_parameter(scene, "friction", mu)
-
-
-def with_rolling_friction(scene, mu_r):
-    """Same scene, every pair's (and wall's) rolling friction set to ``mu_r`` (traced)."""
-    return with_contact_parameter(scene, "rolling_friction", mu_r)
-
-
 def with_params(scene, **changes):
     """Same scene with some traced parameters changed."""
     return replace(scene, params=dataclasses.replace(scene.params, **changes))
