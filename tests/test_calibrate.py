@@ -374,14 +374,8 @@ def test_pathwise_derivative_in_the_restitution_of_a_short_dem_window_matches_fi
     """The restitution acts through the dashpot's β(e) (a piecewise-linear table lookup): the exact
     forward-mode derivative of a shaken packing's final kinetic energy in e, with e set as a stage
     or a calibration sets it (:func:`with_contact_parameter`), equals the central difference."""
-    from test_physics_common import glass, relaxed_packing
-    from jaxdem.engine import make_scene
     from jaxdem.lab.protocol import with_contact_parameter
-    rows, x, r = relaxed_packing(30, 2, 0.80, seed=5, iters=200)
-    rng = np.random.default_rng(3)
-    sc = make_scene(dim=2, position=x, radius=r, species=[0] * len(r),
-                    materials=glass(friction=0.3, restitution=0.8, young_modulus=1e8),
-                    species_names=["glass"], box_rows=rows, velocity=rng.normal(0, 0.05, x.shape), dt_factor=0.2)
+    sc = _shaken_packing()
     step = sc.step_fn()
 
     def energy(e):
@@ -441,19 +435,24 @@ def test_truncated_propagation_on_a_linear_recurrence():
     assert float(t) == 0.5
 
 
+def _shaken_packing():
+    """30 frictional discs in a relaxed periodic packing, shaken from random velocities."""
+    from test_physics_common import glass, relaxed_packing
+    from jaxdem.engine import make_scene
+    rows, x, r = relaxed_packing(30, 2, 0.80, seed=5, iters=200)
+    rng = np.random.default_rng(3)
+    return make_scene(dim=2, position=x, radius=r, species=[0] * len(r),
+                      materials=glass(friction=0.3, restitution=0.8, young_modulus=1e8),
+                      species_names=["glass"], box_rows=rows, velocity=rng.normal(0, 0.05, x.shape), dt_factor=0.2)
+
+
 def test_pathwise_derivative_of_a_short_dem_window_matches_finite_differences():
     """A frictional periodic packing shaken from random velocities for 200 steps (not yet
     chaotic): the forward-mode derivative of its final kinetic energy in μ, with α = 1, equals the
     central difference to 1e-5 relative; with α = 0.5 it differs and is finite. (The step h = 1e-6:
     at h = 1e-4 some stick-slip switch or contact falls inside ±h and the difference is off by 3 %;
     measured at h = 1e-5, 1e-6, 1e-7: within 1e-7 of the pathwise value.)"""
-    from test_physics_common import glass, relaxed_packing
-    from jaxdem.engine import make_scene
-    rows, x, r = relaxed_packing(30, 2, 0.80, seed=5, iters=200)
-    rng = np.random.default_rng(3)
-    sc = make_scene(dim=2, position=x, radius=r, species=[0] * len(r),
-                    materials=glass(friction=0.3, restitution=0.8, young_modulus=1e8),
-                    species_names=["glass"], box_rows=rows, velocity=rng.normal(0, 0.05, x.shape), dt_factor=0.2)
+    sc = _shaken_packing()
     step = sc.step_fn()
 
     def energy(mu, alpha):
