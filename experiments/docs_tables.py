@@ -1356,10 +1356,16 @@ def perf_renumber() -> str:
     return table(head, rows) + "\n\nSources: " + "; ".join(notes) + f". {versions_line(v)}."
 
 
+def _command_source(d: dict, name: str) -> str:
+    """The closing 'Command: … Source: …' sentence of a calibration experiment's JSON block."""
+    v = d["versions"]
+    return (f"Command: `{d['command'].strip()}`. Source: `{RES}/calibration/{name}.json` ({d['date']}, commit "
+            f"{str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+
+
 def cal_smoothing(name: str = "validate_smoothing_2d") -> str:
     """The antithetic smoothing in two parameters against central differences (experiments/validate_smoothing.py)."""
     d = load_json(f"calibration/{name}.json")
-    v = d["versions"]
     se = lambda e: f"{fmt(e['mean'], 1)} ± {fmt(e['se'], 1)}"
     mark = lambda a: "?" if a is None else ("✓" if a else "✗")
     rows = [[f"`{r['parameter']}`", se(r["reference_h2"]), f"{se(r['fd_h'])} {mark(r['fd_h_agrees'])}",
@@ -1372,15 +1378,12 @@ def cal_smoothing(name: str = "validate_smoothing_2d") -> str:
     return (table(head, rows)
             + f"\n\nAt {at} (peak {d['peak_deg']:.2f}°), h = {d['h']:g}, {d['packings']} packings of "
             f"`{d['config']}` sheared to {100 * d['axial_strain']:g} %, {d['members']} members in one batch, "
-            f"{d['wall_time_s'] / 60:.0f} min. ✓: agrees by the rule of `validate_gradients.py`. Command: "
-            f"`{d['command'].strip()}`. Source: `{RES}/calibration/{name}.json` ({d['date']}, commit "
-            f"{str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+            f"{d['wall_time_s'] / 60:.0f} min. ✓: agrees by the rule of `validate_gradients.py`. " + _command_source(d, name))
 
 
 def cal_sensitivity(name: str = "contact_sensitivity_2d") -> str:
     """The sensitivity of the angles to each contact parameter (experiments/contact_sensitivity.py)."""
     d = load_json(f"calibration/{name}.json")
-    v = d["versions"]
     rows = []
     z = lambda e: f"{abs(e['mean']) / e['se']:.1f}" if e["se"] > 0 else "–"
     for r in d["rows"]:
@@ -1395,8 +1398,7 @@ def cal_sensitivity(name: str = "contact_sensitivity_2d") -> str:
             f"{d['value'][1]:.2f} ± {d['value_se'][1]:.2f}° ({d['packings']} packings of `{d['config']}`). "
             f"Central differences on the same packings, {d['members']} members in one batch, "
             f"{d['wall_time_s'] / 60:.0f} min ({d['preparation_s'] / 60:.0f} of them preparing). "
-            f"Command: `{d['command'].strip()}`. Source: `{RES}/calibration/{name}.json` ({d['date']}, commit "
-            f"{str(v.get('commit'))[:10]}{' (dirty)' if v.get('dirty') else ''}, {versions_line(v)}).")
+            + _command_source(d, name))
 
 
 def silo_jamming() -> str:
